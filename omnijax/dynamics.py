@@ -1,0 +1,174 @@
+"""Dynamics: inverse (wheel torques) and forward (accelerations), with wheel inertia and friction.
+
+Newton–Euler of the body (eq 2.1–2.7) in the body frame, where the wrench matrix A_b is constant:
+
+    B (ν̇ + ω × ν) = A_b f,    B = diag(M, M, J),    ω × ν = (−ω v_y, ω v_x, 0),
+
+(ν̇ + ω × ν is the inertial acceleration in body axes, R(φ)ᵀ q̈; B commutes with R(φ), so this is
+eq 2.1 B q̈ = A(φ) f rotated). Each wheel's spin balance gives its motor torque (eq 2.10 corrected to
+the element-wise T_i = ρ_i f_i, plus eq 2.11 and eq 2.12–2.15 with the friction opposing rotation):
+
+    T_i = ρ_i f_i + (M g η_i / N) tanh(ω_i / ε) + b_i ω_i + J_w,i ω̇_i,     ω = K ν,  ω̇ = K ν̇.
+
+Inverse dynamics takes the minimum-norm forces f = A_b⁺ B (ν̇ + ω × ν) (erratum of eq 2.8: A is
+3×N, A⁺ = Aᵀ(AAᵀ)⁻¹). Forward dynamics eliminates f with the effective mass matrix
+
+    (B + A_b diag(J_w/ρ²) A_bᵀ) ν̇ = A_b diag(1/ρ) (T − friction(ω)) − B (ω × ν),
+
+so that forward(inverse(ν̇)) = ν̇ exactly, for any N. World-frame functions rotate into the
+body frame and back (q̇ = R(φ) ν, q̈ = R(φ)(ν̇ + ω × ν)).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from omnijax.frames import rotate, world_to_body
+from omnijax.kinematics import wheel_jacobian
+from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry, wrench_matrix
+
+__all__ = [
+    "smooth_sign",
+    "mass_matrix",
+    "effective_mass_matrix",
+    "force_distribution",
+    "wheel_friction",
+    "wheel_wrench",
+    "wheel_torques_body",
+    "wheel_torques",
+    "twist_rate",
+    "body_acceleration",
+    "coriolis",
+]
+
+
+def smooth_sign(value, width) -> jax.Array:
+    """tanh(value / width): sgn with a smooth, finite-gradient transition of half-width ``width``."""
+    return jnp.tanh(value / width)
+
+
+def mass_matrix(robot: Robot) -> jax.Array:
+    """B = diag(M, M, J) (3, 3) in kg, kg, kg·m² (eq 2.1)."""
+    return jnp.diag(jnp.stack([robot.mass, robot.mass, robot.inertia]))
+
+
+def effective_mass_matrix(robot: Robot) -> jax.Array:
+    """B + A_b diag(J_w/ρ²) A_bᵀ (3, 3): the body's inertia with the wheels' spin inertia reflected."""
+    _, effective_radius, _ = effective_geometry(robot)
+    matrix = wrench_matrix(robot)
+    reflected = (matrix * (robot.wheel_inertia / effective_radius**2)) @ matrix.T
+    return mass_matrix(robot) + reflected
+
+
+def force_distribution(robot: Robot) -> jax.Array:
+    """A_b⁺ (N, 3): the minimum-norm wheel forces [N] per unit body wrench [N, N, N·m]."""
+    matrix = wrench_matrix(robot)
+    return jnp.linalg.solve(matrix @ matrix.T, matrix).T
+
+
+def coriolis(twist) -> jax.Array:
+    """ω × ν (..., 3) of a body twist (..., 3): the rotating frame's part of the inertial acceleration."""
+    return jnp.stack(
+        [-twist[..., 2] * twist[..., 1], twist[..., 2] * twist[..., 0], jnp.zeros_like(twist[..., 2])],
+        axis=-1,
+    )
+
+
+def wheel_friction(robot: Robot, wheel_speeds) -> jax.Array:
+    """Resisting torque (..., N) N·m of each wheel at speeds (..., N) rad/s (eq 2.12, sign resolved).
+
+    (M g η_i / N) tanh(ω_i / ε) + b_i ω_i: rolling resistance (the normal force M g / N times the
+    lever η_i) opposing the rotation through a smooth sign of width ε = ``robot.friction_width``,
+    and viscous friction.
+    """
+    n_wheels = wheel_speeds.shape[-1]
+    rolling = robot.mass * STANDARD_GRAVITY * robot.rolling_friction / n_wheels
+    return rolling * smooth_sign(wheel_speeds, robot.friction_width) + robot.viscous_friction * wheel_speeds
+
+
+def wheel_wrench(robot: Robot, torques, wheel_speeds, wheel_accelerations) -> jax.Array:
+    """Body wrench (..., 3) [N, N, N·m] the wheels apply: A_b diag(1/ρ) (T − friction − J_w ω̇).
+
+    Null-space wheel torques (internal forces of N > 3 robots) vanish here, which makes it the
+    right quantity to compare measured torques with the body's motion.
+
+    Args:
+        torques: (..., N) N·m motor torques.
+        wheel_speeds: (..., N) rad/s.
+        wheel_accelerations: (..., N) rad/s².
+    """
+    _, effective_radius, _ = effective_geometry(robot)
+    ground = (
+        torques - wheel_friction(robot, wheel_speeds) - robot.wheel_inertia * wheel_accelerations
+    ) / effective_radius
+    return jnp.einsum("...n,jn->...j", ground, wrench_matrix(robot))
+
+
+def wheel_torques_body(robot: Robot, twist, twist_rate) -> jax.Array:
+    """Inverse dynamics in the body frame: motor torques (..., N) N·m.
+
+    Args:
+        twist: (..., 3) body twist ν [m/s, m/s, rad/s].
+        twist_rate: (..., 3) its time derivative ν̇ [m/s², m/s², rad/s²] (in body axes).
+    """
+    _, effective_radius, _ = effective_geometry(robot)
+    jacobian = wheel_jacobian(robot)
+    inertial = twist_rate + coriolis(twist)
+    wrench = inertial * jnp.stack([robot.mass, robot.mass, robot.inertia])
+    forces = jnp.einsum("...j,nj->...n", wrench, force_distribution(robot))
+    speeds = jnp.einsum("...j,nj->...n", twist, jacobian)
+    accelerations = jnp.einsum("...j,nj->...n", twist_rate, jacobian)
+    return (
+        effective_radius * forces
+        + wheel_friction(robot, speeds)
+        + robot.wheel_inertia * accelerations
+    )
+
+
+def wheel_torques(robot: Robot, pose, pose_rate, pose_accel) -> jax.Array:
+    """Inverse dynamics in the world frame (eq 2.15 corrected): motor torques (..., N) N·m.
+
+    Minimum-norm wheel forces for N > 3 (the torques to command; measured torques may also hold
+    internal forces that move nothing), element-wise T_i = ρ_i f_i, rolling friction opposing each
+    wheel's rotation through a smooth sign, viscous friction, and wheel inertia J_w,i ω̇_i.
+
+    Args:
+        pose: (..., 3) [x m, y m, φ rad].
+        pose_rate: (..., 3) [ẋ, ẏ m/s, φ̇ rad/s].
+        pose_accel: (..., 3) [ẍ, ÿ m/s², φ̈ rad/s²].
+
+    >>> import jax.numpy as jnp
+    >>> from omnijax import omni
+    >>> robot = omni(3, 0.05, 0.2, 10.0)  # J = 0.2: spin-up needs 3 forces of J φ̈ / (3 R)
+    >>> wheel_torques(robot, jnp.zeros(3), jnp.zeros(3), jnp.array([0.0, 0.0, 3.0])).round(6)
+    Array([0.05, 0.05, 0.05], dtype=float32)
+    """
+    twist = world_to_body(pose, pose_rate)
+    inertial = world_to_body(pose, pose_accel)  # = ν̇ + ω × ν
+    return wheel_torques_body(robot, twist, inertial - coriolis(twist))
+
+
+def twist_rate(robot: Robot, twist, torques) -> jax.Array:
+    """Forward dynamics in the body frame: ν̇ (..., 3) from the twist (..., 3) and torques (..., N) N·m."""
+    _, effective_radius, _ = effective_geometry(robot)
+    speeds = jnp.einsum("...j,nj->...n", twist, wheel_jacobian(robot))
+    ground = (torques - wheel_friction(robot, speeds)) / effective_radius
+    wrench = jnp.einsum("...n,jn->...j", ground, wrench_matrix(robot))
+    wrench = wrench - coriolis(twist) * jnp.stack([robot.mass, robot.mass, robot.inertia])
+    inverse_mass = jnp.linalg.inv(effective_mass_matrix(robot))
+    return jnp.einsum("...j,ij->...i", wrench, inverse_mass)
+
+
+def body_acceleration(robot: Robot, pose, pose_rate, torques) -> jax.Array:
+    """Forward dynamics in the world frame: the pose acceleration q̈ (..., 3) [m/s², m/s², rad/s²].
+
+    The consistent inverse of :func:`wheel_torques`: ``body_acceleration(robot, q, q̇,
+    wheel_torques(robot, q, q̇, q̈)) == q̈``.
+
+    Args:
+        pose: (..., 3); pose_rate: (..., 3) world frame; torques: (..., N) N·m.
+    """
+    twist = world_to_body(pose, pose_rate)
+    rate = twist_rate(robot, twist, torques)
+    return rotate(pose[..., 2], rate + coriolis(twist))

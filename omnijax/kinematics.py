@@ -1,0 +1,112 @@
+"""Kinematics: wheel speeds <-> body twist, and dead-reckoning odometry.
+
+Wheel speed (the seed's eq 1.6–1.7 with the roller substitution of ``robot.py``):
+
+    ω_i = (1/ρ_i) (−sin(φ + β_i) ẋ + cos(φ + β_i) ẏ + L_i φ̇)              (eq 1.7)
+
+and, since the body-to-world map is a rotation (erratum of eq 1.8–1.9), φ cancels in the body
+frame:
+
+    ω_i = (1/ρ_i) (−sin β_i v_x + cos β_i v_y + L_i ω),   i.e.  ω = K ν,  K = diag(1/ρ) A_bᵀ.
+
+For an omni wheel (δ = 0) β = α, ρ = r, and the tangential layout's lever L_i is the seed's R_i.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from omnijax.frames import rotate, se2_exp, world_to_body
+from omnijax.robot import Robot, effective_geometry, wrench_matrix
+
+__all__ = [
+    "wheel_jacobian",
+    "wheel_speeds",
+    "wheel_speeds_world",
+    "body_twist",
+    "twist_estimator",
+    "odometry_increments",
+    "odometry",
+    "integrate_twist",
+]
+
+
+def wheel_jacobian(robot: Robot) -> jax.Array:
+    """K (N, 3): wheel speeds [rad/s] per unit body twist [m/s, m/s, rad/s] (eq 1.9 corrected)."""
+    _, effective_radius, _ = effective_geometry(robot)
+    return jnp.swapaxes(wrench_matrix(robot), -1, -2) / effective_radius[..., :, None]
+
+
+def wheel_speeds(robot: Robot, twist) -> jax.Array:
+    """Wheel speeds ω (..., N) rad/s of a body twist ``twist`` (..., 3) [v_x m/s, v_y m/s, ω rad/s].
+
+    >>> import jax.numpy as jnp
+    >>> from omnijax import omni
+    >>> wheel_speeds(omni(3, 0.05, 0.2, 10.0), jnp.array([0.0, 0.0, 1.0]))  # pure spin: R ω / r
+    Array([4., 4., 4.], dtype=float32)
+    """
+    return jnp.einsum("...j,nj->...n", twist, wheel_jacobian(robot))
+
+
+def wheel_speeds_world(robot: Robot, pose, pose_rate) -> jax.Array:
+    """Wheel speeds ω (..., N) rad/s from the world-frame pose (..., 3) and its rate (..., 3) (eq 1.7)."""
+    return wheel_speeds(robot, world_to_body(pose, pose_rate))
+
+
+def twist_estimator(robot: Robot) -> jax.Array:
+    """K⁺ (3, N): the least-squares map from wheel speeds to the body twist (N > 3: over-determined)."""
+    jacobian = wheel_jacobian(robot)
+    gram = jnp.swapaxes(jacobian, -1, -2) @ jacobian
+    return jnp.linalg.solve(gram, jnp.swapaxes(jacobian, -1, -2))
+
+
+def body_twist(robot: Robot, wheel_speeds) -> jax.Array:
+    """Body twist ν (..., 3) that best explains wheel speeds (..., N) rad/s in least squares.
+
+    Exact where the wheel speeds are consistent (no slip); for N > 3 the residual is the part of
+    the wheel speeds no rigid motion produces.
+    """
+    return jnp.einsum("...n,jn->...j", wheel_speeds, twist_estimator(robot))
+
+
+def integrate_twist(pose0, increments) -> jax.Array:
+    """Poses (..., T + 1, 3) from a start pose (..., 3) and body-frame increments (..., T, 3).
+
+    Each increment ν_k Δt_k is taken as a constant twist over its step (exact arc, ``se2_exp``);
+    heading is a cumulative sum, so the whole path is computed without a sequential loop.
+    """
+    pose0 = jnp.asarray(pose0)
+    dphi = increments[..., 2]
+    heading = pose0[..., None, 2] + jnp.concatenate(
+        [jnp.zeros_like(dphi[..., :1]), jnp.cumsum(dphi, axis=-1)], axis=-1
+    )
+    step_world = rotate(heading[..., :-1], se2_exp(increments))
+    position = pose0[..., None, :2] + jnp.concatenate(
+        [jnp.zeros_like(step_world[..., :1, :2]), jnp.cumsum(step_world[..., :2], axis=-2)], axis=-2
+    )
+    return jnp.concatenate([position, heading[..., None]], axis=-1)
+
+
+def odometry_increments(robot: Robot, wheel_angles) -> jax.Array:
+    """Body-frame increments (..., T − 1, 3) between consecutive wheel angles (..., T, N) rad."""
+    return body_twist(robot, jnp.diff(wheel_angles, axis=-2))
+
+
+def odometry(robot: Robot, wheel_angles, pose0=None) -> jax.Array:
+    """Dead-reckoned poses (..., T, 3) from wheel angles (..., T, N) rad, starting at ``pose0`` (..., 3).
+
+    Between two samples the robot is taken to move with a constant body twist (the least-squares
+    twist of the angle increments), which integrates exactly along an arc.
+
+    >>> import jax.numpy as jnp
+    >>> from omnijax import omni
+    >>> robot = omni(3, 0.05, 0.2, 10.0)
+    >>> angles = jnp.outer(jnp.linspace(0.0, 1.0, 5), wheel_speeds(robot, jnp.array([0.0, 0.0, jnp.pi])))
+    >>> odometry(robot, angles)[-1].round(5)  # half a turn on the spot
+    Array([0.     , 0.     , 3.14159], dtype=float32)
+    """
+    wheel_angles = jnp.asarray(wheel_angles)
+    if pose0 is None:
+        pose0 = jnp.zeros(wheel_angles.shape[:-2] + (3,), wheel_angles.dtype)
+    return integrate_twist(pose0, odometry_increments(robot, wheel_angles))
