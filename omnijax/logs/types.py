@@ -60,9 +60,13 @@ class Log:
         source: the path it was read from ("" when made in memory).
         notes: one-line messages about choices the reader made or data it had to drop
             (which channel it picked, chunks lost to corruption, ...), for the user to see.
+        time_origin_ns: the stamp, in integer ns, that ``time`` 0 stands for: times are
+            ``(stamp_ns - time_origin_ns) / 1e9`` s, so wall-clock stamps (~1.7e18 ns) keep
+            ns resolution in float64. 0 for logs whose stamps start under 1e6 s.
     """
 
     joints: JointStates | None
     pose: PoseTrack | None
     source: str = ""
     notes: tuple[str, ...] = ()
+    time_origin_ns: int = 0

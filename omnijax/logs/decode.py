@@ -1,0 +1,303 @@
+"""Decode a channel's messages into column blocks: columnar where the layout is fixed, else per message.
+
+A *block* is a run of messages that share their strings (joint names, frames), held as
+numpy columns. For ``cdr`` channels each chunk's messages are grouped by length; a group
+whose structural bytes match the :class:`~omnijax.logs.cdr.Layout` built from its first
+message (decoded by mcap-ros2-support) is read column-wise, the rest one by one through
+mcap-ros2-support. ``json`` channels are parsed message by message. Nothing is sorted or
+checked here; :mod:`omnijax.logs.reader` does that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+from mcap_ros2._dynamic import generate_dynamic
+
+from omnijax.errors import LogError
+from omnijax.logs import cdr, msgdefs
+from omnijax.logs.mcapfile import ChannelData
+
+_NS = 1_000_000_000
+
+
+@dataclasses.dataclass
+class JointBlock:
+    """JointState messages with the same names: stamp_ns, log_ns (n,) int64; arrays (n, k) or None if empty."""
+
+    names: tuple
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    position: np.ndarray | None
+    velocity: np.ndarray | None
+    effort: np.ndarray | None
+    columnar: bool = False
+
+
+@dataclasses.dataclass
+class PoseBlock:
+    """Poses of one frame pair: stamp_ns, log_ns (n,) int64; xyz (n, 3) m; quat (n, 4) [x, y, z, w]."""
+
+    frame_id: str
+    child_frame_id: str
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    xyz: np.ndarray
+    quat: np.ndarray
+    columnar: bool = False
+
+
+def _time_s(ns) -> str:
+    return f"{ns / 1e9:.3f} s"
+
+
+class MessageDecoder:
+    """mcap-ros2-support's decoder (or json.loads) for one channel, with omnijax's schema as fallback."""
+
+    def __init__(self, path: str, channel: ChannelData, kind: str):
+        self.path, self.channel, self.kind = path, channel, kind
+        self.note = None
+        self._fn = None
+
+    def _where(self, log_ns=None) -> str:
+        where = f"{self.path}: channel {self.channel.topic} ({self.channel.schema_name or 'no schema'})"
+        return where + (f" at log time {_time_s(log_ns)}" if log_ns is not None else "")
+
+    def _build(self, payload: bytes, log_ns: int):
+        ch = self.channel
+        if ch.message_encoding == "json":
+            return lambda data: json.loads(bytes(data))
+        if ch.message_encoding != "cdr":
+            raise LogError(f"{self._where()}: message encoding {ch.message_encoding!r} is not supported "
+                           "(expected 'cdr' or 'json')")
+        name = ch.schema_name
+        errors = []
+        if ch.schema_encoding == "ros2msg" and ch.schema_data.strip():
+            try:
+                fn = generate_dynamic(name, ch.schema_data.decode())[name]
+                fn(payload)
+                return fn
+            except Exception as error:  # the rosidl parser and the decoder raise many types
+                errors.append(f"its schema fails ({type(error).__name__}: {error})")
+        else:
+            errors.append("its schema is empty" if ch.schema_encoding in ("ros2msg", "")
+                          else f"its schema encoding is {ch.schema_encoding!r}")
+        try:
+            fn = generate_dynamic(msgdefs.ros2_schema_name(self.kind), msgdefs.ros2_schema_text(self.kind))[
+                msgdefs.ros2_schema_name(self.kind)]
+            fn(payload)
+        except Exception as error:
+            raise LogError(f"{self._where(log_ns)}: undecodable message ({'; '.join(errors)}; with omnijax's "
+                           f"{msgdefs.ros2_schema_name(self.kind)} definition: {type(error).__name__}: {error})") from None
+        self.note = (f"{self._where()}: {errors[0]}; decoded with omnijax's own "
+                     f"{msgdefs.ros2_schema_name(self.kind)} definition")
+        return fn
+
+    def __call__(self, payload, log_ns: int):
+        """Decode one payload (a ROS message object or a JSON dict)."""
+        payload = bytes(payload)
+        if self._fn is None:
+            self._fn = self._build(payload, log_ns)
+        try:
+            return self._fn(payload)
+        except Exception as error:
+            raise LogError(f"{self._where(log_ns)}: undecodable message ({type(error).__name__}: {error})") from None
+
+
+def _get(msg, name):
+    return msg[name] if isinstance(msg, dict) else getattr(msg, name)
+
+
+def _stamp_ns(header) -> int:
+    stamp = _get(header, "stamp")
+    return int(_get(stamp, "sec")) * _NS + int(_get(stamp, "nanosec"))
+
+
+def _xyz(v):
+    return [float(_get(v, "x")), float(_get(v, "y")), float(_get(v, "z"))]
+
+
+def _quat(q):
+    return [float(_get(q, "x")), float(_get(q, "y")), float(_get(q, "z")), float(_get(q, "w"))]
+
+
+def _floats(values):
+    return [float(v) for v in values]
+
+
+# ---------------------------------------------------------------------------------------
+# per-message decoding: lists of rows, grouped into blocks by their strings
+
+
+def _joint_row(msg):
+    names = tuple(str(n) for n in _get(msg, "name"))
+    return (names, _stamp_ns(_get(msg, "header")), _floats(_get(msg, "position")),
+            _floats(_get(msg, "velocity")), _floats(_get(msg, "effort")))
+
+
+def _pose_rows(msg, kind):
+    """[(frame_id, child, stamp_ns, xyz, quat)] of one message."""
+    if kind == "tf":
+        out = []
+        for tr in _get(msg, "transforms"):
+            header = _get(tr, "header")
+            t = _get(tr, "transform")
+            out.append((str(_get(header, "frame_id")), str(_get(tr, "child_frame_id")), _stamp_ns(header),
+                        _xyz(_get(t, "translation")), _quat(_get(t, "rotation"))))
+        return out
+    header = _get(msg, "header")
+    if kind == "odometry":
+        pose = _get(_get(msg, "pose"), "pose")
+        child = str(_get(msg, "child_frame_id"))
+    else:
+        pose = _get(msg, "pose")
+        child = ""
+    return [(str(_get(header, "frame_id")), child, _stamp_ns(header), _xyz(_get(pose, "position")),
+             _quat(_get(pose, "orientation")))]
+
+
+def _joint_blocks_from_rows(rows) -> list[JointBlock]:
+    groups: dict = {}
+    for names, stamp, log_ns, p, v, e in rows:
+        key = (names, len(p), len(v), len(e))
+        groups.setdefault(key, []).append((stamp, log_ns, p, v, e))
+    blocks = []
+    for (names, npos, nvel, neff), items in groups.items():
+        def col(k, count):
+            if count == 0:
+                return None
+            return np.array([it[k] for it in items], np.float64).reshape(len(items), count)
+
+        blocks.append(JointBlock(names, np.array([it[0] for it in items], np.int64),
+                                 np.array([it[1] for it in items], np.int64),
+                                 col(2, npos), col(3, nvel), col(4, neff)))
+    return blocks
+
+
+def _pose_blocks_from_rows(rows) -> list[PoseBlock]:
+    groups: dict = {}
+    for frame, child, stamp, log_ns, xyz, quat in rows:
+        groups.setdefault((frame, child), []).append((stamp, log_ns, xyz, quat))
+    return [PoseBlock(frame, child, np.array([i[0] for i in items], np.int64), np.array([i[1] for i in items], np.int64),
+                      np.array([i[2] for i in items], np.float64).reshape(-1, 3),
+                      np.array([i[3] for i in items], np.float64).reshape(-1, 4))
+            for (frame, child), items in groups.items()]
+
+
+# ---------------------------------------------------------------------------------------
+# columnar decoding of one length group
+
+
+def _stamps(layout, rows, prefix="stamp"):
+    sec = cdr.field(layout, rows, prefix + ".sec")[:, 0].astype(np.int64)
+    nsec = cdr.field(layout, rows, prefix + ".nanosec")[:, 0].astype(np.int64)
+    return sec * _NS + nsec
+
+
+def _columnar_joint(first_msg, rows):
+    names = tuple(str(n) for n in first_msg.name)
+    layout = cdr.joint_state_layout(str(first_msg.header.frame_id), names, len(first_msg.position),
+                                    len(first_msg.velocity), len(first_msg.effort))
+    if layout.size != rows.shape[1]:
+        return None, None
+    ok = cdr.matches(layout, rows)
+    good = rows[ok]
+
+    def col(name):
+        return cdr.field(layout, good, name).astype(np.float64) if layout.slots[name][1] else None
+
+    return ok, (names, _stamps(layout, good), col("position"), col("velocity"), col("effort"))
+
+
+def _columnar_pose(first_msg, rows, kind):
+    if kind == "pose_stamped":
+        layout = cdr.pose_stamped_layout(str(first_msg.header.frame_id))
+        frames = [(str(first_msg.header.frame_id), "")]
+        prefixes = [""]
+    elif kind == "odometry":
+        layout = cdr.odometry_layout(str(first_msg.header.frame_id), str(first_msg.child_frame_id))
+        frames = [(str(first_msg.header.frame_id), str(first_msg.child_frame_id))]
+        prefixes = [""]
+    else:
+        frames = [(str(t.header.frame_id), str(t.child_frame_id)) for t in first_msg.transforms]
+        layout = cdr.tf_layout(frames)
+        prefixes = [f"{k}." for k in range(len(frames))]
+    if layout.size != rows.shape[1]:
+        return None, None
+    ok = cdr.matches(layout, rows)
+    good = rows[ok]
+    out = []
+    for (frame, child), pre in zip(frames, prefixes):
+        out.append((frame, child, _stamps(layout, good, pre + "stamp"), cdr.field(layout, good, pre + "position"),
+                    cdr.field(layout, good, pre + "orientation")))
+    return ok, out
+
+
+def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = True):
+    """Blocks of one channel: list[JointBlock] for kind 'joint_state', else list[PoseBlock].
+
+    Arguments:
+        path: the log's path, for messages.
+        channel: the scanned channel.
+        kind: 'joint_state', 'pose_stamped', 'odometry' or 'tf'.
+        columnar: False decodes every message through mcap-ros2-support (the reference).
+
+    Returns (blocks, notes).
+    """
+    decoder = MessageDecoder(path, channel, kind)
+    rows, blocks = [], []
+
+    def slow(piece, idx):
+        for i in idx:
+            s, ln, t = int(piece.starts[i]), int(piece.lengths[i]), int(piece.log_times[i])
+            msg = decoder(piece.buffer[s:s + ln], t)
+            try:
+                if kind == "joint_state":
+                    names, stamp, p, v, e = _joint_row(msg)
+                    rows.append((names, stamp, t, p, v, e))
+                else:
+                    for frame, child, stamp, xyz, quat in _pose_rows(msg, kind):
+                        rows.append((frame, child, stamp, t, xyz, quat))
+            except (KeyError, AttributeError, TypeError, ValueError) as error:
+                raise LogError(f"{decoder._where(t)}: message lacks the fields of {msgdefs.ros2_schema_name(kind)} "
+                               f"({type(error).__name__}: {error})") from None
+
+    for piece in channel.pieces:
+        n = len(piece.starts)
+        if n == 0:
+            continue
+        if not columnar or channel.message_encoding != "cdr":
+            slow(piece, range(n))
+            continue
+        for length in np.unique(piece.lengths):
+            idx = np.flatnonzero(piece.lengths == length)
+            first = int(idx[0])
+            s = int(piece.starts[first])
+            msg = decoder(piece.buffer[s:s + int(length)], int(piece.log_times[first]))
+            rows_bytes = cdr.gather_rows(piece.buffer, piece.starts[idx], int(length))
+            try:
+                if kind == "joint_state":
+                    ok, got = _columnar_joint(msg, rows_bytes)
+                else:
+                    ok, got = _columnar_pose(msg, rows_bytes, kind)
+            except (AttributeError, TypeError):  # a schema that names its fields otherwise
+                ok, got = None, None
+            if ok is None:
+                slow(piece, idx)
+                continue
+            log_ns = piece.log_times[idx[ok]]
+            if len(log_ns):
+                if kind == "joint_state":
+                    names, stamp, p, v, e = got
+                    blocks.append(JointBlock(names, stamp, log_ns, p, v, e, columnar=True))
+                else:
+                    for frame, child, stamp, xyz, quat in got:
+                        blocks.append(PoseBlock(frame, child, stamp, log_ns, xyz, quat, columnar=True))
+            if not ok.all():
+                slow(piece, idx[~ok])
+    if rows:
+        blocks += _joint_blocks_from_rows(rows) if kind == "joint_state" else _pose_blocks_from_rows(rows)
+    notes = [decoder.note] if decoder.note else []
+    return blocks, notes

@@ -1,0 +1,379 @@
+"""Low-level MCAP scanning: every intact message's bytes, by channel, from a file or a bag.
+
+The scanner walks the file's records itself (the record contents are parsed with the mcap
+library's record classes), so that it can keep going where mcap's readers stop: a chunk
+whose CRC or decompression fails is skipped and reported; a file cut short keeps every
+chunk before the cut and says what time range was lost; a broken record framing is
+skipped over with the chunk index of an intact summary section. Messages are not decoded
+here: each channel gets :class:`Piece` s, the decompressed chunk bytes and the offsets
+and log times of its messages, for the columnar decoders in :mod:`omnijax.logs.decode`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import struct
+import zlib
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.records import Channel, ChunkIndex, Schema
+
+from omnijax.errors import LogError
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_CHUNK_INDEX, OP_DATA_END, OP_MAX_KNOWN = 0x08, 0x0F, 0x0F
+_U64 = struct.Struct("<Q")
+_CHUNK_HEAD = struct.Struct("<QQQI")
+_NS = 1e9
+
+
+@dataclasses.dataclass
+class Piece:
+    """The messages of one channel inside one decompressed chunk.
+
+    Attributes:
+        buffer: (B,) uint8, the chunk's decompressed records (shared by its channels).
+        starts: (n,) int64, byte offset of each message's payload in ``buffer``.
+        lengths: (n,) int64, payload lengths in bytes.
+        log_times: (n,) int64, log times in ns.
+    """
+
+    buffer: np.ndarray
+    starts: np.ndarray
+    lengths: np.ndarray
+    log_times: np.ndarray
+
+
+@dataclasses.dataclass
+class ChannelData:
+    """One channel (merged over a bag's files by topic, schema and encoding)."""
+
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    metadata: dict
+    pieces: list = dataclasses.field(default_factory=list)
+
+    @property
+    def count(self) -> int:
+        """Number of messages."""
+        return int(sum(len(p.starts) for p in self.pieces))
+
+    def log_times(self) -> np.ndarray:
+        """(n,) int64 log times in ns, in file order."""
+        if not self.pieces:
+            return np.zeros(0, np.int64)
+        return np.concatenate([p.log_times for p in self.pieces])
+
+
+@dataclasses.dataclass
+class Scan:
+    """What a scan found: channels (keyed by (topic, schema name, message encoding)) and notes.
+
+    Attributes:
+        lost: [(start_ns, end_ns)] log-time ranges of messages known to be lost (corrupt
+            chunks; a truncated tail runs to +inf).
+        files: the MCAP files read, in order.
+        profiles: the header profile of each file.
+        summary: whether every file had an intact summary section.
+    """
+
+    path: str
+    channels: dict
+    notes: list
+    lost: list
+    files: list
+    profiles: list
+    summary: bool
+
+
+def _gather(buffer: np.ndarray, positions: np.ndarray, width: int, dtype: str) -> np.ndarray:
+    return np.ascontiguousarray(buffer[positions[:, None] + np.arange(width)]).view(dtype).ravel()
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=max(size, 1))
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    if compression == "":
+        return bytes(data)
+    raise ValueError(f"unsupported compression {compression!r}")
+
+
+def _read_with(cls, body) -> object:
+    return cls.read(ReadDataStream(BytesIO(bytes(body))))
+
+
+def _summary_chunk_offsets(data: bytes) -> list[int]:
+    """Offsets of the chunks listed in an intact summary section ([] if none)."""
+    n = len(data)
+    foot = n - 8 - 29
+    if n < 8 + 8 + 29 or data[-8:] != MAGIC or data[foot] != OP_FOOTER:
+        return []
+    summary_start = _U64.unpack_from(data, foot + 9)[0]
+    if not 8 < summary_start < foot:
+        return []
+    offsets, pos = [], summary_start
+    try:
+        while pos + 9 <= foot:
+            op = data[pos]
+            length = _U64.unpack_from(data, pos + 1)[0]
+            if op == OP_CHUNK_INDEX:
+                offsets.append(_read_with(ChunkIndex, data[pos + 9:pos + 9 + length]).chunk_start_offset)
+            pos += 9 + length
+    except Exception:  # a damaged summary: use what was read
+        pass
+    return sorted(offsets)
+
+
+def _fmt(ns) -> str:
+    return f"{ns / _NS:.3f} s"
+
+
+def scan_file(path, *, scan: Scan | None = None) -> Scan:
+    """Scan one MCAP file (adding to ``scan`` when given, for a bag's files).
+
+    Raises LogError for a file that is empty or not MCAP; damage inside becomes notes.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise LogError(f"{path}: is a directory without .mcap files") from None
+    if scan is None:
+        scan = Scan(str(path), {}, [], [], [], [], True)
+    scan.files.append(str(path))
+    n = len(data)
+    if n == 0:
+        raise LogError(f"{path}: empty file (0 bytes), not an MCAP log")
+    if data[:8] != MAGIC:
+        if n < 8 and MAGIC.startswith(data):
+            raise LogError(f"{path}: file truncated to {n} bytes, inside the MCAP magic; no data")
+        raise LogError(f"{path}: not an MCAP file (starts with {data[:8]!r}, expected the MCAP magic {MAGIC!r})")
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    per_channel: dict[int, list[Piece]] = {}
+    file_view = np.frombuffer(data, np.uint8)
+    loose: list[int] = []  # messages outside chunks
+    chunks_ok = 0
+    last_ns = None
+    profile = ""
+    data_end = False
+    footer = False
+    resync = None
+
+    def add_messages(buffer: np.ndarray, record_starts: list[int]) -> None:
+        nonlocal last_ns
+        if not record_starts:
+            return
+        p = np.asarray(record_starts, np.int64)
+        lengths = _gather(buffer, p + 1, 8, "<u8").astype(np.int64)
+        channel_ids = _gather(buffer, p + 9, 2, "<u2")
+        log_times = _gather(buffer, p + 15, 8, "<u8").astype(np.int64)
+        starts, sizes = p + 31, lengths - 22
+        last_ns = int(log_times.max()) if last_ns is None else max(last_ns, int(log_times.max()))
+        for cid in np.unique(channel_ids):
+            m = channel_ids == cid
+            per_channel.setdefault(int(cid), []).append(Piece(buffer, starts[m], sizes[m], log_times[m]))
+
+    def walk_chunk(raw: bytes) -> list[int]:
+        starts, pos, end = [], 0, len(raw)
+        unpack = _U64.unpack_from
+        while pos < end:
+            if pos + 9 > end:
+                raise ValueError(f"record header cut at byte {pos} of {end}")
+            op = raw[pos]
+            length = unpack(raw, pos + 1)[0]
+            stop = pos + 9 + length
+            if stop > end:
+                raise ValueError(f"record at byte {pos} overruns the chunk")
+            if op == OP_MESSAGE:
+                if length < 22:
+                    raise ValueError(f"message record at byte {pos} too short")
+                starts.append(pos)
+            elif op == OP_SCHEMA:
+                s = _read_with(Schema, raw[pos + 9:stop])
+                schemas[s.id] = s
+            elif op == OP_CHANNEL:
+                c = _read_with(Channel, raw[pos + 9:stop])
+                channels[c.id] = c
+            elif op == 0 or OP_MAX_KNOWN < op < 0x80:
+                raise ValueError(f"unknown record opcode {op:#x} at byte {pos}")
+            pos = stop
+        return starts
+
+    pos = 8
+    while True:
+        if pos == n:
+            if not footer:
+                _truncated(scan, path, n, pos, None, chunks_ok, last_ns)
+            break
+        if pos + 9 > n:
+            _truncated(scan, path, n, pos, None, chunks_ok, last_ns)
+            break
+        op = data[pos]
+        length = _U64.unpack_from(data, pos + 1)[0]
+        stop = pos + 9 + length
+        bad_framing = (op == 0 or OP_MAX_KNOWN < op < 0x80) or (stop > n and data[-8:] == MAGIC and not data_end)
+        if bad_framing:
+            # Damaged record header: jump to the next chunk an intact summary lists.
+            if resync is None:
+                resync = _summary_chunk_offsets(data)
+            nxt = next((o for o in resync if o > pos), None)
+            scan.notes.append(f"{path}: damaged record at byte {pos} (opcode {op:#x}, length {length}): "
+                              + (f"skipped to the next indexed chunk at byte {nxt}" if nxt else
+                                 "no index to resume from; the rest of the file is lost")
+                              + (f", after log time {_fmt(last_ns)}" if last_ns is not None else ""))
+            resume = float("inf") if nxt is None else _CHUNK_HEAD.unpack_from(data, nxt + 9)[0]
+            scan.lost.append((last_ns if last_ns is not None else 0, resume))
+            if nxt is None:
+                break
+            pos = nxt
+            continue
+        if stop > n:
+            head = None
+            if op == OP_CHUNK and pos + 9 + _CHUNK_HEAD.size <= n:
+                head = _CHUNK_HEAD.unpack_from(data, pos + 9)[:2]
+            _truncated(scan, path, n, pos, head, chunks_ok, last_ns)
+            break
+        if op == OP_CHUNK:
+            body = memoryview(data)[pos + 9:stop]
+            t0, t1, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
+            try:
+                clen = struct.unpack_from("<I", body, _CHUNK_HEAD.size)[0]
+                compression = bytes(body[_CHUNK_HEAD.size + 4:_CHUNK_HEAD.size + 4 + clen]).decode()
+                rec_off = _CHUNK_HEAD.size + 4 + clen
+                rlen = _U64.unpack_from(body, rec_off)[0]
+                payload = body[rec_off + 8:rec_off + 8 + rlen]
+                if len(payload) != rlen:
+                    raise ValueError("records length overruns the chunk")
+                raw = _decompress(compression, payload, usize)
+                if len(raw) != usize:
+                    raise ValueError(f"decompressed to {len(raw)} bytes, header says {usize}")
+                if crc and zlib.crc32(raw) != crc:
+                    raise ValueError("CRC mismatch")
+                starts = walk_chunk(raw)
+            except Exception as error:  # zstd/lz4 errors have no common base class
+                scan.notes.append(f"{path}: corrupt chunk at byte {pos} ({error}): skipped its messages, "
+                                  f"log time {_fmt(t0)} to {_fmt(t1)} lost")
+                scan.lost.append((int(t0), int(t1)))
+            else:
+                chunks_ok += 1
+                add_messages(np.frombuffer(raw, np.uint8), starts)
+        elif op == OP_MESSAGE:
+            loose.append(pos)
+        elif op == OP_SCHEMA:
+            s = _read_with(Schema, data[pos + 9:stop])
+            schemas.setdefault(s.id, s)
+        elif op == OP_CHANNEL:
+            c = _read_with(Channel, data[pos + 9:stop])
+            channels.setdefault(c.id, c)
+        elif op == OP_HEADER:
+            try:
+                profile = ReadDataStream(BytesIO(data[pos + 9:stop])).read_prefixed_string()
+            except Exception:
+                profile = ""
+        elif op == OP_DATA_END:
+            data_end = True
+        elif op == OP_FOOTER:
+            footer = True
+            if data[stop:stop + 8] != MAGIC:
+                scan.notes.append(f"{path}: the closing MCAP magic is missing or damaged (data intact)")
+            break
+        pos = stop
+
+    add_messages(file_view, loose)
+    scan.profiles.append(profile)
+    scan.summary = scan.summary and data_end and footer
+    for cid, pieces in per_channel.items():
+        c = channels.get(cid)
+        if c is None:
+            count = sum(len(p.starts) for p in pieces)
+            scan.notes.append(f"{path}: {count} messages on channel id {cid}, which has no channel record: skipped")
+            continue
+        s = schemas.get(c.schema_id)
+        key = (c.topic, s.name if s else "", c.message_encoding)
+        entry = scan.channels.get(key)
+        if entry is None:
+            entry = scan.channels[key] = ChannelData(
+                c.topic, c.message_encoding, s.name if s else "", s.encoding if s else "",
+                bytes(s.data) if s else b"", dict(c.metadata))
+        entry.pieces.extend(pieces)
+    # Channels without messages still show up (inspect lists them; a fit says "no messages").
+    for c in channels.values():
+        s = schemas.get(c.schema_id)
+        key = (c.topic, s.name if s else "", c.message_encoding)
+        if key not in scan.channels:
+            scan.channels[key] = ChannelData(c.topic, c.message_encoding, s.name if s else "",
+                                             s.encoding if s else "", bytes(s.data) if s else b"", dict(c.metadata))
+    return scan
+
+
+def _truncated(scan: Scan, path, n: int, pos: int, head, chunks_ok: int, last_ns) -> None:
+    kept = (f"kept {chunks_ok} intact chunks up to log time {_fmt(last_ns)}" if last_ns is not None
+            else "no intact messages before the cut")
+    lost = ""
+    if head is not None:
+        lost = f"; the cut chunk held log time {_fmt(head[0])} to {_fmt(head[1])}"
+    scan.notes.append(f"{path}: file truncated at byte {n} (record at byte {pos} incomplete): {kept}; "
+                      f"everything after is lost{lost}")
+    scan.lost.append((last_ns if last_ns is not None else 0, float("inf")))
+    scan.summary = False
+
+
+def bag_files(directory: Path) -> list[Path]:
+    """A rosbag2 bag's .mcap files in order: metadata.yaml's relative_file_paths, else by split index."""
+    meta = directory / "metadata.yaml"
+    if meta.exists():
+        names, inside = [], False
+        for line in meta.read_text(errors="replace").splitlines():
+            stripped = line.strip()
+            if stripped.startswith("relative_file_paths:"):
+                inside = True
+                continue
+            if inside:
+                if stripped.startswith("- "):
+                    names.append(stripped[2:].strip().strip("'\""))
+                elif stripped:
+                    break
+        files = [directory / name for name in names if name.endswith(".mcap")]
+        if files:
+            missing = [str(f) for f in files if not f.exists()]
+            if missing:
+                raise LogError(f"{directory}: metadata.yaml lists files that are missing: {', '.join(missing)}")
+            return files
+
+    def split_index(p: Path):
+        m = re.search(r"_(\d+)\.mcap$", p.name)
+        return (int(m.group(1)) if m else -1, p.name)
+
+    return sorted(directory.glob("*.mcap"), key=split_index)
+
+
+def scan_path(path) -> Scan:
+    """Scan an MCAP file or a rosbag2 bag directory (its split files as one log)."""
+    path = Path(path)
+    if path.is_dir():
+        files = bag_files(path)
+        if not files:
+            raise LogError(f"{path}: a directory without .mcap files (not a rosbag2 MCAP bag)")
+        scan = Scan(str(path), {}, [], [], [], [], True)
+        for f in files:
+            scan_file(f, scan=scan)
+        return scan
+    return scan_file(path)

@@ -1,0 +1,420 @@
+"""Read an MCAP log (ROS 2 or JSON, one file or a rosbag2 bag) into :class:`~omnijax.logs.types.Log` arrays.
+
+:func:`read_log` picks the wheel JointState channel and the pose source (from a
+:class:`LogMapping`, or by itself when there is only one of each), decodes them
+(columnar where the layout is fixed, see :mod:`omnijax.logs.decode`), puts each stream on
+its own clock (header stamps, or log times), and checks what a fit must not get silently
+wrong: non-finite values, stamps that go backwards or repeat, gaps, joint names, a stream
+that covers much less time than the other. Problems it can work around (a corrupt chunk,
+a truncated file, a zero stamp) become ``Log.notes``; the rest raise
+:class:`~omnijax.errors.LogError` with one line naming the file, channel and time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from omnijax.errors import LogError, SpecError
+from omnijax.logs import msgdefs
+from omnijax.logs.decode import decode_channel
+from omnijax.logs.mcapfile import Scan, scan_path
+from omnijax.logs.types import JointStates, Log, PoseTrack
+
+_NS = 1_000_000_000
+# Stamps below this are sim time / time since boot (keep time 0 at stamp 0); above it they
+# are wall-clock (shift to the whole second before the first stamp to keep ns in float64).
+WALL_CLOCK_NS = 10**15
+# A pose quaternion whose norm is further than this from 1 is not a rotation (a zeroed
+# message, a unit mix-up): mocap and odometry publish norms within 1e-6 of 1.
+QUATERNION_NORM_TOL = 1e-2
+POSE_KINDS = ("pose_stamped", "odometry", "tf")
+STATIC_TF_TOPICS = ("/tf_static", "tf_static")
+
+
+@dataclasses.dataclass(frozen=True)
+class LogMapping:
+    """Which channels and joints of a log are the robot's wheels and pose, and how to read them.
+
+    Attributes:
+        joint_topic: the sensor_msgs/JointState channel (None: the only one in the log).
+        joint_names: the wheels' joint names, in the model's wheel order (None: the names
+            of the channel's messages, in their order).
+        pose_topic: the pose channel: geometry_msgs/PoseStamped, nav_msgs/Odometry or
+            tf2_msgs/TFMessage (None: the only pose source in the log).
+        child_frame: the body frame: selects the transform of a TFMessage channel and the
+            child_frame_id of an Odometry channel (None: the only one there is).
+        stamp: "header" (header stamps; a stamp of 0 means "not set", as in ROS, and
+            falls back to the log time) or "log_time" (the recorder's receive time).
+        max_gap_s: s, the longest gap allowed between two samples of a stream (None: any).
+            Gaps where the file lost a corrupt chunk are reported as notes instead.
+        min_coverage: each stream must overlap the other for at least this fraction of the
+            longer one's time span (None: no check).
+        time_origin: "auto" (0, or the whole second before the first stamp for wall-clock
+            stamps, see ``Log.time_origin_ns``) or "zero" (times are stamps in s).
+        columnar: decode fixed-layout CDR messages column-wise (False: every message
+            through mcap-ros2-support; same numbers, slower).
+    """
+
+    joint_topic: str | None = None
+    joint_names: tuple[str, ...] | None = None
+    pose_topic: str | None = None
+    child_frame: str | None = None
+    stamp: str = "header"
+    max_gap_s: float | None = 0.5
+    min_coverage: float | None = 0.5
+    time_origin: str = "auto"
+    columnar: bool = True
+
+    def __post_init__(self):
+        for key in ("joint_topic", "pose_topic", "child_frame"):
+            value = getattr(self, key)
+            if value is not None and not isinstance(value, str):
+                raise SpecError(f"log mapping: {key} must be a string, got {value!r}")
+        if self.joint_names is not None:
+            names = self.joint_names
+            if isinstance(names, str) or not all(isinstance(n, str) for n in names) or not len(names):
+                raise SpecError(f"log mapping: joint_names must be a non-empty list of strings, got {names!r}")
+            if len(set(names)) != len(names):
+                raise SpecError(f"log mapping: joint_names has duplicates: {list(names)}")
+            object.__setattr__(self, "joint_names", tuple(names))
+        if self.stamp not in ("header", "log_time"):
+            raise SpecError(f"log mapping: stamp must be 'header' or 'log_time', got {self.stamp!r}")
+        if self.time_origin not in ("auto", "zero"):
+            raise SpecError(f"log mapping: time_origin must be 'auto' or 'zero', got {self.time_origin!r}")
+        for key in ("max_gap_s", "min_coverage"):
+            value = getattr(self, key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0):
+                raise SpecError(f"log mapping: {key} must be a positive number or None, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, table: dict) -> "LogMapping":
+        """From a dict such as a fit spec's [log] table; an unknown key raises SpecError naming it."""
+        if isinstance(table, LogMapping):
+            return table
+        if not isinstance(table, dict):
+            raise SpecError(f"log mapping: expected a table (dict), got {type(table).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in table:
+            if key not in known:
+                raise SpecError(f"log mapping: unknown key {key!r} (known: {', '.join(sorted(known))})")
+        return cls(**table)
+
+
+def _mapping(mapping, options) -> LogMapping:
+    if mapping is None:
+        mapping = LogMapping()
+    elif isinstance(mapping, dict):
+        mapping = LogMapping.from_dict(mapping)
+    elif not isinstance(mapping, LogMapping):
+        raise SpecError(f"read_log: mapping must be a LogMapping or a dict, got {type(mapping).__name__}")
+    if options:
+        known = {f.name for f in dataclasses.fields(LogMapping)}
+        for key in options:
+            if key not in known:
+                raise SpecError(f"read_log: unknown option {key!r} (known: {', '.join(sorted(known))})")
+        mapping = dataclasses.replace(mapping, **options)
+    return mapping
+
+
+def _t(ns) -> str:
+    return f"{ns / 1e9:.3f} s"
+
+
+def _describe(ch) -> str:
+    return f"{ch.topic} ({ch.schema_name or 'no schema'}, {ch.message_encoding}, {ch.count} messages)"
+
+
+@dataclasses.dataclass
+class Selection:
+    """What a read would use: the joint channel, the pose channel, its kind and child frame, and notes."""
+
+    joint: object = None
+    pose: object = None
+    pose_kind: str | None = None
+    child_frame: str | None = None
+    notes: list = dataclasses.field(default_factory=list)
+    pose_blocks: list | None = None
+
+
+def _by_topic(scan: Scan, topic: str, what: str, kinds) -> object:
+    found = [ch for ch in scan.channels.values() if ch.topic == topic]
+    if not found:
+        listing = ", ".join(sorted({ch.topic for ch in scan.channels.values()})) or "none"
+        raise LogError(f"{scan.path}: no channel {topic} for the {what} (channels: {listing})")
+    usable = [ch for ch in found if msgdefs.kind_of(ch.schema_name) in kinds]
+    if not usable:
+        ch = found[0]
+        wanted = " or ".join(msgdefs.ros2_schema_name(k) for k in kinds)
+        raise LogError(f"{scan.path}: channel {topic} has schema {ch.schema_name or '(none)'!r} "
+                       f"({ch.schema_encoding or 'no schema encoding'}, {ch.message_encoding}): unknown for the "
+                       f"{what}, expected {wanted}")
+    if len(usable) > 1:
+        raise LogError(f"{scan.path}: channel {topic} appears with several schemas: "
+                       + "; ".join(_describe(ch) for ch in usable))
+    return usable[0]
+
+
+def select(scan: Scan, mapping: LogMapping) -> Selection:
+    """Choose the joint and pose channels of a scanned log (raises LogError when it cannot)."""
+    sel = Selection()
+    channels = list(scan.channels.values())
+    if mapping.joint_topic is not None:
+        sel.joint = _by_topic(scan, mapping.joint_topic, "wheel joint states", ("joint_state",))
+    else:
+        found = [ch for ch in channels if msgdefs.kind_of(ch.schema_name) == "joint_state"]
+        if len(found) > 1:
+            raise LogError(f"{scan.path}: several JointState channels: " + "; ".join(_describe(c) for c in found)
+                           + ": name one as joint_topic in the log mapping")
+        if found:
+            sel.joint = found[0]
+            sel.notes.append(f"{scan.path}: using joint channel {found[0].topic} (the only sensor_msgs/msg/JointState "
+                             "channel)")
+        else:
+            sel.notes.append(f"{scan.path}: no sensor_msgs/msg/JointState channel: no joint states")
+
+    if mapping.pose_topic is not None:
+        ch = _by_topic(scan, mapping.pose_topic, "pose", POSE_KINDS)
+        candidates = [(ch, msgdefs.kind_of(ch.schema_name))]
+        auto = False
+    else:
+        candidates = [(ch, msgdefs.kind_of(ch.schema_name)) for ch in channels
+                      if msgdefs.kind_of(ch.schema_name) in POSE_KINDS and ch.topic not in STATIC_TF_TOPICS]
+        auto = True
+    # Expand to (channel, kind, child frame, blocks): TF and Odometry channels by child frame.
+    sources = []
+    for ch, kind in candidates:
+        if kind == "pose_stamped" or ch.count == 0:
+            sources.append((ch, kind, None, None))
+            continue
+        blocks, notes = decode_channel(scan.path, ch, kind, columnar=mapping.columnar)
+        sel.notes.extend(notes)
+        children = sorted({b.child_frame_id for b in blocks})
+        for child in children:
+            sources.append((ch, kind, child, [b for b in blocks if b.child_frame_id == child]))
+    if mapping.child_frame is not None:
+        matching = [s for s in sources if s[2] == mapping.child_frame]
+        if not matching and not (sources and all(s[1] == "pose_stamped" for s in sources)):
+            listing = "; ".join(f"{s[0].topic} child {s[2]}" for s in sources if s[2] is not None) or "none"
+            raise LogError(f"{scan.path}: no pose with child frame {mapping.child_frame!r} "
+                           f"(child frames: {listing})")
+        if matching:
+            sources = matching
+
+    def name(s):
+        return f"{s[0].topic} ({s[0].schema_name}" + (f", child frame {s[2]})" if s[2] is not None else ")")
+
+    if len(sources) > 1:
+        what = "pose sources" if auto else f"child frames on {mapping.pose_topic}"
+        key = "pose_topic and child_frame" if auto else "child_frame"
+        raise LogError(f"{scan.path}: several {what}: " + "; ".join(name(s) for s in sources)
+                       + f": name the one to use as {key} in the log mapping")
+    if sources:
+        sel.pose, sel.pose_kind, sel.child_frame, sel.pose_blocks = sources[0]
+        if auto or (mapping.child_frame is None and sel.child_frame is not None):
+            sel.notes.append(f"{scan.path}: using pose source {name(sources[0])} (the only one)")
+    elif auto:
+        sel.notes.append(f"{scan.path}: no pose channel (PoseStamped, Odometry or TFMessage): no pose")
+    return sel
+
+
+def _merge(blocks, key):
+    groups: dict = {}
+    for b in blocks:
+        groups.setdefault(key(b), []).append(b)
+    return groups
+
+
+def _finish_time(stamp_ns, log_ns, mode, path, topic, notes):
+    if mode == "log_time":
+        return log_ns.copy()
+    zero = stamp_ns == 0
+    if (zero & (log_ns != 0)).any():  # a stamp of 0 at log time 0 is simply t = 0
+        notes.append(f"{path}: channel {topic}: {int(zero.sum())} of {len(zero)} messages have a zero header "
+                     "stamp: used their log time")
+        return np.where(zero, log_ns, stamp_ns)
+    return stamp_ns
+
+
+def _check_times(t_ns, log_ns, path, topic, mapping, lost, notes):
+    d = np.diff(t_ns)
+    bad = np.flatnonzero(d <= 0)
+    if bad.size:
+        i = int(bad[0])
+        what = "repeat" if d[i] == 0 else f"go backwards by {-d[i] / 1e9:.6f} s"
+        raise LogError(f"{path}: channel {topic}: stamps {what} at {_t(t_ns[i + 1])} (after {_t(t_ns[i])}, "
+                       f"message {i + 1} of {len(t_ns)} in log-time order)")
+    if mapping.max_gap_s is not None and d.size:
+        for i in np.flatnonzero(d > mapping.max_gap_s * 1e9):
+            a, b = int(log_ns[i]), int(log_ns[i + 1])
+            explained = any(lo <= b and hi >= a for lo, hi in lost)
+            msg = (f"{path}: channel {topic}: gap of {d[i] / 1e9:.3f} s from {_t(t_ns[i])} to {_t(t_ns[i + 1])}")
+            if not explained:
+                raise LogError(msg + f" (longer than max_gap_s = {mapping.max_gap_s} s)")
+            notes.append(msg + " where the file lost data")
+
+
+def _joints(scan, sel, mapping, notes):
+    ch = sel.joint
+    path = scan.path
+    if ch.count == 0:
+        raise LogError(f"{path}: channel {ch.topic} has no intact messages" + _damage(scan))
+    blocks, dnotes = decode_channel(path, ch, "joint_state", columnar=mapping.columnar)
+    notes.extend(dnotes)
+    sets = {}
+    for b in blocks:
+        first = int(b.log_ns.min())
+        if b.names not in sets or first < sets[b.names]:
+            sets[b.names] = first
+    if mapping.joint_names is not None:
+        target = mapping.joint_names
+    else:
+        distinct = sorted(sets, key=sets.get)
+        if len({frozenset(s) for s in distinct}) > 1:
+            raise LogError(f"{path}: channel {ch.topic} publishes different joint sets "
+                           + "; ".join(f"{list(s)} (from {_t(sets[s])})" for s in distinct)
+                           + ": name the wheels as joint_names in the log mapping")
+        target = distinct[0]
+    parts, skipped = [], 0
+    for b in blocks:
+        present = [n in b.names for n in target]
+        if not any(present):
+            skipped += len(b.log_ns)
+            continue
+        if not all(present):
+            missing = [n for n, p in zip(target, present) if not p]
+            raise LogError(f"{path}: channel {ch.topic} at log time {_t(b.log_ns.min())}: joint names {list(b.names)} "
+                           f"do not match the mapping's joint_names {list(target)} (missing {missing})")
+        idx = [b.names.index(n) for n in target]
+        cols = []
+        for name in ("position", "velocity", "effort"):
+            a = getattr(b, name)
+            if a is None:
+                cols.append(np.full((len(b.log_ns), len(target)), np.nan))
+                continue
+            if a.shape[1] != len(b.names):
+                raise LogError(f"{path}: channel {ch.topic} at log time {_t(b.log_ns.min())}: {a.shape[1]} {name} "
+                               f"values for {len(b.names)} joint names")
+            a = a[:, idx]
+            finite = np.isfinite(a)
+            if not finite.all():
+                r, c = np.argwhere(~finite)[0]
+                raise LogError(f"{path}: channel {ch.topic} at stamp {_t(b.stamp_ns[r])}: non-finite {name} "
+                               f"{a[r, c]} of joint {target[c]}")
+            cols.append(a)
+        parts.append((b.stamp_ns, b.log_ns, *cols))
+    if not parts:
+        seen = "; ".join(str(list(s)) for s in sets)
+        raise LogError(f"{path}: channel {ch.topic}: no message has the mapping's joint_names {list(target)} "
+                       f"(the channel has {seen})")
+    if skipped:
+        notes.append(f"{path}: channel {ch.topic}: skipped {skipped} messages about other joints")
+    stamp, log_ns, pos, vel, eff = (np.concatenate(x) for x in zip(*parts))
+    order = np.argsort(log_ns, kind="stable")
+    stamp, log_ns, pos, vel, eff = stamp[order], log_ns[order], pos[order], vel[order], eff[order]
+    t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
+    _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
+    return t_ns, pos, vel, eff, tuple(target), ch.topic
+
+
+def _pose(scan, sel, mapping, notes):
+    ch = sel.pose
+    path = scan.path
+    if ch.count == 0:
+        raise LogError(f"{path}: channel {ch.topic} has no intact messages" + _damage(scan))
+    blocks = sel.pose_blocks
+    if blocks is None:
+        blocks, dnotes = decode_channel(path, ch, sel.pose_kind, columnar=mapping.columnar)
+        notes.extend(dnotes)
+    if not blocks:
+        raise LogError(f"{path}: channel {ch.topic} has no poses")
+    frames = sorted({b.frame_id for b in blocks})
+    if len(frames) > 1:
+        raise LogError(f"{path}: channel {ch.topic}" + (f" child frame {sel.child_frame}" if sel.child_frame else "")
+                       + f" has poses in several parent frames {frames}")
+    stamp = np.concatenate([b.stamp_ns for b in blocks])
+    log_ns = np.concatenate([b.log_ns for b in blocks])
+    xyz = np.concatenate([b.xyz for b in blocks])
+    quat = np.concatenate([b.quat for b in blocks])
+    order = np.argsort(log_ns, kind="stable")
+    stamp, log_ns, xyz, quat = stamp[order], log_ns[order], xyz[order], quat[order]
+    for name, a in (("position", xyz), ("orientation", quat)):
+        finite = np.isfinite(a).all(axis=1)
+        if not finite.all():
+            r = int(np.flatnonzero(~finite)[0])
+            raise LogError(f"{path}: channel {ch.topic} at stamp {_t(stamp[r])}: non-finite {name} {a[r].tolist()}")
+    norm = np.linalg.norm(quat, axis=1)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_NORM_TOL)
+    if bad.size:
+        r = int(bad[0])
+        raise LogError(f"{path}: channel {ch.topic} at stamp {_t(stamp[r])}: orientation {quat[r].tolist()} is not "
+                       f"a unit quaternion (norm {norm[r]:.6g})")
+    t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
+    _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
+    qx, qy, qz, qw = quat.T
+    yaw = np.unwrap(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
+    pose = np.stack([xyz[:, 0], xyz[:, 1], yaw], axis=1)
+    child = sel.child_frame if sel.child_frame else "base_link"
+    return t_ns, pose, ch.topic, frames[0], child
+
+
+def _damage(scan) -> str:
+    return (" (" + "; ".join(scan.notes) + ")") if scan.notes else ""
+
+
+def read_log(path, mapping=None, **options) -> Log:
+    """Read a log's wheel joint states and pose track into float64 SI arrays, each on its own clock.
+
+    Arguments:
+        path: an MCAP file, or a rosbag2 bag directory (metadata.yaml + split ``_N.mcap``).
+        mapping: a :class:`LogMapping`, a dict of its fields (a fit spec's [log] table), or
+            None (the only JointState channel and the only pose source, with a note).
+        **options: LogMapping fields that override ``mapping`` (``stamp="log_time"``).
+
+    Returns:
+        a :class:`~omnijax.logs.types.Log`: ``joints`` (time (T,) s; position, velocity,
+        effort (T, N) in rad, rad/s, N·m, columns in ``joint_names`` order, NaN where the
+        log has no such field), ``pose`` (time (P,) s; pose (P, 3) [x m, y m, φ rad] with
+        φ = yaw of the quaternion, unwrapped), ``notes`` and ``time_origin_ns``.
+
+    Raises:
+        LogError: the file cannot give what was asked (one line: file, channel, time).
+        SpecError: an unknown or bad mapping key.
+    """
+    mapping = _mapping(mapping, options)
+    scan = scan_path(path)
+    notes = list(scan.notes)
+    if not any(ch.count for ch in scan.channels.values()):
+        raise LogError(f"{path}: no intact messages in the log" + _damage(scan))
+    sel = select(scan, mapping)
+    notes.extend(sel.notes)
+    joints = _joints(scan, sel, mapping, notes) if sel.joint is not None else None
+    pose = _pose(scan, sel, mapping, notes) if sel.pose is not None else None
+    if joints is not None and pose is not None and mapping.min_coverage is not None:
+        tj, tp = joints[0], pose[0]
+        span = max(tj[-1] - tj[0], tp[-1] - tp[0])
+        overlap = min(tj[-1], tp[-1]) - max(tj[0], tp[0])
+        if span > 0 and overlap < mapping.min_coverage * span:
+            short, long_ = ((joints[5], tj), (pose[2], tp)) if tj[-1] - tj[0] < tp[-1] - tp[0] else \
+                ((pose[2], tp), (joints[5], tj))
+            raise LogError(f"{path}: channel {short[0]} covers {_t(short[1][0])} to {_t(short[1][-1])}, which overlaps "
+                           f"only {max(overlap, 0) / span:.0%} of channel {long_[0]}'s {_t(long_[1][0])} to "
+                           f"{_t(long_[1][-1])} (min_coverage = {mapping.min_coverage})")
+    starts = [x[0][0] for x in (joints, pose) if x is not None]
+    origin = 0
+    if mapping.time_origin == "auto" and starts and min(starts) >= WALL_CLOCK_NS:
+        origin = int(min(starts) // _NS * _NS)
+
+    def seconds(t_ns):
+        return (t_ns - origin).astype(np.float64) / 1e9
+
+    j = p = None
+    if joints is not None:
+        t_ns, pos, vel, eff, names, topic = joints
+        j = JointStates(seconds(t_ns), pos, vel, eff, names, topic)
+    if pose is not None:
+        t_ns, arr, topic, frame, child = pose
+        p = PoseTrack(seconds(t_ns), arr, topic, frame, child)
+    return Log(j, p, source=str(Path(path)), notes=tuple(notes), time_origin_ns=origin)
