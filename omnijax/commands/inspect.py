@@ -1,0 +1,151 @@
+"""``omnijax inspect LOG.mcap``: a log's channels, and whether and how a fit could use it.
+
+Lists every channel (topic, schema, encodings, message count, rate, duration, largest gap,
+gaps over the limit), then what a fit would use (the joint channel and its joint names,
+the pose source) by reading the log as :func:`omnijax.logs.read_log` would. Counts come
+from the summary section when the file has one (a scan gives the message times for rates
+and gaps either way). Damage the reader worked around is printed as warnings on stderr;
+a log a fit could not use (a missing channel, NaN, stamps going backwards, ...) ends with
+the reader's one-line error and exit status 2. ``--json`` prints one JSON object instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from omnijax.errors import InputError, LogError
+from omnijax.logs import msgdefs
+from omnijax.logs.mcapfile import scan_path
+from omnijax.logs.reader import LogMapping, read_log
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``inspect`` flags."""
+    parser.add_argument("log", help="an MCAP file or a rosbag2 bag directory")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--joint-topic", help="the JointState channel a fit would use")
+    parser.add_argument("--joint-names", help="comma-separated wheel joint names, in wheel order")
+    parser.add_argument("--pose-topic", help="the pose channel (PoseStamped, Odometry or TFMessage)")
+    parser.add_argument("--child-frame", help="the body frame in a TFMessage / Odometry channel")
+    parser.add_argument("--stamp", choices=("header", "log_time"), default="header",
+                        help="time base: header stamps (default) or log times")
+    parser.add_argument("--max-gap", type=float, default=LogMapping.max_gap_s,
+                        help="s, longest gap a fit accepts (default %(default)s)")
+
+
+def _summary_counts(path: Path):
+    """{topic: count} and (start_ns, end_ns) from the summary section, or None without one."""
+    if path.is_dir():
+        return None
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # a damaged file: fall back to the scan
+        return None
+    if summary is None or summary.statistics is None:
+        return None
+    counts = {}
+    for cid, count in summary.statistics.channel_message_counts.items():
+        channel = summary.channels.get(cid)
+        if channel is not None:
+            counts[channel.topic] = counts.get(channel.topic, 0) + count
+    return counts, (summary.statistics.message_start_time, summary.statistics.message_end_time)
+
+
+def _channel_rows(scan, max_gap_s, summary):
+    rows = []
+    for ch in sorted(scan.channels.values(), key=lambda c: c.topic):
+        t = np.sort(ch.log_times())
+        n = int(t.size)
+        duration = float(t[-1] - t[0]) / 1e9 if n > 1 else 0.0
+        gaps = np.diff(t) / 1e9
+        row = {
+            "topic": ch.topic,
+            "schema": ch.schema_name,
+            "schema_encoding": ch.schema_encoding,
+            "message_encoding": ch.message_encoding,
+            "kind": msgdefs.kind_of(ch.schema_name),
+            "messages": n,
+            "first_log_time_s": float(t[0]) / 1e9 if n else None,
+            "duration_s": duration,
+            "rate_hz": (n - 1) / duration if duration > 0 else None,
+            "max_gap_s": float(gaps.max()) if gaps.size else None,
+            "gaps_over_limit": int((gaps > max_gap_s).sum()) if max_gap_s else 0,
+        }
+        if summary is not None:
+            row["summary_messages"] = summary[0].get(ch.topic)
+        rows.append(row)
+    return rows
+
+
+def _fmt(value, spec):
+    return "-" if value is None else format(value, spec)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the log's channels and the fit's choice; exit 2 if a fit could not use the log."""
+    path = Path(args.log)
+    mapping = LogMapping(
+        joint_topic=args.joint_topic,
+        joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
+        pose_topic=args.pose_topic, child_frame=args.child_frame, stamp=args.stamp,
+        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None)
+    scan = scan_path(path)
+    summary = _summary_counts(path)
+    rows = _channel_rows(scan, mapping.max_gap_s, summary)
+    error, fit, notes = None, None, list(scan.notes)
+    try:
+        log = read_log(path, mapping)
+    except InputError as exc:
+        error = str(exc)
+    else:
+        notes = list(log.notes)
+        fit = {}
+        if log.joints is not None:
+            j = log.joints
+            fit["joints"] = {"topic": j.topic, "names": list(j.names), "samples": int(j.time.size),
+                             "start_s": float(j.time[0]), "end_s": float(j.time[-1]),
+                             "has_effort": bool(np.isfinite(j.effort).any())}
+        if log.pose is not None:
+            p = log.pose
+            fit["pose"] = {"topic": p.topic, "frame_id": p.frame_id, "child_frame_id": p.child_frame_id,
+                           "samples": int(p.time.size), "start_s": float(p.time[0]), "end_s": float(p.time[-1])}
+        fit["time_origin_ns"] = log.time_origin_ns
+    warnings = [n for n in notes if not n.split(": ", 1)[-1].startswith("using ")]
+
+    if args.json:
+        print(json.dumps({"path": str(path), "files": scan.files, "profiles": scan.profiles,
+                          "source": "summary" if summary is not None else "scan",
+                          "channels": rows, "fit": fit, "notes": notes, "error": error}, indent=2))
+    else:
+        source = "summary section + scan" if summary is not None else "scan (no summary section)"
+        total = sum(r["messages"] for r in rows)
+        print(f"{path}: {len(scan.files)} file(s), profile {scan.profiles[0] or '(none)'}, {len(rows)} channels, "
+              f"{total} messages ({source})")
+        header = f"{'topic':<24} {'schema':<30} {'enc':<5} {'msgs':>8} {'rate Hz':>9} {'dur s':>9} {'max gap s':>9} gaps"
+        print(header)
+        for r in rows:
+            print(f"{r['topic']:<24} {r['schema'] or '(none)':<30} {r['message_encoding']:<5} {r['messages']:>8} "
+                  f"{_fmt(r['rate_hz'], '9.2f')} {_fmt(r['duration_s'], '9.3f')} {_fmt(r['max_gap_s'], '9.4f')} "
+                  f"{r['gaps_over_limit']}")
+        if fit is not None:
+            if "joints" in fit:
+                j = fit["joints"]
+                print(f"fit would use joints: {j['topic']} {j['names']} ({j['samples']} samples, "
+                      f"{j['start_s']:.3f} to {j['end_s']:.3f} s, effort {'yes' if j['has_effort'] else 'no'})")
+            if "pose" in fit:
+                p = fit["pose"]
+                print(f"fit would use pose:   {p['topic']} {p['frame_id']} -> {p['child_frame_id']} "
+                      f"({p['samples']} samples, {p['start_s']:.3f} to {p['end_s']:.3f} s)")
+    for note in warnings:
+        print(f"omnijax inspect: warning: {note}", file=sys.stderr)
+    if error is not None:
+        raise LogError(error)
+    return 0
