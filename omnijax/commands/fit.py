@@ -1,0 +1,360 @@
+"""``omnijax fit``: identify a robot's parameters from MCAP logs, print the estimates, write a report.
+
+Usage::
+
+    omnijax fit                                  # the sample: data/omni3.mcap with fitting/omni3.toml
+    omnijax fit run.mcap --spec robot.toml       # your log and spec
+    omnijax fit run.mcap                         # spec found beside the log or in fitting/ (see below)
+    omnijax fit a.mcap b.mcap --out results/     # one fit per log, into results/a/ and results/b/
+
+Where things are found:
+
+- With no LOG, the sample ``data/omni3.mcap`` and ``fitting/omni3.toml`` are looked for first
+  under the current directory, then under the source checkout omnijax is installed from (the
+  folder above the ``omnijax`` package), so ``omnijax fit`` works from anywhere in a clone.
+- With a LOG and no ``--spec``, the first of these that exists is used: ``<stem>.toml`` beside
+  the log, ``fitting/<stem>.toml`` beside the log or in its parent folder (the layout of
+  ``data/`` and ``fitting/``), ``./fitting/<stem>.toml``, and the checkout's
+  ``fitting/<stem>.toml``; else an error says where it looked.
+
+Output: progress on stderr (one updating line on a terminal, else a line per stage), the
+reader's notes on stderr, the estimates table with warnings on stdout (``--json``: the report
+body as one JSON line per log instead), and ``report.json`` plus PNG plots in ``--out``
+(default ``./omnijax-out/<log stem>/``). Exit status: 0 converged, 1 the fit did not converge
+(the report is still written), 2 bad input (missing or unreadable log, bad spec).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from omnijax.errors import InputError, SpecError
+
+SAMPLE_LOG = Path("data") / "omni3.mcap"
+SAMPLE_SPEC = Path("fitting") / "omni3.toml"
+DEFAULT_OUT = Path("omnijax-out")
+# A terminal progress line is redrawn at most this often: more is flicker, and each redraw is a
+# write the fit's host loop waits for.
+REDRAW_INTERVAL_S = 0.1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare ``omnijax fit``'s arguments on ``parser``."""
+    parser.add_argument("logs", nargs="*", metavar="LOG.mcap",
+                        help="MCAP log(s) to fit, one fit each (default: the sample data/omni3.mcap)")
+    parser.add_argument("--spec", metavar="SPEC.toml",
+                        help="fit spec (default: <stem>.toml beside the log, or fitting/<stem>.toml)")
+    parser.add_argument("--out", metavar="DIR",
+                        help="folder for report.json and the plots (default ./omnijax-out/<log stem>/; "
+                             "with several logs, DIR/<log stem>/)")
+    parser.add_argument("--json", action="store_true",
+                        help="print the report as JSON on stdout (one line per log) instead of the table")
+    parser.add_argument("--quiet", "-q", action="store_true",
+                        help="no progress and no reader notes on stderr (warnings and errors still show)")
+    parser.add_argument("--no-plots", action="store_true", help="write report.json only, no PNG plots")
+
+
+# ---------------------------------------------------------------------------------------------
+# Finding files
+# ---------------------------------------------------------------------------------------------
+
+def checkout_root() -> Path:
+    """The folder above the ``omnijax`` package: the repository root of a source checkout."""
+    return Path(__file__).resolve().parent.parent.parent
+
+
+def find_sample(cwd: Path | None = None) -> tuple[Path, Path]:
+    """(log, spec) of the default sample, under ``cwd`` first, then the source checkout."""
+    cwd = Path.cwd() if cwd is None else Path(cwd)
+    roots = [cwd, checkout_root()]
+    for root in roots:
+        log, spec = root / SAMPLE_LOG, root / SAMPLE_SPEC
+        if log.is_file() and spec.is_file():
+            return log, spec
+    where = " or ".join(str(r) for r in dict.fromkeys(roots))
+    raise InputError(
+        f"no LOG given and the sample {SAMPLE_LOG} with {SAMPLE_SPEC} is not under {where}; "
+        f"run from the omnijax repository or pass LOG.mcap --spec SPEC.toml"
+    )
+
+
+def _stem(log: Path) -> str:
+    return log.name[: -len(".mcap")] if log.name.endswith(".mcap") else log.stem or log.name
+
+
+def spec_candidates(log: Path, cwd: Path | None = None) -> list[Path]:
+    """Where a spec for ``log`` is looked for when none is given, in order."""
+    cwd = Path.cwd() if cwd is None else Path(cwd)
+    stem = _stem(log)
+    here = log.parent
+    paths = [
+        here / f"{stem}.toml",
+        here / "fitting" / f"{stem}.toml",
+        here.parent / "fitting" / f"{stem}.toml",
+        cwd / "fitting" / f"{stem}.toml",
+        checkout_root() / "fitting" / f"{stem}.toml",
+    ]
+    unique: dict[str, Path] = {}
+    for p in paths:
+        unique.setdefault(os.path.normpath(os.path.abspath(p)), p)
+    return list(unique.values())
+
+
+def find_spec(log: Path, cwd: Path | None = None) -> Path:
+    """The spec for ``log``: the first of :func:`spec_candidates` that exists, else an error."""
+    candidates = spec_candidates(log, cwd)
+    for p in candidates:
+        if p.is_file():
+            return p
+    stem = _stem(log)
+    raise SpecError(
+        f"no fit spec for {log}: looked for {stem}.toml beside it and fitting/{stem}.toml "
+        f"({', '.join(str(p) for p in candidates[1:])}); pass --spec SPEC.toml"
+    )
+
+
+def _resolve_truth(truth, spec_path: Path | None) -> Path | None:
+    """The truth file the spec names: as given if it exists, else relative to the spec's folder."""
+    if truth is None:
+        return None
+    truth = Path(truth)
+    if truth.is_absolute() or truth.is_file() or spec_path is None:
+        return truth
+    beside = Path(spec_path).parent / truth
+    return beside if beside.is_file() else truth
+
+
+# ---------------------------------------------------------------------------------------------
+# Progress
+# ---------------------------------------------------------------------------------------------
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc; None elsewhere): the import cost before ``run``."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        start_ticks = int(fields[19])  # field 22 of proc(5), counted after "pid (comm)"
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class Progress:
+    """Renders the fit's progress on a stream: one line redrawn in place on a TTY, else a line per stage.
+
+    Called as ``progress(stage, step, total, cost)`` (the ``omnijax.identify.fit`` callback);
+    :meth:`stage` marks the command's own stages (reading, report, plots).
+    """
+
+    def __init__(self, stream=None, enabled: bool = True, label: str = "omnijax fit"):
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        self.label = label
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty and isatty())
+        self.start = time.perf_counter()
+        self.current: str | None = None
+        self.stage_start = self.start
+        self.stages: dict[str, float] = {}
+        self._last_draw = 0.0
+        self._width = 0
+
+    def _elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def _close_stage(self, now: float) -> None:
+        if self.current is not None:
+            self.stages[self.current] = self.stages.get(self.current, 0.0) + now - self.stage_start
+
+    def _write_line(self, text: str, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        if self.tty:
+            pad = max(0, self._width - len(text))
+            self.stream.write("\r" + text + " " * pad + ("\n" if final else ""))
+            self._width = 0 if final else len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def note(self, text: str) -> None:
+        """Print ``text`` on its own line (above the progress line on a TTY)."""
+        if not self.enabled:
+            return
+        if self.tty and self._width:
+            self.stream.write("\r" + " " * self._width + "\r")
+            self._width = 0
+            self._last_draw = 0.0  # redraw the progress line at the next call
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def stage(self, name: str) -> None:
+        """Start the command's own stage ``name`` (closes the previous one)."""
+        self(name, 0, None, None)
+
+    def __call__(self, stage: str, step: int = 0, total: int | None = None, cost: float | None = None) -> None:
+        now = time.perf_counter()
+        changed = stage != self.current
+        if changed:
+            self._close_stage(now)
+            self.current, self.stage_start = stage, now
+        if self.tty:
+            if not changed and now - self._last_draw < REDRAW_INTERVAL_S:
+                return
+            self._last_draw = now
+            parts = [f"{self.label} [{now - self.start:6.1f} s] {stage}"]
+            if step:
+                parts.append(f"iteration {step}" + (f"/{total}" if total else ""))
+            if cost is not None:
+                parts.append(f"cost {cost:.6g}")
+            self._write_line("  ".join(parts))
+        elif changed:
+            self._write_line(f"{self.label} [{now - self.start:6.1f} s] {stage}")
+
+    def finish(self, message: str = "done") -> dict[str, float]:
+        """End the last stage, print ``message`` and return {stage: seconds}."""
+        now = time.perf_counter()
+        self._close_stage(now)
+        self.current = None
+        self._write_line(f"{self.label} [{now - self.start:6.1f} s] {message}", final=True)
+        return dict(self.stages)
+
+
+# ---------------------------------------------------------------------------------------------
+# The command
+# ---------------------------------------------------------------------------------------------
+
+def _say(text: str, stream=None) -> None:
+    stream = sys.stderr if stream is None else stream
+    stream.write(text + "\n")
+    stream.flush()
+
+
+def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
+            plots: bool = True, startup_s: float | None = None) -> tuple[int, dict]:
+    """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
+
+    Arguments:
+        log_path: the MCAP log.
+        spec_path: its fit spec (TOML).
+        out_dir: folder for report.json and the PNGs.
+        as_json: print the report body as one JSON line on stdout instead of the table.
+        quiet: no progress or reader notes on stderr.
+        plots: write the PNG plots.
+        startup_s: seconds the process spent before the command ran (imports), for the timings.
+    """
+    progress = Progress(enabled=not quiet)
+    timings: dict[str, float] = {}
+    if startup_s is not None:
+        timings["startup_s"] = startup_s
+    t = time.perf_counter()
+    progress.stage("importing")
+    from omnijax.identify import fit, load_spec
+    from omnijax.identify import report as reporting
+    from omnijax.logs import read_log
+
+    timings["import_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    progress.stage("reading spec")
+    spec = load_spec(spec_path)
+    progress.stage("reading log")
+    log = read_log(log_path, spec.mapping)
+    timings["read_s"] = time.perf_counter() - t
+    if not quiet:
+        for note in log.notes:
+            progress.note(f"note: {note}")
+    truth_path = _resolve_truth(getattr(spec, "truth", None), spec_path)
+    truth = reporting.load_truth(truth_path) if truth_path is not None else None
+
+    t = time.perf_counter()
+    result = fit(log, spec, progress=progress)
+    timings["fit_total_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    progress.stage("writing plots")
+    written = []
+    if plots:
+        from omnijax.identify.plots import write_plots
+
+        names = getattr(log.joints, "names", None) if log.joints is not None else None
+        written = write_plots(result, out_dir, joint_names=names)
+    timings["plots_s"] = time.perf_counter() - t
+    progress.stage("writing report")
+    t = time.perf_counter()
+    report = reporting.build_report(result, spec=spec, log_path=log_path, log_notes=log.notes, truth=truth,
+                                    timings=timings, plots=[p.name for p in written])
+    timings["report_s"] = time.perf_counter() - t
+    total = time.perf_counter() - progress.start
+    report["timings"].update({"report_s": timings["report_s"], "command_s": total})
+    if startup_s is not None:
+        report["timings"]["total_s"] = startup_s + total
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report_path = reporting.write_report(report, out_dir / "report.json")
+    progress.finish(f"done in {total:.1f} s: {report_path}" + (f" and {len(written)} plots" if written else ""))
+
+    warnings = report["warnings"]
+    if as_json:
+        sys.stdout.write(json.dumps(reporting.to_json_safe(report), ensure_ascii=False, allow_nan=False) + "\n")
+        for w in warnings:
+            _say(f"omnijax fit: warning: {w}")
+    else:
+        lines = [f"omnijax fit: {log_path} with {spec_path}", reporting.format_summary(result, truth)]
+        if warnings:
+            lines += ["", "warnings:"] + [f"  - {w}" for w in warnings]
+        lines += ["", f"report: {report_path}"]
+        if written:
+            lines.append(f"plots:  {', '.join(str(p) for p in written)}")
+        sys.stdout.write("\n".join(lines) + "\n")
+    sys.stdout.flush()
+    if not result.converged:
+        _say(f"omnijax fit: error: the fit of {log_path} did not converge after {result.iterations} "
+             f"iterations ({result.message}); the estimates are not to be trusted")
+        return 1, report
+    return 0, report
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``omnijax fit``; returns 0 (converged), 1 (did not converge) or 2 (bad input)."""
+    startup_s = process_age_s()
+    if not args.logs:
+        log, spec = find_sample()
+        if args.spec:
+            spec = Path(args.spec)
+        jobs = [(log, spec)]
+    else:
+        jobs = []
+        for name in args.logs:
+            log = Path(name)
+            if not log.exists():
+                raise InputError(f"log file {log}: no such file")
+            jobs.append((log, Path(args.spec) if args.spec else None))
+    if args.spec and not Path(args.spec).is_file():
+        raise SpecError(f"fit spec {args.spec}: no such file")
+    several = len(jobs) > 1
+    status = 0
+    for log, spec in jobs:
+        try:
+            spec = find_spec(log) if spec is None else spec
+            if args.out is None:
+                out = DEFAULT_OUT / _stem(log)
+            else:
+                out = Path(args.out) / _stem(log) if several else Path(args.out)
+            code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
+                              startup_s=startup_s)
+        except InputError as error:
+            if not several:
+                raise
+            # With several logs, a bad one is reported like the CLI would and the rest still run.
+            _say(f"omnijax fit: error: {' '.join(str(error).split())}")
+            code = 2
+        status = max(status, code)
+        startup_s = None  # the process start cost belongs to the first fit only
+    return status
