@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--child-frame", help="the body frame in a TFMessage / Odometry channel")
     parser.add_argument("--stamp", choices=("header", "log_time"), default="header",
                         help="time base: header stamps (default) or log times")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit 2 for damage the reader can work around (corrupt chunks, truncation)")
     parser.add_argument("--max-gap", type=float, default=LogMapping.max_gap_s,
                         help="s, longest gap a fit accepts (default %(default)s)")
 
@@ -96,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         joint_topic=args.joint_topic,
         joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
         pose_topic=args.pose_topic, child_frame=args.child_frame, stamp=args.stamp,
-        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None)
+        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None, strict=args.strict)
     scan = scan_path(path)
     summary = _summary_counts(path)
     rows = _channel_rows(scan, mapping.max_gap_s, summary)

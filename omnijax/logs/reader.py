@@ -56,6 +56,8 @@ class LogMapping:
             stamps, see ``Log.time_origin_ns``) or "zero" (times are stamps in s).
         columnar: decode fixed-layout CDR messages column-wise (False: every message
             through mcap-ros2-support; same numbers, slower).
+        strict: raise LogError for damage the reader can work around (corrupt chunks, a
+            truncated file) instead of keeping the intact data with a note.
     """
 
     joint_topic: str | None = None
@@ -67,6 +69,7 @@ class LogMapping:
     min_coverage: float | None = 0.5
     time_origin: str = "auto"
     columnar: bool = True
+    strict: bool = False
 
     def __post_init__(self):
         for key in ("joint_topic", "pose_topic", "child_frame"):
@@ -206,6 +209,7 @@ def select(scan: Scan, mapping: LogMapping) -> Selection:
     def name(s):
         return f"{s[0].topic} ({s[0].schema_name}" + (f", child frame {s[2]})" if s[2] is not None else ")")
 
+    sources.sort(key=lambda s: (s[0].topic, s[2] or ""))
     if len(sources) > 1:
         what = "pose sources" if auto else f"child frames on {mapping.pose_topic}"
         key = "pose_topic and child_frame" if auto else "child_frame"
@@ -386,6 +390,8 @@ def read_log(path, mapping=None, **options) -> Log:
     mapping = _mapping(mapping, options)
     scan = scan_path(path)
     notes = list(scan.notes)
+    if mapping.strict and scan.notes:
+        raise LogError(scan.notes[0] + " (strict: damaged files are refused)")
     if not any(ch.count for ch in scan.channels.values()):
         raise LogError(f"{path}: no intact messages in the log" + _damage(scan))
     sel = select(scan, mapping)
