@@ -1,0 +1,129 @@
+"""Kinematics against the seed's equations, the textbook mecanum formula and identities."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import omnijax as oj
+from tests import reference
+
+EXACT = 1e-12  # float64 round-off of a handful of operations on O(1)-O(100) numbers
+
+
+def random_robot(n, rng, roller=False):
+    angles = np.sort(rng.uniform(0, 2 * np.pi, n))
+    radius = rng.uniform(0.1, 0.3, n)
+    position = radius[:, None] * np.stack([np.cos(angles), np.sin(angles)], -1)
+    return oj.Robot(
+        wheel_position=position + rng.normal(0, 0.02, (n, 2)),
+        wheel_angle=angles + rng.normal(0, 0.3, n),
+        wheel_radius=rng.uniform(0.03, 0.08, n),
+        roller_angle=rng.uniform(-0.8, 0.8, n) if roller else np.zeros(n),
+        mass=np.array(rng.uniform(5, 20)),
+        inertia=np.array(rng.uniform(0.1, 1.0)),
+        rolling_friction=np.array(rng.uniform(0, 0.01)),
+        wheel_inertia=rng.uniform(0, 1e-3, n),
+    )
+
+
+def test_seed_eq_1_7_with_concrete_numbers():
+    # Three wheels, α = (0°, 120°, 240°), R = 0.2 m, r = 0.05 m, at φ = 30°, q̇ = (1, 2, 0.5):
+    # ω_1 = (−sin 30° · 1 + cos 30° · 2 + 0.2 · 0.5) / 0.05 = (−0.5 + 1.7320508 + 0.1) / 0.05
+    robot = oj.from_seed(np.deg2rad([0.0, 120.0, 240.0]), 0.2, 0.05, 10.0)
+    pose = jnp.array([3.0, -1.0, np.deg2rad(30.0)])
+    rate = jnp.array([1.0, 2.0, 0.5])
+    expected = [
+        (-np.sin(np.deg2rad(30 + a)) * 1.0 + np.cos(np.deg2rad(30 + a)) * 2.0 + 0.2 * 0.5) / 0.05
+        for a in (0.0, 120.0, 240.0)
+    ]
+    np.testing.assert_allclose(expected[0], (-0.5 + np.sqrt(3) + 0.1) / 0.05, rtol=EXACT)
+    np.testing.assert_allclose(oj.wheel_speeds_world(robot, pose, rate), expected, rtol=EXACT)
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 8])
+def test_against_the_numpy_reference(n):
+    rng = np.random.default_rng(n)
+    robot = random_robot(n, rng, roller=True)
+    for _ in range(5):
+        pose, rate = rng.normal(size=3), rng.normal(size=3)
+        np.testing.assert_allclose(
+            oj.wheel_speeds_world(robot, pose, rate),
+            reference.wheel_speeds_world(robot, pose, rate), rtol=1e-10, atol=EXACT)
+
+
+def test_body_frame_wheel_speeds_do_not_depend_on_heading():
+    # erratum 1.8: the same body motion at any heading turns the wheels the same way
+    robot = random_robot(4, np.random.default_rng(0), roller=True)
+    twist = jnp.array([0.4, -0.3, 0.7])
+    headings = jnp.linspace(-3, 3, 7)
+    poses = jnp.stack([jnp.zeros(7), jnp.zeros(7), headings], -1)
+    world = oj.wheel_speeds_world(robot, poses, oj.body_to_world(poses, jnp.broadcast_to(twist, (7, 3))))
+    np.testing.assert_allclose(world, jnp.broadcast_to(oj.wheel_speeds(robot, twist), (7, 4)), atol=EXACT)
+    # while the seed's diag(cos φ, cos φ, 1) would not (its wheel speeds change with φ)
+    seed_rate = jnp.stack([jnp.cos(headings) * twist[0], jnp.cos(headings) * twist[1], jnp.full(7, twist[2])], -1)
+    assert np.ptp(np.asarray(oj.wheel_speeds_world(robot, poses, seed_rate)), axis=0).max() > 0.1
+
+
+def test_textbook_mecanum_formula():
+    a, b, r = 0.21, 0.17, 0.04
+    robot = oj.mecanum(a, b, r, 9.0)
+    rng = np.random.default_rng(1)
+    for vx, vy, w in rng.normal(size=(5, 3)):
+        expected = np.array([vx - vy - (a + b) * w, vx + vy + (a + b) * w,
+                             vx + vy - (a + b) * w, vx - vy + (a + b) * w]) / r
+        np.testing.assert_allclose(oj.wheel_speeds(robot, jnp.array([vx, vy, w])), expected, rtol=1e-12, atol=EXACT)
+
+
+@pytest.mark.parametrize("n", [3, 4, 6])
+def test_body_twist_inverts_wheel_speeds(n):
+    robot = random_robot(n, np.random.default_rng(10 + n), roller=True)
+    twists = jnp.asarray(np.random.default_rng(2).normal(size=(2, 5, 3)))
+    np.testing.assert_allclose(oj.body_twist(robot, oj.wheel_speeds(robot, twists)), twists, atol=1e-10)
+
+
+def test_body_twist_is_least_squares_for_inconsistent_speeds():
+    robot = random_robot(5, np.random.default_rng(3))
+    speeds = jnp.asarray(np.random.default_rng(4).normal(size=5))
+    expected = np.linalg.lstsq(np.asarray(oj.wheel_jacobian(robot)), np.asarray(speeds), rcond=None)[0]
+    np.testing.assert_allclose(oj.body_twist(robot, speeds), expected, atol=1e-12)
+
+
+def test_odometry_of_a_constant_twist_is_a_circle():
+    robot = oj.omni(3, 0.05, 0.2, 10.0)
+    v, w, duration = 0.5, 0.8, 3.0
+    times = jnp.linspace(0.0, duration, 31)
+    angles = times[:, None] * oj.wheel_speeds(robot, jnp.array([v, 0.0, w]))
+    pose0 = jnp.array([1.0, 2.0, 0.3])
+    poses = oj.odometry(robot, angles, pose0)
+    # closed form: a circle of radius v/w, from (1, 2) heading 0.3
+    phi = 0.3 + w * times
+    x = 1.0 + v / w * (jnp.sin(phi) - jnp.sin(0.3))
+    y = 2.0 - v / w * (jnp.cos(phi) - jnp.cos(0.3))
+    np.testing.assert_allclose(poses, jnp.stack([x, y, phi], -1), atol=1e-12)
+
+
+def test_frame_maps_are_inverse_rotations():
+    rng = np.random.default_rng(5)
+    pose, vector = jnp.asarray(rng.normal(size=(4, 3))), jnp.asarray(rng.normal(size=(4, 3)))
+    np.testing.assert_allclose(oj.world_to_body(pose, oj.body_to_world(pose, vector)), vector, atol=EXACT)
+    np.testing.assert_allclose(jnp.linalg.norm(oj.body_to_world(pose, vector)[:, :2], axis=-1),
+                               jnp.linalg.norm(vector[:, :2], axis=-1), rtol=EXACT)
+    np.testing.assert_allclose(oj.wrap_angle(jnp.array([3 * np.pi, -3.5 * np.pi])), [-np.pi, 0.5 * np.pi], atol=EXACT)
+
+
+def test_quaternion_to_yaw():
+    yaw = np.array([-3.0, -1.0, 0.0, 0.5, 3.1])
+    quaternion = np.stack([np.zeros(5), np.zeros(5), np.sin(yaw / 2), np.cos(yaw / 2)], -1)
+    np.testing.assert_allclose(oj.quaternion_to_yaw(quaternion), yaw, atol=EXACT)
+
+
+def test_kinematics_broadcast_over_leading_axes_and_vmap_over_robots():
+    rng = np.random.default_rng(6)
+    robots = [random_robot(4, rng, roller=True) for _ in range(3)]
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *robots)
+    twists = jnp.asarray(rng.normal(size=(2, 7, 3)))
+    batched = jax.vmap(oj.wheel_speeds, in_axes=(0, None))(stacked, twists)
+    assert batched.shape == (3, 2, 7, 4)
+    for k, robot in enumerate(robots):
+        np.testing.assert_allclose(batched[k], oj.wheel_speeds(robot, twists), atol=EXACT)
