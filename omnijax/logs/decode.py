@@ -10,15 +10,24 @@ checked here; :mod:`omnijax.logs.reader` does that.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 
 import numpy as np
-from mcap_ros2._dynamic import generate_dynamic
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory
 
 from omnijax.errors import LogError
 from omnijax.logs import cdr, msgdefs
 from omnijax.logs.mcapfile import ChannelData
+
+
+def _generate(name: str, text: str):
+    """mcap-ros2-support's decoder for a schema; its vendored rosidl parser prints to stderr on bad text."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        return DecoderFactory().decoder_for("cdr", Schema(id=1, name=name, encoding="ros2msg", data=text.encode()))
 
 _NS = 1_000_000_000
 
@@ -76,7 +85,7 @@ class MessageDecoder:
         errors = []
         if ch.schema_encoding == "ros2msg" and ch.schema_data.strip():
             try:
-                fn = generate_dynamic(name, ch.schema_data.decode())[name]
+                fn = _generate(name, ch.schema_data.decode())
                 fn(payload)
                 return fn
             except Exception as error:  # the rosidl parser and the decoder raise many types
@@ -85,8 +94,7 @@ class MessageDecoder:
             errors.append("its schema is empty" if ch.schema_encoding in ("ros2msg", "")
                           else f"its schema encoding is {ch.schema_encoding!r}")
         try:
-            fn = generate_dynamic(msgdefs.ros2_schema_name(self.kind), msgdefs.ros2_schema_text(self.kind))[
-                msgdefs.ros2_schema_name(self.kind)]
+            fn = _generate(msgdefs.ros2_schema_name(self.kind), msgdefs.ros2_schema_text(self.kind))
             fn(payload)
         except Exception as error:
             raise LogError(f"{self._where(log_ns)}: undecodable message ({'; '.join(errors)}; with omnijax's "
