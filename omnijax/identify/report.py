@@ -75,10 +75,12 @@ def load_truth(path) -> dict[str, float]:
     """The true parameters of a simulated log from its truth.json, flattened to scalar names.
 
     Arguments:
-        path: a JSON file with a "parameters" object ({"mass": 12.0, "wheel_radius": [0.05, ...]}).
+        path: a JSON file with a "parameters" object ({"mass": 12.0, "wheel_radius": [0.05, ...]}),
+            or, as :func:`omnijax.synthetic.make_log` writes it, a "robot" object of the same
+            form (its geometry lists are skipped where no parameter has their name).
 
     Raises:
-        InputError: the file is missing, is not JSON, or has no "parameters" object.
+        InputError: the file is missing, is not JSON, or has neither object.
     """
     path = Path(path)
     try:
@@ -89,10 +91,27 @@ def load_truth(path) -> dict[str, float]:
         body = json.loads(text)
     except json.JSONDecodeError as error:
         raise InputError(f"truth file {path}: not JSON (line {error.lineno}: {error.msg})") from None
-    if not isinstance(body, dict) or not isinstance(body.get("parameters"), dict):
-        got = type(body.get("parameters")).__name__ if isinstance(body, dict) else type(body).__name__
-        raise InputError(f"truth file {path}: expected an object with a \"parameters\" object, got {got}")
-    return flatten_parameters(body["parameters"])
+    table = None
+    if isinstance(body, dict):
+        table = body.get("parameters") if isinstance(body.get("parameters"), dict) else body.get("robot")
+    if not isinstance(table, dict):
+        got = type(body).__name__ if not isinstance(body, dict) else "keys " + ", ".join(sorted(body)[:8])
+        raise InputError(f"truth file {path}: expected an object with a \"parameters\" (or \"robot\") "
+                         f"object, got {got}")
+    return flatten_parameters(table)
+
+
+def _lookup(truth: Mapping[str, float], name: str) -> float | None:
+    """``truth[name]``; else a shared truth for a per-wheel name, or a per-wheel truth that is one value for a shared name."""
+    if name in truth:
+        return truth[name]
+    base, _, index = name.partition("[")
+    if index:
+        return truth.get(base)
+    per_wheel = [v for k, v in truth.items() if k.startswith(base + "[")]
+    if per_wheel and max(per_wheel) == min(per_wheel):
+        return per_wheel[0]
+    return None
 
 
 def truth_values(result, truth: Mapping[str, float] | None = None) -> dict[str, float]:
@@ -105,7 +124,7 @@ def truth_values(result, truth: Mapping[str, float] | None = None) -> dict[str, 
     for p in result.parameters:
         t = getattr(p, "truth", None)
         if t is None and truth is not None:
-            t = truth.get(p.name)
+            t = _lookup(truth, p.name)
         if t is not None and math.isfinite(float(t)):
             values[p.name] = float(t)
     return values

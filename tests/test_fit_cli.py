@@ -1,0 +1,340 @@
+"""`omnijax fit`: exit codes, report.json contents, plots, the printed table, warnings, progress.
+
+The CLI runs in-process (``omnijax.cli.main``) so the fit compiles once for the module; the
+fits run on the short sample ``data/omni3_short.mcap`` and on a pure-translation log of the
+same length written here with ``omnijax.logs.write_log``. Bad inputs are real files: a
+missing path, a text file named .mcap, a spec with an unknown key, a spec for 4 wheels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from omnijax.cli import main
+from omnijax.commands import fit as fit_command
+
+ROOT = Path(__file__).resolve().parent.parent
+SHORT_LOG = ROOT / "data" / "omni3_short.mcap"
+SHORT_SPEC = ROOT / "fitting" / "omni3_short.toml"
+SHORT_TRUTH = ROOT / "data" / "omni3_short.truth.json"
+FOUR_WHEEL_SPEC = ROOT / "fitting" / "omni4.toml"
+
+needs_sample = pytest.mark.skipif(
+    not (SHORT_LOG.is_file() and SHORT_SPEC.is_file() and SHORT_TRUTH.is_file()),
+    reason="the short sample data/omni3_short.mcap and fitting/omni3_short.toml are not there",
+)
+
+# The SI unit of each parameter, from DESIGN.md's conventions (written apart from the code).
+EXPECTED_UNITS = {"mass": "kg", "inertia": "kg·m²", "wheel_radius": "m", "rolling_friction": "m",
+                  "wheel_inertia": "kg·m²", "viscous_friction": "N·m·s/rad", "time_offset": "s"}
+# An estimate is "within tolerance of truth" inside 4 standard errors (a 4σ miss happens by
+# chance once in ~16 000 parameters, so a failure means a bias or an overconfident error)...
+TRUTH_SIGMAS = 4.0
+# ... and, for the parameters issue 4 names, within the acceptance's relative error on the
+# full samples, loosened 2x for the short sample (a third of the data: √3 larger errors).
+TRUTH_RELATIVE = {"mass": 0.02, "inertia": 0.02, "wheel_radius": 0.02, "rolling_friction": 0.10}
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+MIN_PNG_BYTES = 5_000  # an empty 1-axis Agg figure is already ~10 kB: smaller means nothing drawn
+
+
+def run_cli(*argv: str) -> tuple[int, str, str]:
+    """(exit status, stdout, stderr) of ``omnijax`` with ``argv``, in this process."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(argv))
+    return code, out.getvalue(), err.getvalue()
+
+
+def base_name(name: str) -> str:
+    return name.split("[", 1)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input: one line on stderr, exit status 2
+# ---------------------------------------------------------------------------------------------
+
+def assert_one_line_error(code: int, stderr: str, *words: str) -> None:
+    assert code == 2, stderr
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if "error:" in line]
+    assert len(errors) == 1, stderr
+    assert "Traceback" not in stderr
+    for word in words:
+        assert word in errors[0], (word, errors[0])
+
+
+def test_missing_log_is_exit_2(tmp_path):
+    missing = tmp_path / "nowhere.mcap"
+    code, _, err = run_cli("fit", str(missing), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err, "nowhere.mcap")
+
+
+def test_missing_spec_is_exit_2(tmp_path):
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"")
+    code, _, err = run_cli("fit", str(log), "--spec", str(tmp_path / "nospec.toml"))
+    assert_one_line_error(code, err, "nospec.toml")
+
+
+def test_no_spec_found_is_exit_2(tmp_path):
+    log = tmp_path / "unknown_robot_xyz.mcap"
+    log.write_bytes(b"")
+    code, _, err = run_cli("fit", str(log), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err, "no fit spec", "unknown_robot_xyz.toml")
+
+
+@needs_sample
+def test_non_mcap_file_is_exit_2(tmp_path):
+    log = tmp_path / "notes.mcap"
+    log.write_text("this is a text file, not an MCAP log\n" * 20)
+    code, _, err = run_cli("fit", str(log), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err, "notes.mcap")
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+@needs_sample
+def test_truncated_mcap_is_exit_2_or_reported(tmp_path):
+    """A log cut after its first 300 bytes keeps no intact message: exit 2, naming the file."""
+    log = tmp_path / "cut.mcap"
+    log.write_bytes(SHORT_LOG.read_bytes()[:300])
+    code, _, err = run_cli("fit", str(log), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err, "cut.mcap")
+
+
+@needs_sample
+def test_bad_spec_key_is_exit_2(tmp_path):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(SHORT_SPEC.read_text() + "\n[bogus_table_xyz]\nspeed = 3\n")
+    code, _, err = run_cli("fit", str(SHORT_LOG), "--spec", str(spec), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err, "bogus_table_xyz")
+
+
+@needs_sample
+@pytest.mark.skipif(not FOUR_WHEEL_SPEC.is_file(), reason="fitting/omni4.toml is not there")
+def test_spec_for_wrong_wheel_count_is_exit_2(tmp_path):
+    code, _, err = run_cli("fit", str(SHORT_LOG), "--spec", str(FOUR_WHEEL_SPEC), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err)
+    assert "4" in err and "3" in err, err
+
+
+# ---------------------------------------------------------------------------------------------
+# A good fit: report.json, plots, the table
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def short_fit(tmp_path_factory):
+    if not (SHORT_LOG.is_file() and SHORT_SPEC.is_file()):
+        pytest.skip("short sample not there")
+    out = tmp_path_factory.mktemp("fit") / "short"
+    code, stdout, stderr = run_cli("fit", str(SHORT_LOG), "--spec", str(SHORT_SPEC), "--out", str(out))
+    return code, stdout, stderr, out
+
+
+@needs_sample
+def test_fit_exit_0_and_report_keys(short_fit):
+    code, _, stderr, out = short_fit
+    assert code == 0, stderr
+    report = json.loads((out / "report.json").read_text())
+    for key in ("schema", "omnijax_version", "log", "spec", "timings", "parameters", "free_names",
+                "covariance", "correlation", "covariance_method", "residuals", "identifiability",
+                "converged", "iterations", "cost", "message", "method", "validation", "warnings", "plots"):
+        assert key in report, key
+    from omnijax import __version__
+
+    assert report["omnijax_version"] == __version__
+    assert Path(report["log"]["path"]).name == SHORT_LOG.name
+    assert Path(report["spec"]["path"]).name == SHORT_SPEC.name
+    assert isinstance(report["spec"]["settings"], dict) and "log" in report["spec"]["settings"]
+    assert report["converged"] is True
+    for stage in ("import_s", "read_s", "fit_total_s", "plots_s", "report_s", "command_s"):
+        assert report["timings"][stage] >= 0.0, stage
+    n_free = len(report["free_names"])
+    assert np.asarray(report["covariance"]).shape == (n_free, n_free)
+
+
+@needs_sample
+def test_report_units_and_values_near_truth(short_fit):
+    _, _, _, out = short_fit
+    report = json.loads((out / "report.json").read_text())
+    truth = json.loads(SHORT_TRUTH.read_text())["parameters"]
+    names = set()
+    for p in report["parameters"]:
+        base = base_name(p["name"])
+        names.add(base)
+        assert p["unit"] == EXPECTED_UNITS[base], p
+        if not p["free"]:
+            assert p["value"] == pytest.approx(p["initial"], rel=0, abs=0), p  # fixed stays fixed
+            continue
+        t = truth[base]
+        if isinstance(t, list):
+            t = t[int(p["name"].split("[")[1].rstrip("]"))]
+        assert p["truth"] == pytest.approx(t, rel=1e-12)
+        assert p["identifiable"], p
+        assert p["standard_error"] > 0, p
+        assert abs(p["value"] - t) <= TRUTH_SIGMAS * p["standard_error"], p
+        if base in TRUTH_RELATIVE:
+            assert abs(p["value"] - t) <= TRUTH_RELATIVE[base] * abs(t), p
+        assert p["error_percent"] == pytest.approx(100 * (p["value"] - t) / t, rel=1e-9)
+    assert {"mass", "inertia", "wheel_radius", "rolling_friction"} <= names
+
+
+@needs_sample
+def test_plots_written_and_not_empty(short_fit):
+    _, _, _, out = short_fit
+    report = json.loads((out / "report.json").read_text())
+    assert {"wheel_speeds.png", "torques.png", "residuals.png", "validation.png"} <= set(report["plots"])
+    from matplotlib.image import imread
+
+    for name in report["plots"]:
+        data = (out / name).read_bytes()
+        assert data[:8] == PNG_MAGIC, name
+        assert len(data) > MIN_PNG_BYTES, name
+        image = imread(out / name)
+        assert image.shape[0] > 200 and image.shape[1] > 200, name
+        # not a blank canvas: a drawn figure has many distinct colours
+        assert np.unique(image.reshape(-1, image.shape[-1])[::7], axis=0).shape[0] > 20, name
+
+
+@needs_sample
+def test_table_lists_every_parameter(short_fit):
+    _, stdout, _, out = short_fit
+    report = json.loads((out / "report.json").read_text())
+    lines = stdout.splitlines()
+    for p in report["parameters"]:
+        rows = [line for line in lines if line.split() and line.split()[0] == p["name"]]
+        assert len(rows) == 1, (p["name"], stdout)
+        row = rows[0]
+        assert p["unit"] in row, row
+        if p["free"] and p["identifiable"]:
+            assert "±" in row, row
+            assert "%" not in row  # the error column is a number; the % is in the header
+            error = float(row.split()[row.split().index(p["unit"]) + 2])
+            assert error == pytest.approx(p["error_percent"], abs=0.006), row
+        elif not p["free"]:
+            assert "fixed" in row, row
+    assert "truth" in stdout and "error %" in stdout
+
+
+@needs_sample
+def test_progress_line_per_stage_when_not_a_tty(short_fit):
+    _, _, stderr, _ = short_fit
+    stages = [line for line in stderr.splitlines() if line.startswith("omnijax fit [")]
+    assert any("reading log" in s for s in stages), stderr
+    assert any("writing report" in s for s in stages), stderr
+    assert "\r" not in stderr  # no in-place redraws into a pipe or file
+
+
+@needs_sample
+def test_json_output_is_the_report(tmp_path):
+    code, stdout, stderr = run_cli("fit", str(SHORT_LOG), "--spec", str(SHORT_SPEC), "--out", str(tmp_path),
+                                   "--json", "--quiet", "--no-plots")
+    assert code == 0, stderr
+    body = json.loads(stdout)
+    on_disk = json.loads((tmp_path / "report.json").read_text())
+    assert body["parameters"] == on_disk["parameters"]
+    assert body["plots"] == [] and not list(tmp_path.glob("*.png"))
+    assert "omnijax fit [" not in stderr  # --quiet: no progress
+
+
+# ---------------------------------------------------------------------------------------------
+# A pure-translation log: J is reported unidentifiable, with no number
+# ---------------------------------------------------------------------------------------------
+
+def translation_log(path: Path) -> None:
+    """The short sample's simulation re-run with the rotation switched off, written to ``path``.
+
+    Same robot, noise, rates and duration as data/omni3_short.mcap (from its truth.json's
+    "spec"), so the fit sees the same shapes and reuses the module's compilation.
+    """
+    from omnijax import synthetic
+    from omnijax.logs import write_log
+
+    spec = json.loads(SHORT_TRUTH.read_text())["spec"]
+    spec["drive"] = dict(spec["drive"], amplitude_rad=0.0)  # synthetic's switch for no rotation
+    log, _ = synthetic.make_log(spec)
+    assert np.ptp(log.pose.pose[:, 2]) < 0.05  # heading noise only: no rotation to learn J from
+    write_log(path, log)
+
+
+@needs_sample
+def test_pure_translation_warns_inertia_unidentifiable(tmp_path):
+    log = tmp_path / "translation.mcap"
+    translation_log(log)
+    code, stdout, stderr = run_cli("fit", str(log), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"),
+                                   "--no-plots")
+    assert code in (0, 1), stderr
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    inertia = next(p for p in report["parameters"] if p["name"] == "inertia")
+    assert inertia["identifiable"] is False and inertia["value"] is None and inertia["standard_error"] is None
+    assert any("inertia" in w for w in report["warnings"]), report["warnings"]
+    assert "warnings:" in stdout and "inertia" in stdout.split("warnings:")[1]
+    row = next(line for line in stdout.splitlines() if line.split() and line.split()[0] == "inertia")
+    assert "NOT IDENTIFIABLE" in row and "±" not in row
+
+
+# ---------------------------------------------------------------------------------------------
+# Pieces without a fit
+# ---------------------------------------------------------------------------------------------
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_redraws_one_line_on_a_tty():
+    stream = _Terminal()
+    progress = fit_command.Progress(stream)
+    progress.stage("reading log")
+    progress("kinematic", 1, 50, 12.5)
+    progress.note("note: something the reader chose")
+    progress("dynamic", 3, None, 1.25)
+    progress.finish("done")
+    text = stream.getvalue()
+    assert "\n" not in text.split("note:")[0]  # stages before the note redraw one line in place
+    assert text.count("\r") >= 3
+    assert "kinematic  iteration 1/50  cost 12.5" in text
+    assert "dynamic  iteration 3  cost 1.25" in text
+    assert text.endswith("\n") and text.rstrip().endswith("done")  # padded over the longer line
+    assert set(progress.stages) == {"reading log", "kinematic", "dynamic"}
+
+
+def test_progress_prints_a_line_per_stage_elsewhere():
+    stream = io.StringIO()
+    progress = fit_command.Progress(stream)
+    for step in range(5):
+        progress("kinematic", step + 1, 5, 10.0 - step)
+    progress("dynamic", 1, 5, 1.0)
+    progress.finish("done")
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 3 and "kinematic" in lines[0] and "dynamic" in lines[1] and "done" in lines[2]
+
+
+def test_spec_search_order(tmp_path):
+    log = tmp_path / "data" / "robot7.mcap"
+    log.parent.mkdir()
+    log.write_bytes(b"")
+    with pytest.raises(Exception, match="no fit spec"):
+        fit_command.find_spec(log, cwd=tmp_path)
+    in_fitting = tmp_path / "fitting" / "robot7.toml"
+    in_fitting.parent.mkdir()
+    in_fitting.write_text("")
+    assert fit_command.find_spec(log, cwd=tmp_path / "elsewhere") == in_fitting
+    beside = log.with_suffix(".toml")
+    beside.write_text("")
+    assert fit_command.find_spec(log, cwd=tmp_path) == beside
+
+
+def test_default_sample_found_from_any_directory(tmp_path):
+    if not ((ROOT / "data" / "omni3.mcap").is_file() and (ROOT / "fitting" / "omni3.toml").is_file()):
+        pytest.skip("the default sample is not there")
+    log, spec = fit_command.find_sample(cwd=tmp_path)
+    assert log.resolve() == (ROOT / "data" / "omni3.mcap").resolve()
+    assert spec.resolve() == (ROOT / "fitting" / "omni3.toml").resolve()
