@@ -167,7 +167,13 @@ def encode_rows(layout: Layout, fields: dict) -> np.ndarray:
 
 def gather_rows(buffer: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
     """(n, size) uint8: the bytes buffer[starts[i] : starts[i] + size] for each i."""
-    return buffer[starts[:, None] + np.arange(size)]
+    if len(starts) and (starts.min() < 0 or starts.max() + size > buffer.shape[0]):
+        raise IndexError("message bytes outside the buffer")
+    # A read-only view whose row k is buffer[k : k + size]; indexing its rows copies whole
+    # rows (fast) instead of building an (n, size) index array.
+    windows = np.lib.stride_tricks.as_strided(buffer, shape=(max(buffer.shape[0] - size + 1, 0), size),
+                                              strides=(buffer.strides[0], buffer.strides[0]), writeable=False)
+    return windows[starts]
 
 
 def matches(layout: Layout, rows: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, ChunkIndex, Schema
 
 from omnijax.errors import LogError
+from omnijax.logs.cdr import gather_rows
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -95,7 +96,7 @@ class Scan:
 
 
 def _gather(buffer: np.ndarray, positions: np.ndarray, width: int, dtype: str) -> np.ndarray:
-    return np.ascontiguousarray(buffer[positions[:, None] + np.arange(width)]).view(dtype).ravel()
+    return np.ascontiguousarray(gather_rows(buffer, positions, width)).view(dtype).ravel()
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
