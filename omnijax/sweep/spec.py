@@ -1,0 +1,347 @@
+"""TOML sweep specs: a grid of wheel layouts, a trajectory set, limits and the ranking metric.
+
+A spec (see ``benchmarks/sweeps/*.toml``)::
+
+    [robots]                      # every value: a number, a list, or {min, max, num[, log]}
+    builder = ["omni", "mecanum"] # omni: n_wheels, wheel_distance, angle_offset
+    n_wheels = [3, 4, 5, 6]       # mecanum: half_length, half_width
+    wheel_radius = {min = 0.03, max = 0.08, num = 6}
+    wheel_distance = 0.2
+    half_length = 0.2
+    half_width = 0.15
+    mass = 10.0                   # also: inertia, roller_angle, rolling_friction,
+                                  # wheel_inertia, viscous_friction, friction_width
+
+    [trajectories]
+    duration = 10.0               # s
+    rate = 100.0                  # Hz (dt = 1/rate)
+    seed = 0
+    [[trajectories.sines]]        # count, n_terms, amplitude = [m, m, rad], frequency = [min, max] Hz
+    count = 50
+    [[trajectories.circles]]      # count, radius, speed, heading, heading0, spin_rate
+    count = 10
+    [[trajectories.figure_eights]]  # count, size, period, heading, heading0, spin_rate
+    count = 10
+
+    [limits]
+    max_wheel_speed = 60.0        # rad/s
+    max_torque = 1.5              # N·m
+
+    [sweep]
+    metric = "peak_torque"        # one of omnijax.sweep.METRICS
+    top = 10
+    dtype = "float32"
+    chunk_robots = 4096           # optional; default from memory_budget_mb
+    memory_budget_mb = 256
+
+The robot grid is the Cartesian product of every listed value, per builder, over the keys that
+builder takes; in the trajectory tables a (min, max) pair is drawn uniformly per trajectory.
+Unknown keys, keys no chosen builder takes, and bad values raise :class:`SpecError` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omnijax.errors import SpecError
+from omnijax.robot import Robot, mecanum, omni
+from omnijax.sweep import trajectories as traj
+from omnijax.sweep.core import METRICS, Limits
+
+__all__ = ["SweepSpec", "load_spec", "build_robots", "build_trajectories", "BUILDER_KEYS"]
+
+COMMON_KEYS = ("wheel_radius", "mass", "inertia", "roller_angle", "rolling_friction",
+               "wheel_inertia", "viscous_friction", "friction_width")
+BUILDER_KEYS = {
+    "omni": ("n_wheels", "wheel_distance", "angle_offset") + COMMON_KEYS,
+    "mecanum": ("half_length", "half_width") + COMMON_KEYS,
+}
+DEFAULTS = {"n_wheels": 3, "wheel_distance": 0.2, "angle_offset": 0.0, "half_length": 0.2,
+            "half_width": 0.15, "wheel_radius": 0.05, "mass": 10.0, "inertia": None,
+            "roller_angle": 0.0, "rolling_friction": 0.0, "wheel_inertia": 0.0,
+            "viscous_friction": 0.0, "friction_width": 0.05}
+TRAJECTORY_KEYS = {
+    "sines": ("count", "n_terms", "amplitude", "frequency"),
+    "circles": ("count", "radius", "speed", "heading", "heading0", "spin_rate"),
+    "figure_eights": ("count", "size", "period", "heading", "heading0", "spin_rate"),
+}
+SWEEP_KEYS = ("metric", "top", "dtype", "chunk_robots", "memory_budget_mb", "feasible_only")
+MAX_ROBOTS = 10_000_000  # a grid larger than this is almost surely a typo in a range
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep spec.
+
+    Attributes:
+        robots: dict key -> list of values (``builder`` included), the grid's axes.
+        trajectories: the [trajectories] table as given (validated).
+        limits: :class:`Limits`.
+        metric: ranking metric name; top: rows in the table; feasible_only: rank layouts that
+            meet the limits first.
+        dtype: "float32" or "float64"; chunk_robots: int or None; memory_budget: bytes.
+        source: where the spec came from.
+    """
+
+    robots: dict[str, list]
+    trajectories: dict[str, Any]
+    limits: Limits
+    metric: str = "peak_torque"
+    top: int = 10
+    feasible_only: bool = True
+    dtype: str = "float32"
+    chunk_robots: int | None = None
+    memory_budget: int = 256 * 2**20
+    source: str = "<dict>"
+
+
+def _error(source: str, key: str, message: str) -> SpecError:
+    return SpecError(f"sweep spec {source}: {key}: {message}")
+
+
+def _number(source, key, value, *, integer=False, positive=False, nonnegative=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _error(source, key, f"expected a number, got {value!r}")
+    if integer and int(value) != value:
+        raise _error(source, key, f"expected an integer, got {value!r}")
+    if not math.isfinite(value):
+        raise _error(source, key, f"expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise _error(source, key, f"expected a number > 0, got {value!r}")
+    if nonnegative and value < 0:
+        raise _error(source, key, f"expected a number >= 0, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _values(source, key, value, **checks) -> list:
+    """A grid axis: a number, a list of numbers, or {min, max, num[, log]}."""
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - {"min", "max", "num", "log"})
+        if unknown:
+            raise _error(source, f"{key}.{unknown[0]}", "unknown key (a range takes min, max, num, log)")
+        for needed in ("min", "max", "num"):
+            if needed not in value:
+                raise _error(source, key, f"a range needs min, max and num; {needed} is missing")
+        low = _number(source, f"{key}.min", value["min"], **checks)
+        high = _number(source, f"{key}.max", value["max"], **checks)
+        num = _number(source, f"{key}.num", value["num"], integer=True, positive=True)
+        if high < low:
+            raise _error(source, key, f"expected min <= max, got {low} > {high}")
+        if value.get("log", False):
+            if low <= 0:
+                raise _error(source, key, "a log range needs min > 0")
+            grid = np.geomspace(low, high, num)
+        else:
+            grid = np.linspace(low, high, num)
+        return [int(round(v)) for v in grid] if checks.get("integer") else [float(v) for v in grid]
+    items = value if isinstance(value, list) else [value]
+    if not items:
+        raise _error(source, key, "expected at least one value, got an empty list")
+    return [_number(source, key, item, **checks) for item in items]
+
+
+_ROBOT_CHECKS = {
+    "n_wheels": {"integer": True, "positive": True},
+    "wheel_distance": {"positive": True}, "half_length": {"positive": True},
+    "half_width": {"positive": True}, "wheel_radius": {"positive": True},
+    "mass": {"positive": True}, "inertia": {"positive": True}, "friction_width": {"positive": True},
+    "angle_offset": {}, "roller_angle": {},
+    "rolling_friction": {"nonnegative": True}, "wheel_inertia": {"nonnegative": True},
+    "viscous_friction": {"nonnegative": True},
+}
+
+
+def _parse_robots(source, table) -> dict[str, list]:
+    if not isinstance(table, dict):
+        raise _error(source, "[robots]", "expected a table")
+    builders = table.get("builder", "omni")
+    builders = builders if isinstance(builders, list) else [builders]
+    for name in builders:
+        if name not in BUILDER_KEYS:
+            raise _error(source, "robots.builder", f"expected one of {sorted(BUILDER_KEYS)}, got {name!r}")
+    robots = {"builder": list(dict.fromkeys(builders))}
+    for key, value in table.items():
+        if key == "builder":
+            continue
+        if key not in _ROBOT_CHECKS:
+            raise _error(source, f"robots.{key}", f"unknown key (known: builder, {', '.join(sorted(_ROBOT_CHECKS))})")
+        if not any(key in BUILDER_KEYS[b] for b in robots["builder"]):
+            raise _error(source, f"robots.{key}", f"no chosen builder ({', '.join(robots['builder'])}) takes it")
+        values = _values(source, f"robots.{key}", value, **_ROBOT_CHECKS[key])
+        if key == "n_wheels" and min(values) < 3:
+            raise _error(source, "robots.n_wheels", f"expected integers >= 3, got {values}")
+        if key == "roller_angle" and max(abs(v) for v in values) >= math.pi / 2:
+            raise _error(source, "robots.roller_angle", f"expected |δ| < π/2 rad, got {values}")
+        robots[key] = values
+    return robots
+
+
+def _parse_trajectories(source, table) -> dict:
+    if not isinstance(table, dict):
+        raise _error(source, "[trajectories]", "expected a table")
+    known = {"duration", "rate", "seed"} | set(TRAJECTORY_KEYS)
+    for key in table:
+        if key not in known:
+            raise _error(source, f"trajectories.{key}", f"unknown key (known: {', '.join(sorted(known))})")
+    out = {
+        "duration": _number(source, "trajectories.duration", table.get("duration", 10.0), positive=True),
+        "rate": _number(source, "trajectories.rate", table.get("rate", 100.0), positive=True),
+        "seed": _number(source, "trajectories.seed", table.get("seed", 0), integer=True, nonnegative=True),
+    }
+    if out["duration"] * out["rate"] < 2:
+        raise _error(source, "trajectories.duration", "expected at least 2 samples (duration × rate >= 2)")
+    total = 0
+    for kind, keys in TRAJECTORY_KEYS.items():
+        entries = table.get(kind, [])
+        entries = [entries] if isinstance(entries, dict) else entries
+        if not isinstance(entries, list):
+            raise _error(source, f"trajectories.{kind}", "expected a table or an array of tables")
+        parsed = []
+        for index, entry in enumerate(entries):
+            where = f"trajectories.{kind}[{index}]"
+            if not isinstance(entry, dict):
+                raise _error(source, where, "expected a table")
+            for key in entry:
+                if key not in keys:
+                    raise _error(source, f"{where}.{key}", f"unknown key (known: {', '.join(keys)})")
+            if "count" not in entry:
+                raise _error(source, f"{where}.count", "missing (how many trajectories)")
+            entry = dict(entry)
+            entry["count"] = _number(source, f"{where}.count", entry["count"], integer=True, positive=True)
+            if "heading" in entry and entry["heading"] not in traj.HEADINGS:
+                raise _error(source, f"{where}.heading", f"expected one of {traj.HEADINGS}, got {entry['heading']!r}")
+            for key, value in entry.items():
+                if key in ("count", "heading"):
+                    continue
+                if key == "n_terms":
+                    _number(source, f"{where}.n_terms", value, integer=True, positive=True)
+                    continue
+                items = value if isinstance(value, list) else [value]
+                for item in items:
+                    _number(source, f"{where}.{key}", item)
+            total += entry["count"]
+            parsed.append(entry)
+        out[kind] = parsed
+    if total == 0:
+        raise _error(source, "[trajectories]", "expected at least one of [[trajectories.sines]], "
+                     "[[trajectories.circles]], [[trajectories.figure_eights]] with count >= 1")
+    return out
+
+
+def load_spec(spec: str | Path | dict) -> SweepSpec:
+    """Parse and check a sweep spec from a TOML file or a dict (the same layout).
+
+    Raises:
+        SpecError: naming the key, the expected and the given value.
+    """
+    if isinstance(spec, dict):
+        source, data = "<dict>", spec
+    else:
+        source = str(spec)
+        try:
+            data = tomllib.loads(Path(spec).read_text())
+        except FileNotFoundError:
+            raise SpecError(f"sweep spec {source}: no such file") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+            raise SpecError(f"sweep spec {source}: not valid TOML ({error})") from None
+    for key in data:
+        if key not in ("robots", "trajectories", "limits", "sweep"):
+            raise _error(source, f"[{key}]", "unknown table (known: robots, trajectories, limits, sweep)")
+    robots = _parse_robots(source, data.get("robots", {}))
+    trajectories = _parse_trajectories(source, data.get("trajectories", {"sines": [{"count": 16}]}))
+    limits_table = data.get("limits", {})
+    for key in limits_table:
+        if key not in ("max_wheel_speed", "max_torque"):
+            raise _error(source, f"limits.{key}", "unknown key (known: max_torque, max_wheel_speed)")
+    limits = Limits(**{k: _number(source, f"limits.{k}", v, positive=True) for k, v in limits_table.items()})
+    sweep = data.get("sweep", {})
+    for key in sweep:
+        if key not in SWEEP_KEYS:
+            raise _error(source, f"sweep.{key}", f"unknown key (known: {', '.join(SWEEP_KEYS)})")
+    metric = sweep.get("metric", "peak_torque")
+    if metric not in METRICS:
+        raise _error(source, "sweep.metric", f"expected one of {', '.join(METRICS)}, got {metric!r}")
+    dtype = sweep.get("dtype", "float32")
+    if dtype not in ("float32", "float64"):
+        raise _error(source, "sweep.dtype", f"expected 'float32' or 'float64', got {dtype!r}")
+    feasible_only = sweep.get("feasible_only", True)
+    if not isinstance(feasible_only, bool):
+        raise _error(source, "sweep.feasible_only", f"expected true or false, got {feasible_only!r}")
+    chunk = sweep.get("chunk_robots")
+    out = SweepSpec(
+        robots=robots,
+        trajectories=trajectories,
+        limits=limits,
+        metric=metric,
+        top=_number(source, "sweep.top", sweep.get("top", 10), integer=True, positive=True),
+        feasible_only=feasible_only,
+        dtype=dtype,
+        chunk_robots=None if chunk is None else _number(source, "sweep.chunk_robots", chunk, integer=True, positive=True),
+        memory_budget=int(_number(source, "sweep.memory_budget_mb", sweep.get("memory_budget_mb", 256), positive=True) * 2**20),
+        source=source,
+    )
+    size = len(grid(out))
+    if size > MAX_ROBOTS:
+        raise _error(source, "[robots]", f"the grid has {size} layouts, more than {MAX_ROBOTS}")
+    return out
+
+
+def grid(spec: SweepSpec) -> list[dict]:
+    """Every layout of the spec's grid: a list of dicts of the parameters each builder takes."""
+    layouts = []
+    for builder in spec.robots["builder"]:
+        keys = [k for k in BUILDER_KEYS[builder] if k in spec.robots]
+        for values in itertools.product(*(spec.robots[k] for k in keys)):
+            layouts.append({"builder": builder, **dict(zip(keys, values))})
+    return layouts
+
+
+def _build(layout: dict) -> Robot:
+    p = {**DEFAULTS, **layout}
+    common = dict(inertia=p["inertia"], rolling_friction=p["rolling_friction"], wheel_inertia=p["wheel_inertia"],
+                  viscous_friction=p["viscous_friction"], friction_width=p["friction_width"])
+    if layout["builder"] == "omni":
+        robot = omni(p["n_wheels"], p["wheel_radius"], p["wheel_distance"], p["mass"],
+                     angle_offset=p["angle_offset"], **common)
+        # A roller angle δ turns the omni layout into one with skewed rollers on every wheel.
+        return robot.replace(roller_angle=np.full(robot.n_wheels, p["roller_angle"]))
+    robot = mecanum(p["half_length"], p["half_width"], p["wheel_radius"], p["mass"], **common)
+    if "roller_angle" in layout:  # the X pattern's signs with |δ| from the spec
+        return robot.replace(roller_angle=np.sign(np.asarray(robot.roller_angle)) * abs(p["roller_angle"]))
+    return robot
+
+
+def build_robots(spec: SweepSpec) -> tuple[list[dict], list[Robot]]:
+    """The layouts of the grid and their robots (builders' checks apply: SpecError naming the layout)."""
+    layouts = grid(spec)
+    robots = []
+    for layout in layouts:
+        try:
+            robots.append(_build(layout))
+        except ValueError as error:
+            raise SpecError(f"sweep spec {spec.source}: [robots] layout {layout}: {error}") from None
+    return layouts, robots
+
+
+def build_trajectories(spec: SweepSpec, dtype=None) -> tuple[list[str], traj.Trajectories]:
+    """The spec's trajectory set and a kind label per trajectory ("sines", "circles", …)."""
+    table = spec.trajectories
+    duration, dt, seed = table["duration"], 1.0 / table["rate"], table["seed"]
+    makers = {"sines": traj.sines, "circles": traj.circles, "figure_eights": traj.figure_eights}
+    sets, labels = [], []
+    for kind, maker in makers.items():
+        for index, entry in enumerate(table[kind]):
+            kwargs = {k: v for k, v in entry.items() if k != "count"}
+            try:
+                sets.append(maker(entry["count"], duration, dt, seed=seed + 1000 * index, dtype=dtype, **kwargs))
+            except (ValueError, TypeError) as error:
+                raise SpecError(f"sweep spec {spec.source}: trajectories.{kind}[{index}]: {error}") from None
+            labels += [kind] * entry["count"]
+    return labels, traj.concatenate(sets)
