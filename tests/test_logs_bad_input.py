@@ -305,3 +305,13 @@ def test_several_joint_channels_listed(tmp_path, capsys, log):
     f.close()
     assert_refused(capsys, path, r"several JointState channels: /a/joint_states \(sensor_msgs/msg/JointState, cdr, "
                                  r"5 messages\); /b/joint_states .*: name one as joint_topic in the log mapping")
+
+
+def test_cut_in_the_summary_keeps_all_data(tmp_path, good, log):
+    data = good.read_bytes()
+    path = tmp_path / "cut_summary.mcap"
+    path.write_bytes(data[:len(data) - 60])  # the footer and the end of the summary are gone
+    got = read_log(path)
+    assert any("inside the summary section after the data: all messages intact" in n for n in got.notes)
+    np.testing.assert_array_equal(got.joints.position, log.joints.position)
+    np.testing.assert_array_equal(got.pose.time, log.pose.time)

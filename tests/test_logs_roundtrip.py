@@ -334,3 +334,12 @@ def test_joints_only_log(tmp_path):
     got = read_log(write_log(tmp_path / "j.mcap", only))
     assert got.pose is None and any("no pose channel" in n for n in got.notes)
     np.testing.assert_array_equal(got.joints.position, log.joints.position)
+
+
+def test_sim_time_starting_at_zero_is_not_a_missing_stamp(tmp_path):
+    """A first stamp of exactly 0 followed by set stamps is t = 0, even when log times lag."""
+    log = make_log(start_ns=0)
+    assert log.joints.time[0] == 0.0
+    got = read_log(write_log(tmp_path / "z.mcap", log, log_time_offset=0.02))
+    np.testing.assert_array_equal(got.joints.time, log.joints.time)
+    assert not any("zero header stamp" in n for n in got.notes)

@@ -222,10 +222,10 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
     while True:
         if pos == n:
             if not footer:
-                _truncated(scan, path, n, pos, None, chunks_ok, last_ns)
+                _truncated(scan, path, n, pos, None, chunks_ok, last_ns, data_end)
             break
         if pos + 9 > n:
-            _truncated(scan, path, n, pos, None, chunks_ok, last_ns)
+            _truncated(scan, path, n, pos, None, chunks_ok, last_ns, data_end)
             break
         op = data[pos]
         length = _U64.unpack_from(data, pos + 1)[0]
@@ -250,7 +250,7 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
             head = None
             if op == OP_CHUNK and pos + 9 + _CHUNK_HEAD.size <= n:
                 head = _CHUNK_HEAD.unpack_from(data, pos + 9)[:2]
-            _truncated(scan, path, n, pos, head, chunks_ok, last_ns)
+            _truncated(scan, path, n, pos, head, chunks_ok, last_ns, data_end)
             break
         if op == OP_CHUNK:
             body = memoryview(data)[pos + 9:stop]
@@ -325,7 +325,12 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
     return scan
 
 
-def _truncated(scan: Scan, path, n: int, pos: int, head, chunks_ok: int, last_ns) -> None:
+def _truncated(scan: Scan, path, n: int, pos: int, head, chunks_ok: int, last_ns, data_end: bool = False) -> None:
+    if data_end:
+        scan.notes.append(f"{path}: file truncated at byte {n}, inside the summary section after the data: "
+                          "all messages intact")
+        scan.summary = False
+        return
     kept = (f"kept {chunks_ok} intact chunks up to log time {_fmt(last_ns)}" if last_ns is not None
             else "no intact messages before the cut")
     lost = ""

@@ -47,7 +47,9 @@ class LogMapping:
         child_frame: the body frame: selects the transform of a TFMessage channel and the
             child_frame_id of an Odometry channel (None: the only one there is).
         stamp: "header" (header stamps; a stamp of 0 means "not set", as in ROS, and
-            falls back to the log time) or "log_time" (the recorder's receive time).
+            falls back to the log time, except for a channel's first message when all later
+            stamps are set: sim time that starts at 0) or "log_time" (the recorder's
+            receive time).
         max_gap_s: s, the longest gap allowed between two samples of a stream (None: any).
             Gaps where the file lost a corrupt chunk are reported as notes instead.
         min_coverage: each stream must overlap the other for at least this fraction of the
@@ -235,6 +237,9 @@ def _finish_time(stamp_ns, log_ns, mode, path, topic, notes):
     if mode == "log_time":
         return log_ns.copy()
     zero = stamp_ns == 0
+    if zero.size > 1 and zero[0] and not zero[1:].any():
+        # Only the first stamp is 0 and the rest are set: sim time starting at t = 0.
+        zero = np.zeros_like(zero)
     if (zero & (log_ns != 0)).any():  # a stamp of 0 at log time 0 is simply t = 0
         notes.append(f"{path}: channel {topic}: {int(zero.sum())} of {len(zero)} messages have a zero header "
                      "stamp: used their log time")
