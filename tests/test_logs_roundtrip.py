@@ -343,3 +343,28 @@ def test_sim_time_starting_at_zero_is_not_a_missing_stamp(tmp_path):
     got = read_log(write_log(tmp_path / "z.mcap", log, log_time_offset=0.02))
     np.testing.assert_array_equal(got.joints.time, log.joints.time)
     assert not any("zero header stamp" in n for n in got.notes)
+
+
+def test_other_channels_are_skipped_not_decoded(tmp_path, log):
+    """Camera-sized messages on an unknown schema: their chunks are skipped via the summary's
+    chunk index and their bytes are not kept; the fit channels read as usual."""
+    good = write_log(tmp_path / "g.mcap", log)
+    with open(good, "rb") as f:
+        msgs = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()]
+    image = bytes(range(256)) * 400  # 100 kB
+    channels = [("/camera/image_raw", "sensor_msgs/msg/Image", "ros2msg", b"uint8[] data\n", "cdr",
+                 [(NS + k * 10**8, image) for k in range(30)])]
+    for kind, topic in (("joint_state", "/joint_states"), ("pose_stamped", "/pose")):
+        channels.append((topic, msgdefs.ros2_schema_name(kind), "ros2msg", msgdefs.ros2_schema_text(kind).encode(),
+                         "cdr", [(t, d) for tp, t, d in msgs if tp == topic]))
+    # one mixed chunk: the camera's last message shares it with the first joint states
+    channels[0][5].append((NS + 31 * 10**8, image))
+    path = tmp_path / "camera.mcap"
+    raw_file(path, channels)
+    assert_same(read_log(path), log)
+    kept = scan_path(path, keep=lambda topic, schema: schema != "sensor_msgs/msg/Image")
+    assert kept.chunks_skipped >= 2
+    held = {id(p.buffer): p.buffer.nbytes for ch in kept.channels.values() for p in ch.pieces}
+    assert sum(held.values()) < len(image)  # the image bytes were not kept
+    full = scan_path(path)
+    assert {ch.topic: ch.count for ch in full.channels.values()}["/camera/image_raw"] == 31

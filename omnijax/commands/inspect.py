@@ -21,7 +21,7 @@ import numpy as np
 from omnijax.errors import InputError, LogError
 from omnijax.logs import msgdefs
 from omnijax.logs.mcapfile import scan_path
-from omnijax.logs.reader import LogMapping, read_log
+from omnijax.logs.reader import LogMapping, read_scan
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     rows = _channel_rows(scan, mapping.max_gap_s, summary)
     error, fit, notes = None, None, list(scan.notes)
     try:
-        log = read_log(path, mapping)
+        log = read_scan(scan, mapping)
     except InputError as exc:
         error = str(exc)
     else:

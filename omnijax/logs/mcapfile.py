@@ -12,6 +12,8 @@ and log times of its messages, for the columnar decoders in :mod:`omnijax.logs.d
 from __future__ import annotations
 
 import dataclasses
+import mmap
+import os
 import re
 import struct
 import zlib
@@ -84,6 +86,7 @@ class Scan:
         files: the MCAP files read, in order.
         profiles: the header profile of each file.
         summary: whether every file had an intact summary section.
+        chunks_skipped: chunks not decompressed because they hold no kept channel.
     """
 
     path: str
@@ -93,6 +96,7 @@ class Scan:
     files: list
     profiles: list
     summary: bool
+    chunks_skipped: int = 0
 
 
 def _gather(buffer: np.ndarray, positions: np.ndarray, width: int, dtype: str) -> np.ndarray:
@@ -117,40 +121,68 @@ def _read_with(cls, body) -> object:
     return cls.read(ReadDataStream(BytesIO(bytes(body))))
 
 
-def _summary_chunk_offsets(data: bytes) -> list[int]:
-    """Offsets of the chunks listed in an intact summary section ([] if none)."""
+@dataclasses.dataclass
+class _SummaryIndex:
+    chunk_offsets: list      # sorted chunk start offsets
+    chunk_channels: dict     # chunk start offset -> set of channel ids with messages in it
+    channels: dict           # id -> Channel
+    schemas: dict            # id -> Schema
+
+
+def _summary_index(data) -> _SummaryIndex | None:
+    """The chunk index, channels and schemas of an intact summary section (None without one)."""
     n = len(data)
     foot = n - 8 - 29
-    if n < 8 + 8 + 29 or data[-8:] != MAGIC or data[foot] != OP_FOOTER:
-        return []
+    if n < 8 + 8 + 29 or data[n - 8:n] != MAGIC or data[foot] != OP_FOOTER:
+        return None
     summary_start = _U64.unpack_from(data, foot + 9)[0]
     if not 8 < summary_start < foot:
-        return []
-    offsets, pos = [], summary_start
+        return None
+    index = _SummaryIndex([], {}, {}, {})
+    pos = summary_start
     try:
         while pos + 9 <= foot:
             op = data[pos]
             length = _U64.unpack_from(data, pos + 1)[0]
+            body = data[pos + 9:pos + 9 + length]
             if op == OP_CHUNK_INDEX:
-                offsets.append(_read_with(ChunkIndex, data[pos + 9:pos + 9 + length]).chunk_start_offset)
+                ci = _read_with(ChunkIndex, body)
+                index.chunk_offsets.append(ci.chunk_start_offset)
+                index.chunk_channels[ci.chunk_start_offset] = set(ci.message_index_offsets)
+            elif op == OP_CHANNEL:
+                c = _read_with(Channel, body)
+                index.channels[c.id] = c
+            elif op == OP_SCHEMA:
+                sc = _read_with(Schema, body)
+                index.schemas[sc.id] = sc
             pos += 9 + length
     except Exception:  # a damaged summary: use what was read
         pass
-    return sorted(offsets)
+    index.chunk_offsets.sort()
+    return index
 
 
 def _fmt(ns) -> str:
     return f"{ns / _NS:.3f} s"
 
 
-def scan_file(path, *, scan: Scan | None = None) -> Scan:
+def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
     """Scan one MCAP file (adding to ``scan`` when given, for a bag's files).
+
+    Arguments:
+        path: the .mcap file (memory-mapped, not read into memory).
+        scan: a Scan to add to (a bag's earlier files).
+        keep: None (every channel's messages) or a predicate ``keep(topic, schema_name)``:
+            other channels' messages are dropped, and chunks that an intact summary says
+            hold none of the kept channels are not even decompressed (camera topics).
 
     Raises LogError for a file that is empty or not MCAP; damage inside becomes notes.
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as fh:
+            n = os.fstat(fh.fileno()).st_size
+            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if n else b""
     except FileNotFoundError:
         raise LogError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -158,7 +190,6 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
     if scan is None:
         scan = Scan(str(path), {}, [], [], [], [], True)
     scan.files.append(str(path))
-    n = len(data)
     if n == 0:
         raise LogError(f"{path}: empty file (0 bytes), not an MCAP log")
     if data[:8] != MAGIC:
@@ -177,6 +208,17 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
     data_end = False
     footer = False
     resync = None
+    index = _summary_index(data) if keep is not None else None
+    if index is not None:
+        channels.update(index.channels)
+        schemas.update(index.schemas)
+
+    def wanted(cid: int) -> bool:
+        c = channels.get(cid)
+        if keep is None or c is None:
+            return True
+        sc = schemas.get(c.schema_id)
+        return bool(keep(c.topic, sc.name if sc else ""))
 
     def add_messages(buffer: np.ndarray, record_starts: list[int]) -> None:
         nonlocal last_ns
@@ -188,9 +230,21 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
         log_times = _gather(buffer, p + 15, 8, "<u8").astype(np.int64)
         starts, sizes = p + 31, lengths - 22
         last_ns = int(log_times.max()) if last_ns is None else max(last_ns, int(log_times.max()))
-        for cid in np.unique(channel_ids):
+        ids = [int(c) for c in np.unique(channel_ids) if wanted(int(c))]
+        if not ids:
+            return
+        kept = np.isin(channel_ids, ids)
+        if kept.any() and sizes[kept].sum() < buffer.shape[0] // 2 and buffer is not file_view:
+            # Mostly other channels' bytes (images): copy the kept payloads out, free the rest.
+            view = memoryview(buffer)
+            idx = np.flatnonzero(kept)
+            blob = b"".join(view[int(a):int(a) + int(b)] for a, b in zip(starts[idx], sizes[idx]))
+            buffer = np.frombuffer(blob, np.uint8)
+            starts = starts.copy()
+            starts[idx] = np.concatenate([[0], np.cumsum(sizes[idx])[:-1]])
+        for cid in ids:
             m = channel_ids == cid
-            per_channel.setdefault(int(cid), []).append(Piece(buffer, starts[m], sizes[m], log_times[m]))
+            per_channel.setdefault(cid, []).append(Piece(buffer, starts[m], sizes[m], log_times[m]))
 
     def walk_chunk(raw: bytes) -> list[int]:
         starts, pos, end = [], 0, len(raw)
@@ -234,7 +288,8 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
         if bad_framing:
             # Damaged record header: jump to the next chunk an intact summary lists.
             if resync is None:
-                resync = _summary_chunk_offsets(data)
+                summary = index if index is not None else _summary_index(data)
+                resync = summary.chunk_offsets if summary is not None else []
             nxt = next((o for o in resync if o > pos), None)
             scan.notes.append(f"{path}: damaged record at byte {pos} (opcode {op:#x}, length {length}): "
                               + (f"skipped to the next indexed chunk at byte {nxt}" if nxt else
@@ -252,6 +307,11 @@ def scan_file(path, *, scan: Scan | None = None) -> Scan:
                 head = _CHUNK_HEAD.unpack_from(data, pos + 9)[:2]
             _truncated(scan, path, n, pos, head, chunks_ok, last_ns, data_end)
             break
+        if op == OP_CHUNK and index is not None and pos in index.chunk_channels and not any(
+                wanted(c) for c in index.chunk_channels[pos]):
+            scan.chunks_skipped += 1  # none of the kept channels: not decompressed
+            pos = stop
+            continue
         if op == OP_CHUNK:
             body = memoryview(data)[pos + 9:stop]
             t0, t1, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
@@ -371,8 +431,8 @@ def bag_files(directory: Path) -> list[Path]:
     return sorted(directory.glob("*.mcap"), key=split_index)
 
 
-def scan_path(path) -> Scan:
-    """Scan an MCAP file or a rosbag2 bag directory (its split files as one log)."""
+def scan_path(path, keep=None) -> Scan:
+    """Scan an MCAP file or a rosbag2 bag directory (its split files as one log); keep as :func:`scan_file`."""
     path = Path(path)
     if path.is_dir():
         files = bag_files(path)
@@ -380,6 +440,6 @@ def scan_path(path) -> Scan:
             raise LogError(f"{path}: a directory without .mcap files (not a rosbag2 MCAP bag)")
         scan = Scan(str(path), {}, [], [], [], [], True)
         for f in files:
-            scan_file(f, scan=scan)
+            scan_file(f, scan=scan, keep=keep)
         return scan
-    return scan_file(path)
+    return scan_file(path, keep=keep)

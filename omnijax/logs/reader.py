@@ -393,7 +393,18 @@ def read_log(path, mapping=None, **options) -> Log:
         SpecError: an unknown or bad mapping key.
     """
     mapping = _mapping(mapping, options)
-    scan = scan_path(path)
+    named = {mapping.joint_topic, mapping.pose_topic} - {None}
+
+    def keep(topic: str, schema_name: str) -> bool:
+        # Only channels a fit could use are decoded; images and the like are skipped.
+        return topic in named or msgdefs.kind_of(schema_name) is not None
+
+    return read_scan(scan_path(path, keep=keep), mapping)
+
+
+def read_scan(scan: Scan, mapping: LogMapping) -> Log:
+    """:func:`read_log` on an already scanned log (``omnijax inspect`` scans once for both)."""
+    path = scan.path
     notes = list(scan.notes)
     if mapping.strict and scan.notes:
         raise LogError(scan.notes[0] + " (strict: damaged files are refused)")
@@ -401,6 +412,9 @@ def read_log(path, mapping=None, **options) -> Log:
         raise LogError(f"{path}: no intact messages in the log" + _damage(scan))
     sel = select(scan, mapping)
     notes.extend(sel.notes)
+    if sel.joint is None and sel.pose is None:
+        listing = "; ".join(_describe(ch) for ch in scan.channels.values())
+        raise LogError(f"{path}: no JointState, PoseStamped, Odometry or TFMessage channel (channels: {listing})")
     joints = _joints(scan, sel, mapping, notes) if sel.joint is not None else None
     pose = _pose(scan, sel, mapping, notes) if sel.pose is not None else None
     if joints is not None and pose is not None and mapping.min_coverage is not None:
