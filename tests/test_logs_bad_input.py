@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import re
 
 import numpy as np
@@ -315,3 +316,25 @@ def test_cut_in_the_summary_keeps_all_data(tmp_path, good, log):
     assert any("inside the summary section after the data: all messages intact" in n for n in got.notes)
     np.testing.assert_array_equal(got.joints.position, log.joints.position)
     np.testing.assert_array_equal(got.pose.time, log.pose.time)
+
+
+def test_json_garbage_and_missing_fields(tmp_path, capsys):
+    schema = msgdefs.json_schema_text("joint_state").encode()
+    path = tmp_path / "garbage.mcap"
+    raw_file(path, [("/joint_states", "sensor_msgs/msg/JointState", "jsonschema", schema, "json",
+                     [(NS, b'{"header": {"stamp": {"sec": 1, "nanosec": 0}'), (NS + 1, b"{}")])])
+    assert_refused(capsys, path, r"garbage.mcap: channel /joint_states \(sensor_msgs/msg/JointState\) at log time "
+                                 r"1.000 s: undecodable message \(JSONDecodeError")
+    path = tmp_path / "fields.mcap"
+    raw_file(path, [("/joint_states", "sensor_msgs/msg/JointState", "jsonschema", schema, "json",
+                     [(NS, json.dumps({"header": {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": ""},
+                                       "names": ["a"], "position": [1.0]}).encode())])])
+    assert_refused(capsys, path, r"fields.mcap: channel /joint_states \(sensor_msgs/msg/JointState\) at log time "
+                                 r"1.000 s: message lacks the fields of sensor_msgs/msg/JointState \(KeyError: 'name'\)")
+
+
+def test_no_usable_channel(tmp_path, capsys):
+    path = tmp_path / "camera.mcap"
+    raw_file(path, [("/camera", "sensor_msgs/msg/Image", "ros2msg", b"uint8[] data\n", "cdr", [(NS, b"\0\1\0\0")])])
+    assert_refused(capsys, path, r"camera.mcap: no JointState, PoseStamped, Odometry or TFMessage channel "
+                                 r"\(channels: /camera \(sensor_msgs/msg/Image, cdr\)\)")

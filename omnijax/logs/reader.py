@@ -408,12 +408,13 @@ def read_scan(scan: Scan, mapping: LogMapping) -> Log:
     notes = list(scan.notes)
     if mapping.strict and scan.notes:
         raise LogError(scan.notes[0] + " (strict: damaged files are refused)")
-    if not any(ch.count for ch in scan.channels.values()):
+    if scan.notes and not any(ch.count for ch in scan.channels.values()):
         raise LogError(f"{path}: no intact messages in the log" + _damage(scan))
     sel = select(scan, mapping)
     notes.extend(sel.notes)
     if sel.joint is None and sel.pose is None:
-        listing = "; ".join(_describe(ch) for ch in scan.channels.values())
+        listing = "; ".join(f"{ch.topic} ({ch.schema_name or 'no schema'}, {ch.message_encoding})"
+                            for ch in scan.channels.values()) or "none"
         raise LogError(f"{path}: no JointState, PoseStamped, Odometry or TFMessage channel (channels: {listing})")
     joints = _joints(scan, sel, mapping, notes) if sel.joint is not None else None
     pose = _pose(scan, sel, mapping, notes) if sel.pose is not None else None
