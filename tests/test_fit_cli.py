@@ -323,13 +323,19 @@ def test_spec_search_order(tmp_path):
     log.write_bytes(b"")
     with pytest.raises(Exception, match="no fit spec"):
         fit_command.find_spec(log, cwd=tmp_path)
+    simulation = log.with_suffix(".toml")
+    simulation.write_text("[drive]\namplitude_m = 0.5\n")  # how data/ keeps a sample's simulation spec
+    with pytest.raises(Exception, match="no fit spec"):
+        fit_command.find_spec(log, cwd=tmp_path)
+    simulation.write_text("[method]\nmax_iterations = 3\n")
+    assert fit_command.find_spec(log, cwd=tmp_path) == simulation
+    beside = tmp_path / "data" / "robot7.fit.toml"
+    beside.write_text("")
+    assert fit_command.find_spec(log, cwd=tmp_path) == beside
     in_fitting = tmp_path / "fitting" / "robot7.toml"
     in_fitting.parent.mkdir()
     in_fitting.write_text("")
     assert fit_command.find_spec(log, cwd=tmp_path / "elsewhere") == in_fitting
-    beside = log.with_suffix(".toml")
-    beside.write_text("")
-    assert fit_command.find_spec(log, cwd=tmp_path) == beside
 
 
 def test_default_sample_found_from_any_directory(tmp_path):

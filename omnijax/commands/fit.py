@@ -12,10 +12,11 @@ Where things are found:
 - With no LOG, the sample ``data/omni3.mcap`` and ``fitting/omni3.toml`` are looked for first
   under the current directory, then under the source checkout omnijax is installed from (the
   folder above the ``omnijax`` package), so ``omnijax fit`` works from anywhere in a clone.
-- With a LOG and no ``--spec``, the first of these that exists is used: ``<stem>.toml`` beside
-  the log, ``fitting/<stem>.toml`` beside the log or in its parent folder (the layout of
-  ``data/`` and ``fitting/``), ``./fitting/<stem>.toml``, and the checkout's
-  ``fitting/<stem>.toml``; else an error says where it looked.
+- With a LOG and no ``--spec``, the first of these that exists is used: ``fitting/<stem>.toml``
+  in the log's parent folder (the layout of ``data/`` and ``fitting/``) or beside the log,
+  ``./fitting/<stem>.toml``, the checkout's ``fitting/<stem>.toml``, then ``<stem>.fit.toml``
+  or ``<stem>.toml`` beside the log (not a simulation spec: ``data/`` keeps those there);
+  else an error says where it looked. The spec used is named on stderr.
 
 Output: progress on stderr (one updating line on a terminal, else a line per stage), the
 reader's notes on stderr, the estimates table with warnings on stdout (``--json``: the report
@@ -88,16 +89,23 @@ def _stem(log: Path) -> str:
 
 
 def spec_candidates(log: Path, cwd: Path | None = None) -> list[Path]:
-    """Where a spec for ``log`` is looked for when none is given, in order."""
+    """Where a spec for ``log`` is looked for when none is given, in order.
+
+    ``fitting/<stem>.toml`` comes first (in the log's parent folder, as for ``data/x.mcap`` and
+    ``fitting/x.toml``; beside the log; in ``cwd``; in the source checkout), then a spec beside the
+    log: ``<stem>.fit.toml``, then ``<stem>.toml``. The fitting/ folder wins because ``data/``
+    keeps the *simulation* spec of each sample log as ``<stem>.toml`` beside it.
+    """
     cwd = Path.cwd() if cwd is None else Path(cwd)
     stem = _stem(log)
     here = log.parent
     paths = [
-        here / f"{stem}.toml",
-        here / "fitting" / f"{stem}.toml",
         here.parent / "fitting" / f"{stem}.toml",
+        here / "fitting" / f"{stem}.toml",
         cwd / "fitting" / f"{stem}.toml",
         checkout_root() / "fitting" / f"{stem}.toml",
+        here / f"{stem}.fit.toml",
+        here / f"{stem}.toml",
     ]
     unique: dict[str, Path] = {}
     for p in paths:
@@ -105,16 +113,34 @@ def spec_candidates(log: Path, cwd: Path | None = None) -> list[Path]:
     return list(unique.values())
 
 
+# Tables of an ``omnijax simulate`` spec that a fit spec never has: such a file beside a log
+# made it, and is not the spec to fit it with.
+_SIMULATION_TABLES = ("drive", "rates", "controller", "clock", "dropouts")
+
+
+def _is_simulation_spec(path: Path) -> bool:
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            table = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError):
+        return False  # let the spec reader say what is wrong with it
+    return any(key in table for key in _SIMULATION_TABLES)
+
+
 def find_spec(log: Path, cwd: Path | None = None) -> Path:
     """The spec for ``log``: the first of :func:`spec_candidates` that exists, else an error."""
     candidates = spec_candidates(log, cwd)
-    for p in candidates:
-        if p.is_file():
-            return p
     stem = _stem(log)
+    plain_beside = log.parent / f"{stem}.toml"
+    for p in candidates:
+        if not p.is_file() or (p == plain_beside and _is_simulation_spec(p)):
+            continue
+        return p
     raise SpecError(
-        f"no fit spec for {log}: looked for {stem}.toml beside it and fitting/{stem}.toml "
-        f"({', '.join(str(p) for p in candidates[1:])}); pass --spec SPEC.toml"
+        f"no fit spec for {log}: looked for fitting/{stem}.toml and {stem}.fit.toml or {stem}.toml "
+        f"beside it ({', '.join(str(p) for p in candidates)}); pass --spec SPEC.toml"
     )
 
 
@@ -231,6 +257,23 @@ class Progress:
 # The command
 # ---------------------------------------------------------------------------------------------
 
+def _preload_matplotlib():
+    """Import matplotlib's Agg canvas in a thread while the fit runs (it costs ~0.6 s, the fit's
+    compilation and linear algebra release the GIL); a failure here is left to the real import."""
+    import threading
+
+    def load():
+        try:
+            import matplotlib.backends.backend_agg  # noqa: F401
+            import matplotlib.figure  # noqa: F401
+        except Exception:  # pragma: no cover - write_plots imports again and reports it
+            pass
+
+    thread = threading.Thread(target=load, name="omnijax-preload-matplotlib", daemon=True)
+    thread.start()
+    return thread
+
+
 def _say(text: str, stream=None) -> None:
     stream = sys.stderr if stream is None else stream
     stream.write(text + "\n")
@@ -274,7 +317,9 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
     truth_path = _resolve_truth(getattr(spec, "truth", None), spec_path)
     truth = reporting.load_truth(truth_path) if truth_path is not None else None
 
+    preload = _preload_matplotlib() if plots else None
     t = time.perf_counter()
+    progress.stage("preparing the data and compiling the model")
     result = fit(log, spec, progress=progress)
     timings["fit_total_s"] = time.perf_counter() - t
 
@@ -282,6 +327,8 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
     progress.stage("writing plots")
     written = []
     if plots:
+        if preload is not None:
+            preload.join()
         from omnijax.identify.plots import write_plots
 
         names = getattr(log.joints, "names", None) if log.joints is not None else None
@@ -342,7 +389,10 @@ def run(args: argparse.Namespace) -> int:
     status = 0
     for log, spec in jobs:
         try:
-            spec = find_spec(log) if spec is None else spec
+            if spec is None:
+                spec = find_spec(log)
+                if not args.quiet:
+                    _say(f"omnijax fit: using the fit spec {spec} for {log}")
             if args.out is None:
                 out = DEFAULT_OUT / _stem(log)
             else:

@@ -17,7 +17,7 @@ import numpy as np
 
 __all__ = ["MAX_POINTS", "write_plots", "plot_series", "plot_residuals", "plot_validation", "plot_correlation"]
 
-MAX_POINTS = 6000  # per curve; a 12-inch figure at 150 dpi is 1800 px wide, so 3 samples/px
+MAX_POINTS = 2500  # per whole-log curve: its panel is ~900 px wide, so ~3 samples per pixel
 DPI = 110
 PLOT_FILES = ("wheel_speeds.png", "torques.png", "residuals.png", "validation.png", "correlation.png")
 ZOOM_S = 10.0  # s of the log drawn at full rate beside the whole-log panel
@@ -43,7 +43,9 @@ def _stride(n: int) -> int:
 
 
 def plot_series(path, time, measured, model, *, quantity: str, unit: str, names=None) -> Path | None:
-    """Measured vs model over time, one panel per wheel; None (nothing written) if there is no data.
+    """Measured vs model over time per wheel: the residual over the whole log, both signals over a zoom.
+
+    Returns None (nothing written) if there is no data.
 
     Arguments:
         path: PNG file to write.
@@ -73,19 +75,21 @@ def plot_series(path, time, measured, model, *, quantity: str, unit: str, names=
         ax, az = axes[i]
         resid = measured[:, i] - model[:, i]
         rms = float(np.sqrt(np.nanmean(resid**2))) if np.isfinite(resid).any() else float("nan")
-        for a, sl in ((ax, slice(None, None, k)), (az, zoom)):
-            a.plot(time[sl], measured[sl, i], lw=0.6, color="0.45", label="measured")
-            a.plot(time[sl], model[sl, i], lw=0.9, color="tab:orange", label="model")
+        ax.plot(time[::k], resid[::k], lw=0.5, color="tab:blue")
+        ax.axhline(0.0, color="k", lw=0.6)
+        az.plot(time[zoom], measured[zoom, i], lw=0.7, color="0.4", label="measured")
+        az.plot(time[zoom], model[zoom, i], lw=1.0, color="tab:orange", label="model")
+        for a in (ax, az):
             a.grid(alpha=0.3)
         label = names[i] if names is not None and i < len(names) else f"wheel {i}"
         ax.set_ylabel(f"{unit}")
-        ax.set_title(f"{label}: residual rms {rms:.3g} {unit}", fontsize=9, loc="left")
-    axes[0, 0].legend(loc="upper right", fontsize=8, ncols=2)
-    axes[0, 1].set_title(f"zoom: {ZOOM_S:g} s, every sample", fontsize=9, loc="left")
+        ax.set_title(f"{label}: measured − model, rms {rms:.3g} {unit}", fontsize=9, loc="left")
+    axes[0, 1].legend(loc="upper right", fontsize=7, ncols=2)
+    axes[0, 1].set_title(f"measured and model, {ZOOM_S:g} s, every sample", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("time [s]")
     axes[-1, 1].set_xlabel("time [s]")
-    step = f" (every {k}th sample drawn on the left)" if k > 1 else ""
-    fig.suptitle(f"{quantity}: measured vs fitted model{step}", fontsize=11)
+    step = f" (left: every {k}th sample)" if k > 1 else ""
+    fig.suptitle(f"{quantity}: the fitted model against the log{step}", fontsize=11)
     fig.savefig(path)
     return Path(path)
 
@@ -100,7 +104,8 @@ def plot_residuals(path, residuals: dict, streams=()) -> Path | None:
     Arguments:
         path: PNG file to write.
         residuals: {stream: (K,) residuals divided by the noise σ the fit weighted them with}
-            (dimensionless), so the assumed noise is the standard normal N(0, 1).
+            (dimensionless): the spec's noise where it gives one, else the estimated noise; that
+            noise is then the standard normal N(0, 1) drawn over the histogram.
         streams: the result's StreamResidual records; where a stream's noise was assumed and also
             estimated, the density at the estimated noise (σ = estimate / assumed) is drawn too.
     """
@@ -109,17 +114,20 @@ def plot_residuals(path, residuals: dict, streams=()) -> Path | None:
         return None
     info = {s.name: s for s in streams}
     n = len(residuals)
-    cols = min(n, 3)
+    cols = 2 if n in (2, 4) else min(n, 3)
     rows = math.ceil(n / cols)
     fig = _figure(4.0 * cols, 3.0 * rows + 0.5, left=0.5, hspace=0.6)
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     grid = np.linspace(-HIST_RANGE, HIST_RANGE, 400)
     for ax, (name, r) in zip(axes, residuals.items()):
         r = r[np.isfinite(r)]
-        ax.hist(np.clip(r, -HIST_RANGE, HIST_RANGE), bins=HIST_BINS, range=(-HIST_RANGE, HIST_RANGE),
-                density=True, color="tab:blue", alpha=0.55, label=f"residuals ({r.size})")
-        ax.plot(grid, _normal_density(grid, 1.0), color="k", lw=1.2, label="assumed noise N(0, 1)")
+        # np.histogram + one stairs artist: ax.hist draws a patch per bin, several times slower.
+        counts, edges = np.histogram(np.clip(r, -HIST_RANGE, HIST_RANGE), bins=HIST_BINS,
+                                     range=(-HIST_RANGE, HIST_RANGE), density=True)
+        ax.stairs(counts, edges, fill=True, color="tab:blue", alpha=0.55, label=f"residuals ({r.size})")
         s = info.get(name)
+        how = "estimated" if s is None or s.noise_assumed is None else "assumed"
+        ax.plot(grid, _normal_density(grid, 1.0), color="k", lw=1.2, label=f"N(0, 1): the {how} noise")
         if s is not None and s.noise_assumed and s.noise_estimate and math.isfinite(s.noise_estimate):
             ratio = float(s.noise_estimate) / float(s.noise_assumed)
             if abs(ratio - 1.0) > 1e-3:
@@ -127,7 +135,7 @@ def plot_residuals(path, residuals: dict, streams=()) -> Path | None:
                         label=f"estimated noise (×{ratio:.2f})")
         std = float(np.std(r)) if r.size else float("nan")
         ax.set_title(f"{name}: std {std:.2f}", fontsize=9, loc="left")
-        ax.set_xlabel("residual / assumed σ")
+        ax.set_xlabel("residual / σ of its weight")
         ax.legend(fontsize=7, loc="upper right")
         ax.grid(alpha=0.3)
     for ax in axes[n:]:

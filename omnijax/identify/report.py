@@ -98,7 +98,13 @@ def load_truth(path) -> dict[str, float]:
         got = type(body).__name__ if not isinstance(body, dict) else "keys " + ", ".join(sorted(body)[:8])
         raise InputError(f"truth file {path}: expected an object with a \"parameters\" (or \"robot\") "
                          f"object, got {got}")
-    return flatten_parameters(table)
+    flat = flatten_parameters(table)
+    # synthetic's truth.json keeps the clock offset apart: joint clock minus pose clock, the
+    # sign of the fit's time_offset (omnijax.identify.residuals, omnijax.signals.resample).
+    offset = body.get("clock_offset_s")
+    if "time_offset" not in flat and isinstance(offset, (int, float)) and not isinstance(offset, bool):
+        flat["time_offset"] = float(offset)
+    return flat
 
 
 def _lookup(truth: Mapping[str, float], name: str) -> float | None:
@@ -172,6 +178,12 @@ def format_value(value: float, standard_error: float | None = None) -> tuple[str
     return (f"{value:.{decimals}f}", f"{se:.{decimals}f}")
 
 
+def _plain(value: float, like: float) -> str:
+    """``value`` without an error, in scientific form where ``like`` (the estimate) prints that way."""
+    sci = like != 0 and not (SCI_LOW <= abs(like) < SCI_HIGH)
+    return f"{value:.4e}" if sci else f"{value:.6g}"
+
+
 def _status(p) -> str:
     if not p.free:
         return "fixed"
@@ -221,7 +233,8 @@ def format_table(result, truth: Mapping[str, float] | None = None) -> str:
             if t is None:
                 row += ["", "", ""]
             else:
-                row.append(format_value(t)[0])
+                # The truth rounded like the estimate, so the two columns read alike.
+                row.append(format_value(t, se if se else None)[0] if se else _plain(t, p.value))
                 if p.free and not p.identifiable:
                     row += ["", ""]
                 else:
