@@ -268,7 +268,7 @@ def test_stamps_backwards_or_repeating(tmp_path, capsys, step_ns, words):
     for k in range(30):
         stamp += step_ns if k == 12 else 10_000_000
         log_ns = NS + k * 10_000_000 + 500_000  # the recorder's clock keeps going forward
-        f.write("/joint_states", "joint_state", joint_msg(stamp, NAMES, range(4), range(4)), log_ns)
+        f.write("/joint_states", "joint_state", joint_msg(stamp, NAMES, [k] * 4, range(4)), log_ns)
     f.close()
     expected_at = NS + 11 * 10_000_000 + 10_000_000 + step_ns
     assert_refused(capsys, path, rf"order.mcap: channel /joint_states: stamps {words} at {expected_at / 1e9:.3f} s "
@@ -338,3 +338,17 @@ def test_no_usable_channel(tmp_path, capsys):
     raw_file(path, [("/camera", "sensor_msgs/msg/Image", "ros2msg", b"uint8[] data\n", "cdr", [(NS, b"\0\1\0\0")])])
     assert_refused(capsys, path, r"camera.mcap: no JointState, PoseStamped, Odometry or TFMessage channel "
                                  r"\(channels: /camera \(sensor_msgs/msg/Image, cdr\)\)")
+
+
+def test_exact_duplicates_are_dropped_with_a_note(tmp_path, log):
+    """A message recorded twice (same stamp, same values) is not an error: one copy is kept."""
+    path = tmp_path / "dup.mcap"
+    f = Ros2File(path)
+    for k in range(30):
+        ns = NS + k * 10_000_000
+        for _ in range(2 if k == 7 else 1):
+            f.write("/joint_states", "joint_state", joint_msg(ns, NAMES, [k] * 4, [0.5] * 4), ns)
+    f.close()
+    got = read_log(path)
+    np.testing.assert_array_equal(got.joints.position[:, 0], np.arange(30))
+    assert any("dropped 1 duplicate messages (same stamp and values), the first at 1.070 s" in n for n in got.notes)

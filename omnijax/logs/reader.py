@@ -247,6 +247,23 @@ def _finish_time(stamp_ns, log_ns, mode, path, topic, notes):
     return stamp_ns
 
 
+def _drop_duplicates(t_ns, log_ns, arrays, path, topic, notes):
+    """Drop messages that repeat the previous one exactly (same stamp, same values: recorded
+    twice); a repeated stamp with other values is left for :func:`_check_times` to refuse."""
+    if t_ns.size < 2:
+        return t_ns, log_ns, arrays
+    same = t_ns[1:] == t_ns[:-1]
+    for a in arrays:
+        flat = a.reshape(len(a), -1)
+        same &= ((flat[1:] == flat[:-1]) | (np.isnan(flat[1:]) & np.isnan(flat[:-1]))).all(axis=1)
+    if not same.any():
+        return t_ns, log_ns, arrays
+    keep = np.r_[True, ~same]
+    notes.append(f"{path}: channel {topic}: dropped {int(same.sum())} duplicate messages (same stamp and values), "
+                 f"the first at {_t(t_ns[1:][same][0])}")
+    return t_ns[keep], log_ns[keep], [a[keep] for a in arrays]
+
+
 def _check_times(t_ns, log_ns, path, topic, mapping, lost, notes):
     d = np.diff(t_ns)
     bad = np.flatnonzero(d <= 0)
@@ -324,6 +341,7 @@ def _joints(scan, sel, mapping, notes):
     order = np.argsort(log_ns, kind="stable")
     stamp, log_ns, pos, vel, eff = stamp[order], log_ns[order], pos[order], vel[order], eff[order]
     t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
+    t_ns, log_ns, (pos, vel, eff) = _drop_duplicates(t_ns, log_ns, [pos, vel, eff], path, ch.topic, notes)
     _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
     return t_ns, pos, vel, eff, tuple(target), ch.topic
 
@@ -361,6 +379,7 @@ def _pose(scan, sel, mapping, notes):
         raise LogError(f"{path}: channel {ch.topic} at stamp {_t(stamp[r])}: orientation {quat[r].tolist()} is not "
                        f"a unit quaternion (norm {norm[r]:.6g})")
     t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
+    t_ns, log_ns, (xyz, quat) = _drop_duplicates(t_ns, log_ns, [xyz, quat], path, ch.topic, notes)
     _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
     qx, qy, qz, qw = quat.T
     yaw = np.unwrap(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
