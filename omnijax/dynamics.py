@@ -24,7 +24,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from omnijax.frames import rotate, world_to_body
+from omnijax._ops import columns_times, components, per_robot, rows_times
+from omnijax.frames import rotate, rotate_components, world_to_body
 from omnijax.kinematics import wheel_jacobian
 from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry, wrench_matrix
 
@@ -99,10 +100,11 @@ def wheel_wrench(robot: Robot, torques, wheel_speeds, wheel_accelerations) -> ja
         wheel_accelerations: (..., N) rad/s².
     """
     _, effective_radius, _ = effective_geometry(robot)
+    effective_radius, matrix = per_robot(effective_radius, wrench_matrix(robot))
     ground = (
         torques - wheel_friction(robot, wheel_speeds) - robot.wheel_inertia * wheel_accelerations
     ) / effective_radius
-    return jnp.einsum("...n,jn->...j", ground, wrench_matrix(robot))
+    return columns_times(matrix, ground)
 
 
 def wheel_torques_body(robot: Robot, twist, twist_rate) -> jax.Array:
@@ -112,13 +114,24 @@ def wheel_torques_body(robot: Robot, twist, twist_rate) -> jax.Array:
         twist: (..., 3) body twist ν [m/s, m/s, rad/s].
         twist_rate: (..., 3) its time derivative ν̇ [m/s², m/s², rad/s²] (in body axes).
     """
+    vx, vy, w = components(twist)
+    ax, ay, alpha = components(twist_rate)
+    inertial = (ax - w * vy, ay + w * vx, alpha)  # ν̇ + ω × ν
+    return _torques(robot, (vx, vy, w), (ax, ay, alpha), inertial)
+
+
+def _torques(robot: Robot, twist, twist_rate, inertial) -> jax.Array:
+    """Inverse dynamics on component tuples: twist ν, its rate ν̇ and ν̇ + ω × ν."""
     _, effective_radius, _ = effective_geometry(robot)
-    jacobian = wheel_jacobian(robot)
-    inertial = twist_rate + coriolis(twist)
-    wrench = inertial * jnp.stack([robot.mass, robot.mass, robot.inertia])
-    forces = jnp.einsum("...j,nj->...n", wrench, force_distribution(robot))
-    speeds = jnp.einsum("...j,nj->...n", twist, jacobian)
-    accelerations = jnp.einsum("...j,nj->...n", twist_rate, jacobian)
+    # B commutes into the (N, 3) distribution matrix: A_b⁺ B (ν̇ + ω × ν)
+    effective_radius, jacobian, distribution = per_robot(
+        effective_radius,
+        wheel_jacobian(robot),
+        force_distribution(robot) * jnp.stack([robot.mass, robot.mass, robot.inertia]),
+    )
+    forces = rows_times(distribution, inertial)
+    speeds = rows_times(jacobian, twist)
+    accelerations = rows_times(jacobian, twist_rate)
     return (
         effective_radius * forces
         + wheel_friction(robot, speeds)
@@ -144,20 +157,25 @@ def wheel_torques(robot: Robot, pose, pose_rate, pose_accel) -> jax.Array:
     >>> wheel_torques(robot, jnp.zeros(3), jnp.zeros(3), jnp.array([0.0, 0.0, 3.0])).round(6)
     Array([0.05, 0.05, 0.05], dtype=float32)
     """
-    twist = world_to_body(pose, pose_rate)
-    inertial = world_to_body(pose, pose_accel)  # = ν̇ + ω × ν
-    return wheel_torques_body(robot, twist, inertial - coriolis(twist))
+    heading = -pose[..., 2]
+    vx, vy = rotate_components(heading, pose_rate[..., 0], pose_rate[..., 1])
+    w = pose_rate[..., 2]
+    ix, iy = rotate_components(heading, pose_accel[..., 0], pose_accel[..., 1])  # ν̇ + ω × ν
+    alpha = pose_accel[..., 2]
+    return _torques(robot, (vx, vy, w), (ix + w * vy, iy - w * vx, alpha), (ix, iy, alpha))
 
 
 def twist_rate(robot: Robot, twist, torques) -> jax.Array:
     """Forward dynamics in the body frame: ν̇ (..., 3) from the twist (..., 3) and torques (..., N) N·m."""
     _, effective_radius, _ = effective_geometry(robot)
-    speeds = jnp.einsum("...j,nj->...n", twist, wheel_jacobian(robot))
+    effective_radius, jacobian, matrix, inverse_mass = per_robot(
+        effective_radius, wheel_jacobian(robot), wrench_matrix(robot),
+        jnp.linalg.inv(effective_mass_matrix(robot)))
+    speeds = rows_times(jacobian, twist)
     ground = (torques - wheel_friction(robot, speeds)) / effective_radius
-    wrench = jnp.einsum("...n,jn->...j", ground, wrench_matrix(robot))
+    wrench = columns_times(matrix, ground)
     wrench = wrench - coriolis(twist) * jnp.stack([robot.mass, robot.mass, robot.inertia])
-    inverse_mass = jnp.linalg.inv(effective_mass_matrix(robot))
-    return jnp.einsum("...j,ij->...i", wrench, inverse_mass)
+    return rows_times(inverse_mass, wrench)
 
 
 def body_acceleration(robot: Robot, pose, pose_rate, torques) -> jax.Array:

@@ -13,8 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omnijax._ops import sincos
+
 __all__ = [
     "rotate",
+    "rotate_components",
     "body_to_world",
     "world_to_body",
     "wrap_angle",
@@ -24,11 +27,16 @@ __all__ = [
 ]
 
 
+def rotate_components(angle, x, y):
+    """Rotate planar vectors given by components x, y (...,) by ``angle`` (...,) rad."""
+    sin, cos = sincos(angle)
+    return cos * x - sin * y, sin * x + cos * y
+
+
 def rotate(angle, vector) -> jax.Array:
     """Rotate the planar part of (..., 3) vectors by ``angle`` (..., ) rad; the third entry is kept."""
-    cos, sin = jnp.cos(angle), jnp.sin(angle)
-    x, y, z = vector[..., 0], vector[..., 1], vector[..., 2]
-    return jnp.stack([cos * x - sin * y, sin * x + cos * y, z], axis=-1)
+    x, y = rotate_components(angle, vector[..., 0], vector[..., 1])
+    return jnp.stack([x, y, vector[..., 2]], axis=-1)
 
 
 def body_to_world(pose, twist) -> jax.Array:

@@ -17,7 +17,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from omnijax.frames import rotate, se2_exp, world_to_body
+from omnijax._ops import columns_times, per_robot, rows_times
+from omnijax.frames import rotate, rotate_components, se2_exp
 from omnijax.robot import Robot, effective_geometry, wrench_matrix
 
 __all__ = [
@@ -46,12 +47,15 @@ def wheel_speeds(robot: Robot, twist) -> jax.Array:
     >>> wheel_speeds(omni(3, 0.05, 0.2, 10.0), jnp.array([0.0, 0.0, 1.0]))  # pure spin: R ω / r
     Array([4., 4., 4.], dtype=float32)
     """
-    return jnp.einsum("...j,nj->...n", twist, wheel_jacobian(robot))
+    (jacobian,) = per_robot(wheel_jacobian(robot))
+    return rows_times(jacobian, twist)
 
 
 def wheel_speeds_world(robot: Robot, pose, pose_rate) -> jax.Array:
     """Wheel speeds ω (..., N) rad/s from the world-frame pose (..., 3) and its rate (..., 3) (eq 1.7)."""
-    return wheel_speeds(robot, world_to_body(pose, pose_rate))
+    vx, vy = rotate_components(-pose[..., 2], pose_rate[..., 0], pose_rate[..., 1])
+    (jacobian,) = per_robot(wheel_jacobian(robot))
+    return rows_times(jacobian, (vx, vy, pose_rate[..., 2]))
 
 
 def twist_estimator(robot: Robot) -> jax.Array:
@@ -67,7 +71,8 @@ def body_twist(robot: Robot, wheel_speeds) -> jax.Array:
     Exact where the wheel speeds are consistent (no slip); for N > 3 the residual is the part of
     the wheel speeds no rigid motion produces.
     """
-    return jnp.einsum("...n,jn->...j", wheel_speeds, twist_estimator(robot))
+    (estimator,) = per_robot(twist_estimator(robot))
+    return columns_times(estimator, wheel_speeds)
 
 
 def integrate_twist(pose0, increments) -> jax.Array:
