@@ -133,7 +133,9 @@ def main(argv=None) -> int:
         "target_read_log_s": TARGET_S,
         "meets_target": results["read_log_s"] < TARGET_S,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpu_count": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()]},
+                    "cpu_count": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()],
+                    # other jobs share this machine: the 1-minute load average at the end of the run
+                    "load_average_1min": round(os.getloadavg()[0], 2)},
     }
     text = json.dumps(report, indent=2)
     print(text)

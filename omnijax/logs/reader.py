@@ -226,13 +226,6 @@ def select(scan: Scan, mapping: LogMapping) -> Selection:
     return sel
 
 
-def _merge(blocks, key):
-    groups: dict = {}
-    for b in blocks:
-        groups.setdefault(key(b), []).append(b)
-    return groups
-
-
 def _finish_time(stamp_ns, log_ns, mode, path, topic, notes):
     if mode == "log_time":
         return log_ns.copy()
