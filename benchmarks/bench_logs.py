@@ -81,6 +81,7 @@ def main(argv=None) -> int:
     parser.add_argument("--minutes", type=float, default=None, help="log length (default 10, quick 1)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-baseline", action="store_true", help="skip the two mcap-ros2-support baselines")
+    parser.add_argument("--with-json", action="store_true", help="also time read_log on the same log in JSON")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_logs.json"))
     args = parser.parse_args(argv)
     minutes = args.minutes if args.minutes is not None else (1.0 if args.quick else 10.0)
@@ -120,6 +121,13 @@ def main(argv=None) -> int:
                 loop["xy"], got.pose.pose[:, :2]) and np.array_equal(loop["yaw"], got.pose.pose[:, 2])
             results["speedup_vs_mcap_ros2_loop"] = results["mcap_ros2_loop_s"] / results["read_log_s"]
             results["same_arrays_as_baselines"] = bool(same)
+        if args.with_json:
+            json_path = Path(tmp) / "bench_json.mcap"
+            write_log(json_path, log, encoding="json")
+            t0 = time.perf_counter()
+            got_json = read_log(json_path)
+            results["read_log_json_s"] = time.perf_counter() - t0
+            results["json_same_arrays"] = bool(np.array_equal(got_json.joints.position, got.joints.position))
 
     import jax
 

@@ -221,9 +221,11 @@ def test_columnar_matches_mcap_ros2_field_by_field(tmp_path):
         assert quat == [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
 
 
+@pytest.mark.parametrize("encoding", ENCODINGS)
 @pytest.mark.parametrize("pose_type", POSE_TYPES)
-def test_columnar_equals_reference_reader(tmp_path, log, pose_type):
-    path = write_log(tmp_path / "c.mcap", log, pose_type=pose_type, chunk_size=5000)
+def test_columnar_equals_reference_reader(tmp_path, log, pose_type, encoding):
+    """Batch decoding (CDR columns, JSON arrays) equals message-by-message decoding."""
+    path = write_log(tmp_path / "c.mcap", log, pose_type=pose_type, chunk_size=5000, encoding=encoding)
     fast, slow = read_log(path), read_log(path, columnar=False)
     for a, b in ((fast.joints, slow.joints), (fast.pose, slow.pose)):
         for name in ("time", "position", "velocity", "effort", "pose"):

@@ -243,6 +243,45 @@ def _columnar_pose(first_msg, rows, kind):
     return ok, out
 
 
+def _json_batch(piece, kind: str):
+    """All JSON messages of a piece parsed as one JSON array, read as columns; None (use the
+    per-message path, which names the bad message) unless every message has the same
+    strings and array lengths and the documented fields."""
+    view = memoryview(piece.buffer)
+    text = b"[" + b",".join(view[int(a):int(a) + int(b)] for a, b in zip(piece.starts, piece.lengths)) + b"]"
+    try:
+        msgs = json.loads(text)
+        stamps = np.array([(m["header"]["stamp"]["sec"], m["header"]["stamp"]["nanosec"]) for m in msgs], np.int64)
+        stamp_ns = stamps[:, 0] * _NS + stamps[:, 1]
+        first = msgs[0]
+        if kind == "joint_state":
+            names = first["name"]
+            if not all(m["name"] == names for m in msgs):
+                return None
+            cols = []
+            for name in ("position", "velocity", "effort"):
+                a = np.array([m[name] for m in msgs], np.float64)
+                if a.ndim != 2:
+                    return None
+                cols.append(a if a.shape[1] else None)
+            return JointBlock(tuple(str(x) for x in names), stamp_ns, piece.log_times.copy(), *cols, columnar=True)
+        frame = first["header"]["frame_id"]
+        child = first.get("child_frame_id", "") if kind == "odometry" else ""
+        if not all(m["header"]["frame_id"] == frame for m in msgs):
+            return None
+        if kind == "odometry":
+            if not all(m["child_frame_id"] == child for m in msgs):
+                return None
+            poses = [m["pose"]["pose"] for m in msgs]
+        else:
+            poses = [m["pose"] for m in msgs]
+        xyz = np.array([(p["position"]["x"], p["position"]["y"], p["position"]["z"]) for p in poses], np.float64)
+        quat = np.array([(q["x"], q["y"], q["z"], q["w"]) for q in (p["orientation"] for p in poses)], np.float64)
+        return PoseBlock(str(frame), str(child), stamp_ns, piece.log_times.copy(), xyz, quat, columnar=True)
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError):
+        return None
+
+
 def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = True):
     """Blocks of one channel: list[JointBlock] for kind 'joint_state', else list[PoseBlock].
 
@@ -250,7 +289,8 @@ def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = 
         path: the log's path, for messages.
         channel: the scanned channel.
         kind: 'joint_state', 'pose_stamped', 'odometry' or 'tf'.
-        columnar: False decodes every message through mcap-ros2-support (the reference).
+        columnar: False decodes every message through mcap-ros2-support (the reference), and
+            every JSON message on its own.
 
     Returns (blocks, notes).
     """
@@ -276,6 +316,11 @@ def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = 
         n = len(piece.starts)
         if n == 0:
             continue
+        if columnar and channel.message_encoding == "json" and kind != "tf":
+            got = _json_batch(piece, kind)
+            if got is not None:
+                blocks.append(got)
+                continue
         if not columnar or channel.message_encoding != "cdr":
             slow(piece, range(n))
             continue
