@@ -24,6 +24,10 @@ from omnijax.logs.mcapfile import scan_path
 from omnijax.logs.reader import LogMapping, read_scan
 
 
+# Logs above this size take a second or more to scan: say so on stderr first.
+PROGRESS_BYTES = 30_000_000
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``inspect`` flags."""
     parser.add_argument("log", help="an MCAP file or a rosbag2 bag directory")
@@ -99,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
         joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
         pose_topic=args.pose_topic, child_frame=args.child_frame, stamp=args.stamp,
         max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None, strict=args.strict)
+    size = sum(f.stat().st_size for f in ([path] if path.is_file() else path.glob("*.mcap") if path.is_dir() else []))
+    if size > PROGRESS_BYTES:
+        print(f"omnijax inspect: reading {path} ({size / 1e6:.0f} MB) ...", file=sys.stderr)
     scan = scan_path(path)
     summary = _summary_counts(path)
     rows = _channel_rows(scan, mapping.max_gap_s, summary)
