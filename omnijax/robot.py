@@ -11,8 +11,11 @@ roller wheel is the seed's eq 1.7 wheel with the *effective* quantities
 and the body-frame wrench matrix (eq 2.6 at φ = 0) has the columns ``a_i = (−sin β_i, cos β_i, L_i)``.
 
 Every leaf is an array, so a stack of robots (``jax.tree.map(jnp.stack, ...)``) is a batch of
-geometries for ``jax.vmap``. The wheel count comes from the shapes. Model functions take one
-robot (unbatched leaves); batch robots with ``vmap``.
+geometries for ``jax.vmap``. Constructing a Robot checks it (shapes, signs, the rank of its
+wrench matrix) when its fields are concrete; robots rebuilt by pytree operations are not checked
+(they may hold gradients or axis specs); :func:`validate` checks one on demand, batched or not.
+The wheel count comes from the shapes. Model functions take one robot (unbatched leaves);
+batch robots with ``vmap``.
 """
 
 from __future__ import annotations
@@ -32,7 +35,6 @@ DEFAULT_FRICTION_WIDTH = 0.05  # rad/s: tanh(ω/ε) is within 1e-8 of sgn(ω) ab
 RANK_TOLERANCE = 1e-9  # relative singular value below which the wrench matrix counts as rank-deficient
 
 
-@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Robot:
     """A robot on N roller wheels; all fields are arrays (pytree leaves).
@@ -64,8 +66,10 @@ class Robot:
     friction_width: Any = DEFAULT_FRICTION_WIDTH
 
     def __post_init__(self):
-        # Nested lists would become many pytree leaves; make them arrays. Scalars stay as they
-        # are: jax passes ints and sentinels (vmap in_axes, tree prefixes) through this __init__.
+        # Only a direct construction (or dataclasses.replace) gets here: pytree unflattening
+        # (tree_map, grad's cotangents, optimiser states, vmap's in_axes) bypasses __init__,
+        # since those robots hold gradients, zeros or axis numbers rather than a physical robot.
+        # Nested lists would become many pytree leaves; make them arrays.
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
             if isinstance(value, (list, tuple)):
@@ -81,6 +85,29 @@ class Robot:
     def replace(self, **changes) -> "Robot":
         """A copy with some fields replaced (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
+
+
+_FIELD_NAMES = tuple(field.name for field in dataclasses.fields(Robot))
+
+
+def _flatten_with_keys(robot: Robot):
+    return tuple((jax.tree_util.GetAttrKey(name), getattr(robot, name)) for name in _FIELD_NAMES), None
+
+
+def _unflatten(_, leaves) -> Robot:
+    robot = object.__new__(Robot)
+    for name, leaf in zip(_FIELD_NAMES, leaves):
+        object.__setattr__(robot, name, leaf)
+    return robot
+
+
+# Keyed registration, so tree_flatten_with_path names fitted parameters (".mass", ...).
+jax.tree_util.register_pytree_with_keys(
+    Robot,
+    _flatten_with_keys,
+    _unflatten,
+    flatten_func=lambda robot: (tuple(getattr(robot, name) for name in _FIELD_NAMES), None),
+)
 
 
 def _is_concrete_array(value) -> bool:
@@ -156,7 +183,8 @@ def validate(robot: Robot) -> None:
     deficient = singular[:, -1] <= RANK_TOLERANCE * singular[:, 0]
     if np.any(deficient):
         index = int(np.argmax(deficient))
-        where = "" if not batch else f" (robot {np.unravel_index(index, batch)} of the batch)"
+        position_in_batch = tuple(int(i) for i in np.unravel_index(index, batch))
+        where = "" if not batch else f" (robot {position_in_batch} of the batch)"
         rank = int(np.sum(singular[index] > RANK_TOLERANCE * singular[index, 0]))
         raise ValueError(
             f"Robot: the wheel layout's wrench matrix has rank {rank} < 3{where}: the wheels "

@@ -134,9 +134,11 @@ def test_gradients_for_every_parameter_including_zero_wheel_speed(name):
     accel = jnp.array([[0.2, 0.1, -0.4], [0.5, -0.3, 0.2]])
     value = getattr(robot, name)
 
+    @jax.jit  # check_grads calls these many times: compile once, not dispatch op by op
     def torques(parameter):
         return oj.wheel_torques(robot.replace(**{name: parameter}), pose, rate, accel)
 
+    @jax.jit
     def accelerations(parameter):
         return oj.body_acceleration(robot.replace(**{name: parameter}), pose, rate, torques(value))
 

@@ -1,0 +1,40 @@
+"""The fused float32 kernels against numpy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from omnijax._ops import columns_times, rows_times, sincos
+
+# float32 has a spacing of 6e-8 near 1; the polynomial and the three-part reduction add about
+# one more unit: 1.5e-7 absolute over |x| < 6000 rad.
+SINCOS_FLOAT32 = 1.5e-7
+
+
+def test_float32_sincos_matches_numpy_over_a_wide_range():
+    x = np.concatenate([np.linspace(-6000, 6000, 200_001), np.linspace(-4, 4, 10_001),
+                        np.arange(-8, 9) * np.pi / 4]).astype(np.float32)
+    sin, cos = jax.jit(sincos)(jnp.asarray(x))
+    assert sin.dtype == jnp.float32
+    exact = x.astype(np.float64)
+    np.testing.assert_allclose(sin, np.sin(exact), atol=SINCOS_FLOAT32, rtol=0)
+    np.testing.assert_allclose(cos, np.cos(exact), atol=SINCOS_FLOAT32, rtol=0)
+
+
+def test_sincos_derivatives_and_float64_passthrough():
+    x = jnp.linspace(-7.0, 7.0, 15, dtype=jnp.float32)
+    d_sin = jax.vmap(jax.grad(lambda v: sincos(v)[0]))(x)
+    np.testing.assert_allclose(d_sin, np.cos(np.asarray(x, np.float64)), atol=SINCOS_FLOAT32)
+    x64 = jnp.linspace(-7.0, 7.0, 15, dtype=jnp.float64)
+    sin, cos = sincos(x64)
+    np.testing.assert_array_equal(sin, jnp.sin(x64))
+    np.testing.assert_array_equal(cos, jnp.cos(x64))
+
+
+def test_small_matrix_products_match_matmul():
+    rng = np.random.default_rng(0)
+    rows, columns = rng.normal(size=(5, 3)), rng.normal(size=(3, 5))
+    vectors3, vectors5 = rng.normal(size=(2, 4, 3)), rng.normal(size=(2, 4, 5))
+    np.testing.assert_allclose(rows_times(rows, vectors3), vectors3 @ rows.T, atol=1e-14)
+    np.testing.assert_allclose(rows_times(rows, tuple(np.moveaxis(vectors3, -1, 0))), vectors3 @ rows.T, atol=1e-14)
+    np.testing.assert_allclose(columns_times(columns, vectors5), vectors5 @ columns.T, atol=1e-14)
