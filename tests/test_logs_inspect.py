@@ -12,6 +12,10 @@ from omnijax.logs import JointStates, Log, write_bag, write_log
 from tests.logs_helpers import make_log
 
 
+# Rates and gaps are ratios / differences of whole-ns log times in float64: rounding only.
+FLOAT_RTOL = 1e-9
+
+
 @pytest.fixture(scope="module")
 def log():
     return make_log(joint_n=400, pose_n=80)
@@ -48,8 +52,8 @@ def test_json_output(tmp_path, capsys, log):
     js = by_topic["/joint_states"]
     assert js["messages"] == js["summary_messages"] == 400
     assert js["message_encoding"] == "json" and js["schema_encoding"] == "jsonschema" and js["kind"] == "joint_state"
-    assert js["rate_hz"] == pytest.approx(200.0, rel=1e-12)
-    assert js["max_gap_s"] == pytest.approx(0.005, rel=1e-9)
+    assert js["rate_hz"] == pytest.approx(200.0, rel=FLOAT_RTOL)
+    assert js["max_gap_s"] == pytest.approx(0.005, rel=FLOAT_RTOL)
     assert by_topic["/tf"]["kind"] == "tf"
     assert report["fit"]["joints"]["names"] == list(log.joints.names)
     assert report["fit"]["pose"] == {"topic": "/tf", "frame_id": "odom", "child_frame_id": "base_link",
@@ -66,7 +70,7 @@ def test_bag_is_scanned_and_gaps_counted(tmp_path, capsys, log):
     assert status == 0 and report["source"] == "scan" and len(report["files"]) == 3
     js = next(c for c in report["channels"] if c["topic"] == "/joint_states")
     assert js["messages"] == 250 and js["gaps_over_limit"] == 0
-    assert js["max_gap_s"] == pytest.approx(0.755, rel=1e-9)
+    assert js["max_gap_s"] == pytest.approx(0.755, rel=FLOAT_RTOL)
     status, out, err = run(capsys, bag, "--json")  # default limit 0.5 s: the fit would refuse it
     report = json.loads(out)
     assert status == 2 and "gap of 0.755 s" in report["error"] and "gap of 0.755 s" in err
