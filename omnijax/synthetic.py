@@ -1,0 +1,919 @@
+"""Simulated robot logs with known truth: the model drives a robot, sensors record it.
+
+``make_log(spec, seed) -> (Log, truth)`` builds, in memory, what a real robot would log: wheel
+joint states (angle, speed, torque) on the wheel computer's clock and a tracked pose on the
+tracker's clock, both noisy, with optional dropouts. ``truth`` holds every parameter that made
+it. ``omnijax simulate`` writes such a log as MCAP with ``truth.json`` beside it.
+
+How a log is made
+-----------------
+1. A persistently exciting reference q_ref(t) = c + W(t) Σ_k a_k sin(2π f_k t + ψ_k) in x, y and
+   φ (``n_sines`` frequencies per axis, one drawn log-uniformly in each of ``n_sines`` equal
+   bins of log f between min_frequency_hz and max_frequency_hz; random phases; amplitudes
+   ∝ f_k^(−amplitude_exponent): 1 gives every sine the same speed, smaller exponents put
+   more acceleration in the fast sines), faded in from rest by the quintic ramp W over
+   ``ramp_s``. The translation and the rotation are each scaled so that the bounds hold on the
+   whole log: |x − c_x|, |y − c_y| ≤ amplitude_m, |(ẋ, ẏ)| ≤ max_speed_m_s,
+   |(ẍ, ÿ)| ≤ max_accel_m_s2, |φ − c_φ| ≤ amplitude_rad, |φ̇| ≤ max_rate_rad_s,
+   |φ̈| ≤ max_angular_accel_rad_s2. A steady turn at ``spin_rate_rad_s`` (faded in with the
+   same ramp) may be added to φ: turning while translating excites the ω × v terms that
+   tell the wheels' spin inertia apart from M and J (the amplitude bound then applies to
+   the oscillation about the turn, the rate and acceleration bounds to the sum).
+2. A computed-torque controller at the simulation rate 1/sim_dt_s: the inverse dynamics
+   (``omnijax.wheel_torques``) of the commanded acceleration q̈_ref + kp (q_ref − q) +
+   kd (q̇_ref − q̇), at the measured state — feed-forward and PD feedback mapped to the wheels
+   through the model. For N > 3 wheels, internal torques are added: a smooth random signal
+   (sums of sines up to ``internal_bandwidth_hz``, rms ``internal_torque_nm`` per wheel)
+   projected onto the null space of A_b diag(1/ρ), so they move nothing (DESIGN.md, eq 2.8).
+3. The closed loop runs in a jitted ``lax.scan`` of the core's RK4 step
+   (``omnijax.simulate.step``), torques held over each step of sim_dt_s. The controller
+   computes step j's torque from the state at its start t_j and the reference acceleration at
+   its middle t_j + dt/2, so the held torque is the value of the smooth torque at the middle of
+   its step.
+4. Sampling. Pose samples are the state at t = k / pose_hz. Joint samples are taken at the
+   middle of a step, t = k / joint_hz + sim_dt_s/2, where the held torque is centred: the
+   logged effort is the applied torque, the logged speed is ω = wheel_speeds_world(q, q̇) there
+   and the logged angle is ∫ω dt (integrated per step with the cubic Hermite rule, exact to
+   O(dt⁵)) from a random initial angle per wheel. The joint stamps are the true sample times
+   plus ``clock.offset_s`` (joint clock minus pose clock).
+5. Noise, independent and Gaussian with the standard deviations of ``[noise]``: on x and y,
+   on φ, on each wheel angle (after optional quantisation to ``encoder_counts_per_rev``, by
+   rounding: adds a uniform error of std q/√12), speed and effort. The noise is drawn from
+   standard normals in a fixed order, so two specs that differ only in noise levels give the
+   same motion and noise that differs only in scale.
+6. Dropouts remove messages: each independently with probability ``*_fraction``, and all
+   whose true time falls in one of the ``*_windows``.
+
+Times in the Log are relative to ``Log.time_origin_ns`` = start_time_s (an epoch time, as ROS
+stamps are), rounded to whole nanoseconds so that writing and reading the log keeps them
+exactly. φ in the pose track is shifted by a multiple of 2π so that its first sample lies in
+(−π, π], as a reader unwrapping quaternion yaws returns it.
+
+Spec keys (a dict, as ``tomllib`` reads a TOML file; every key optional)
+------------------------------------------------------------------------
+Top level:
+    name (str, "simulated"); seed (int ≥ 0, 0): noise, internal torques, initial wheel
+    angles, and the drive unless ``drive.seed`` is set; duration_s (s, 60.0);
+    sim_dt_s (s, 0.001): the simulation and controller step, it must divide both sample
+    periods; start_time_s (s, 1.7e9): the epoch time of t = 0, ≥ |clock.offset_s|.
+[robot]:
+    builder ("omni" | "mecanum" | "seed", "omni");
+    omni: n_wheels (int ≥ 3, 3), wheel_distance (m, 0.2), angle_offset (rad, 0.0);
+    mecanum: half_length (m, 0.2), half_width (m, 0.15);
+    seed: alpha (list of N angles, rad), wheel_distance (m, one or N values);
+    all: wheel_radius (m, 0.05, one or N values), mass (kg, 12.0), inertia (kg·m²; default
+    the builder's ½ M R²), rolling_friction (m, 0.0, one or N values), wheel_inertia
+    (kg·m², 0.0, one or N values), viscous_friction (N·m·s/rad, 0.0, one or N values),
+    friction_width (rad/s, 0.05), joint_names (list of N str, wheel_0 ...).
+[drive]:
+    kind ("sines"); start_pose ([x m, y m, φ rad], [0, 0, 0]): c; amplitude_m (0.5);
+    amplitude_rad (1.5); max_speed_m_s (0.8); max_rate_rad_s (2.0); max_accel_m_s2 (2.0);
+    max_angular_accel_rad_s2 (5.0); n_sines (int ≥ 1, 4); min_frequency_hz (0.05);
+    max_frequency_hz (0.8); frequencies_hz (list, optional: the same frequencies for all
+    three axes instead of random ones); amplitude_exponent (in [0, 2], 1.0);
+    spin_rate_rad_s (rad/s, 0.0; |spin| < max_rate_rad_s); ramp_s
+    (s > 0, 2.0); seed (int, optional: the
+    drive's own seed, so that logs of different ``seed`` share one trajectory).
+    An amplitude of 0 switches that motion off (a pure-translation log: amplitude_rad = 0).
+[controller]:
+    kp (1/s², 25.0); kd (1/s, 10.0); internal_torque_nm (N·m, 0.0); internal_bandwidth_hz
+    (Hz, 1.0); internal_n_sines (int ≥ 1, 5).
+[rates]:
+    joint_hz (Hz, 100.0); pose_hz (Hz, 100.0).
+[noise]: standard deviations
+    pose_position_m (1e-3); pose_angle_rad (2e-3); wheel_angle_rad (5e-4);
+    wheel_speed_rad_s (0.02); effort_nm (0.01); encoder_counts_per_rev (int ≥ 0, 0: none).
+[clock]:
+    offset_s (s, 0.0): the joint stream's clock minus the pose stream's clock (the
+    ``offset`` of :func:`omnijax.signals.resample` that puts joints on the pose clock).
+[dropouts]:
+    joint_fraction, pose_fraction (in [0, 1), 0.0); joint_windows, pose_windows (lists of
+    [start s, end s], []).
+[log]: how ``omnijax simulate`` writes the file
+    encoding ("ros2" | "json", "ros2"); pose_type ("pose_stamped" | "odometry" | "tf",
+    "pose_stamped"); joint_topic (str, "/joint_states"); pose_topic (str, the writer's
+    default for pose_type); frame_id (str, "world"); child_frame_id (str, "base_link").
+
+An unknown key or a bad value raises :class:`omnijax.errors.SpecError` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from omnijax.errors import SpecError
+from omnijax.logs.types import JointStates, Log, PoseTrack
+
+__all__ = ["load_spec", "parse_spec", "build_robot", "make_log", "make_logs", "signal_digest"]
+
+
+# --------------------------------------------------------------------------- the spec
+
+
+def _number(low=None, high=None, *, low_open=False, high_open=False):
+    def check(key, value):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SpecError(f"{key}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise SpecError(f"{key}: expected a finite number, got {value!r}")
+        if low is not None and (value < low or (low_open and value == low)):
+            raise SpecError(f"{key}: expected a number {'>' if low_open else '>='} {low}, got {value!r}")
+        if high is not None and (value > high or (high_open and value == high)):
+            raise SpecError(f"{key}: expected a number {'<' if high_open else '<='} {high}, got {value!r}")
+        return value
+
+    return check
+
+
+def _integer(low=None):
+    def check(key, value):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SpecError(f"{key}: expected an integer, got {value!r}")
+        if low is not None and value < low:
+            raise SpecError(f"{key}: expected an integer >= {low}, got {value!r}")
+        return int(value)
+
+    return check
+
+
+def _choice(*options):
+    def check(key, value):
+        if value not in options:
+            raise SpecError(f"{key}: expected one of {', '.join(map(repr, options))}, got {value!r}")
+        return value
+
+    return check
+
+
+def _string(key, value):
+    if not isinstance(value, str):
+        raise SpecError(f"{key}: expected a string, got {value!r}")
+    return value
+
+
+def _numbers(element, length=None):
+    def check(key, value):
+        if not isinstance(value, (list, tuple)):
+            raise SpecError(f"{key}: expected a list of numbers, got {value!r}")
+        if length is not None and len(value) != length:
+            raise SpecError(f"{key}: expected {length} numbers, got {len(value)}")
+        return [element(f"{key}[{i}]", v) for i, v in enumerate(value)]
+
+    return check
+
+
+def _number_or_list(element):
+    def check(key, value):
+        if isinstance(value, (list, tuple)):
+            return _numbers(element)(key, value)
+        return element(key, value)
+
+    return check
+
+
+def _strings(key, value):
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise SpecError(f"{key}: expected a list of strings, got {value!r}")
+    if len(set(value)) != len(value):
+        raise SpecError(f"{key}: expected distinct names, got {list(value)!r}")
+    return list(value)
+
+
+def _windows(key, value):
+    if not isinstance(value, (list, tuple)):
+        raise SpecError(f"{key}: expected a list of [start, end] pairs in s, got {value!r}")
+    out = []
+    for i, pair in enumerate(value):
+        start, end = _numbers(_number(), length=2)(f"{key}[{i}]", pair)
+        if end <= start:
+            raise SpecError(f"{key}[{i}]: expected start < end, got {pair!r}")
+        out.append([start, end])
+    return out
+
+
+_POSITIVE = _number(0.0, low_open=True)
+_NONNEG = _number(0.0)
+_FRACTION = _number(0.0, 1.0, high_open=True)
+
+# section -> key -> (default, checker); a default of None means "absent unless given"
+_SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
+    "": {
+        "name": ("simulated", _string),
+        "seed": (0, _integer(0)),
+        "duration_s": (60.0, _POSITIVE),
+        "sim_dt_s": (0.001, _POSITIVE),
+        "start_time_s": (1.7e9, _NONNEG),
+    },
+    "robot": {
+        "builder": ("omni", _choice("omni", "mecanum", "seed")),
+        "n_wheels": (None, _integer(3)),
+        "wheel_distance": (None, _number_or_list(_POSITIVE)),
+        "angle_offset": (None, _number()),
+        "half_length": (None, _POSITIVE),
+        "half_width": (None, _POSITIVE),
+        "alpha": (None, _numbers(_number())),
+        "wheel_radius": (0.05, _number_or_list(_POSITIVE)),
+        "mass": (12.0, _POSITIVE),
+        "inertia": (None, _POSITIVE),
+        "rolling_friction": (0.0, _number_or_list(_NONNEG)),
+        "wheel_inertia": (0.0, _number_or_list(_NONNEG)),
+        "viscous_friction": (0.0, _number_or_list(_NONNEG)),
+        "friction_width": (0.05, _POSITIVE),
+        "joint_names": (None, _strings),
+    },
+    "drive": {
+        "kind": ("sines", _choice("sines")),
+        "start_pose": ([0.0, 0.0, 0.0], _numbers(_number(), length=3)),
+        "amplitude_m": (0.5, _NONNEG),
+        "amplitude_rad": (1.5, _NONNEG),
+        "max_speed_m_s": (0.8, _POSITIVE),
+        "max_rate_rad_s": (2.0, _POSITIVE),
+        "max_accel_m_s2": (2.0, _POSITIVE),
+        "max_angular_accel_rad_s2": (5.0, _POSITIVE),
+        "n_sines": (4, _integer(1)),
+        "min_frequency_hz": (0.05, _POSITIVE),
+        "max_frequency_hz": (0.8, _POSITIVE),
+        "frequencies_hz": (None, _numbers(_POSITIVE)),
+        "amplitude_exponent": (1.0, _number(0.0, 2.0)),
+        "spin_rate_rad_s": (0.0, _number()),
+        "ramp_s": (2.0, _POSITIVE),
+        "seed": (None, _integer(0)),
+    },
+    "controller": {
+        "kp": (25.0, _NONNEG),
+        "kd": (10.0, _NONNEG),
+        "internal_torque_nm": (0.0, _NONNEG),
+        "internal_bandwidth_hz": (1.0, _POSITIVE),
+        "internal_n_sines": (5, _integer(1)),
+    },
+    "rates": {"joint_hz": (100.0, _POSITIVE), "pose_hz": (100.0, _POSITIVE)},
+    "noise": {
+        "pose_position_m": (1e-3, _NONNEG),
+        "pose_angle_rad": (2e-3, _NONNEG),
+        "wheel_angle_rad": (5e-4, _NONNEG),
+        "wheel_speed_rad_s": (0.02, _NONNEG),
+        "effort_nm": (0.01, _NONNEG),
+        "encoder_counts_per_rev": (0, _integer(0)),
+    },
+    "clock": {"offset_s": (0.0, _number())},
+    "dropouts": {
+        "joint_fraction": (0.0, _FRACTION),
+        "pose_fraction": (0.0, _FRACTION),
+        "joint_windows": ([], _windows),
+        "pose_windows": ([], _windows),
+    },
+    "log": {
+        "encoding": ("ros2", _choice("ros2", "json")),
+        "pose_type": ("pose_stamped", _choice("pose_stamped", "odometry", "tf")),
+        "joint_topic": ("/joint_states", _string),
+        "pose_topic": (None, _string),
+        "frame_id": ("world", _string),
+        "child_frame_id": ("base_link", _string),
+    },
+}
+
+_BUILDER_KEYS = {
+    "omni": {"n_wheels": 3, "wheel_distance": 0.2, "angle_offset": 0.0},
+    "mecanum": {"half_length": 0.2, "half_width": 0.15},
+    "seed": {"alpha": None, "wheel_distance": None},
+}
+_PER_WHEEL = ("wheel_radius", "rolling_friction", "wheel_inertia", "viscous_friction", "wheel_distance")
+
+
+def load_spec(path) -> dict:
+    """Read a simulation spec from a TOML file and check it (:func:`parse_spec`).
+
+    Arguments:
+        path: the TOML file.
+
+    Returns:
+        The complete spec (every key, defaults filled in).
+
+    Raises:
+        SpecError: the file cannot be read or parsed, or a key is unknown or bad; the message
+            names the file and the key.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except OSError as error:
+        raise SpecError(f"{path}: cannot read the spec: {error.strerror}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise SpecError(f"{path}: not valid TOML: {error}") from None
+    try:
+        return parse_spec(raw)
+    except SpecError as error:
+        raise SpecError(f"{path}: {error}") from None
+
+
+def parse_spec(spec: dict | None = None) -> dict:
+    """Check a simulation spec and fill in the defaults (the keys are in the module docstring).
+
+    Arguments:
+        spec: a nested dict as ``tomllib`` returns it (sections as sub-dicts), or None for all
+            defaults. Not modified.
+
+    Returns:
+        A new nested dict with every key of every section (``robot`` has the keys of its
+        builder only), values normalised (floats, lists).
+
+    Raises:
+        SpecError: naming the first unknown key or bad value, e.g. ``robot.mass``.
+
+    >>> parse_spec({"robot": {"mass": 3}})["robot"]["mass"]
+    3.0
+    >>> parse_spec({"robot": {"masss": 3}})  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    omnijax.errors.SpecError: robot.masss: unknown key (expected one of ...)
+    """
+    spec = {} if spec is None else spec
+    if not isinstance(spec, dict):
+        raise SpecError(f"spec: expected a table of sections, got {type(spec).__name__}")
+    out: dict[str, Any] = {}
+    for key in spec:
+        if key not in _SCHEMA[""] and key not in _SCHEMA:
+            known = sorted(set(_SCHEMA[""]) | set(_SCHEMA) - {""})
+            raise SpecError(f"{key}: unknown key (expected one of {', '.join(known)})")
+    for key, (default, check) in _SCHEMA[""].items():
+        out[key] = check(key, spec[key]) if key in spec else default
+    for section, schema in _SCHEMA.items():
+        if not section:
+            continue
+        given = spec.get(section, {})
+        if not isinstance(given, dict):
+            raise SpecError(f"{section}: expected a table [{section}], got {given!r}")
+        for key in given:
+            if key not in schema:
+                raise SpecError(f"{section}.{key}: unknown key (expected one of {', '.join(schema)})")
+        values = {}
+        for key, (default, check) in schema.items():
+            if key in given:
+                values[key] = check(f"{section}.{key}", given[key])
+            elif default is not None:
+                values[key] = default
+        out[section] = values
+    _finish_robot(out["robot"])
+    _check_consistency(out)
+    return out
+
+
+def _finish_robot(robot: dict) -> None:
+    builder = robot["builder"]
+    allowed = _BUILDER_KEYS[builder]
+    for other, keys in _BUILDER_KEYS.items():
+        for key in keys:
+            if key in robot and key not in allowed:
+                raise SpecError(f"robot.{key}: not a parameter of builder {builder!r} (only of {other!r})")
+    for key, default in allowed.items():
+        if key not in robot:
+            if default is None:
+                raise SpecError(f"robot.{key}: required by builder {builder!r}")
+            robot[key] = default
+    n = {"omni": robot.get("n_wheels"), "mecanum": 4, "seed": len(robot.get("alpha", []))}[builder]
+    if builder == "seed" and n < 3:
+        raise SpecError(f"robot.alpha: expected at least 3 wheel angles, got {n}")
+    if builder != "seed" and isinstance(robot.get("wheel_distance"), list):
+        raise SpecError("robot.wheel_distance: expected one number for builder 'omni'")
+    for key in _PER_WHEEL:
+        if isinstance(robot.get(key), list) and len(robot[key]) != n:
+            raise SpecError(f"robot.{key}: expected one value or {n} (one per wheel), got {len(robot[key])}")
+    names = robot.get("joint_names", [f"wheel_{i}" for i in range(n)])
+    if len(names) != n:
+        raise SpecError(f"robot.joint_names: expected {n} names (one per wheel), got {len(names)}")
+    robot["joint_names"] = names
+
+
+def _steps(rate_hz: float, dt: float, key: str) -> int:
+    steps = 1.0 / (rate_hz * dt)
+    n = int(round(steps))
+    if n < 1 or abs(steps - n) > 1e-6 * steps:
+        raise SpecError(
+            f"{key}: the sample period 1/{rate_hz:g} s must be a whole number of sim_dt_s = {dt:g} s, "
+            f"got {steps:.6g} steps"
+        )
+    return n
+
+
+def _check_consistency(spec: dict) -> None:
+    dt = spec["sim_dt_s"]
+    joint_steps = _steps(spec["rates"]["joint_hz"], dt, "rates.joint_hz")
+    pose_steps = _steps(spec["rates"]["pose_hz"], dt, "rates.pose_hz")
+    if spec["duration_s"] < 2 * max(joint_steps, pose_steps) * dt:
+        raise SpecError(f"duration_s: expected at least two samples of each stream, got {spec['duration_s']} s")
+    drive = spec["drive"]
+    if drive["min_frequency_hz"] > drive["max_frequency_hz"]:
+        raise SpecError(
+            f"drive.min_frequency_hz: expected <= drive.max_frequency_hz = {drive['max_frequency_hz']}, "
+            f"got {drive['min_frequency_hz']}"
+        )
+    if drive.get("frequencies_hz") is not None and not drive["frequencies_hz"]:
+        raise SpecError("drive.frequencies_hz: expected at least one frequency")
+    if abs(drive["spin_rate_rad_s"]) >= drive["max_rate_rad_s"]:
+        raise SpecError(
+            f"drive.spin_rate_rad_s: expected |spin| < drive.max_rate_rad_s = {drive['max_rate_rad_s']}, "
+            f"got {drive['spin_rate_rad_s']}"
+        )
+    offset = spec["clock"]["offset_s"]
+    if spec["start_time_s"] < abs(offset):
+        raise SpecError(f"start_time_s: expected >= |clock.offset_s| = {abs(offset)} (stamps must stay >= 0)")
+    if abs(offset) > spec["duration_s"] / 2:
+        raise SpecError(f"clock.offset_s: expected |offset| < duration_s / 2, got {offset}")
+
+
+def build_robot(spec: dict, dtype=None):
+    """The :class:`omnijax.Robot` a (parsed) spec describes.
+
+    Arguments:
+        spec: a spec from :func:`parse_spec` (or its ``robot`` section).
+        dtype: float dtype of the robot's leaves (default JAX's default float).
+
+    Raises:
+        SpecError: the builder rejects the parameters (e.g. a rank-deficient layout).
+    """
+    from omnijax.robot import from_seed, mecanum, omni
+
+    robot = spec["robot"] if "robot" in spec else spec
+    common = dict(
+        inertia=robot.get("inertia"),
+        rolling_friction=robot["rolling_friction"],
+        wheel_inertia=robot["wheel_inertia"],
+        viscous_friction=robot["viscous_friction"],
+        friction_width=robot["friction_width"],
+        dtype=dtype,
+    )
+    try:
+        if robot["builder"] == "omni":
+            return omni(
+                robot["n_wheels"], robot["wheel_radius"], robot["wheel_distance"], robot["mass"],
+                angle_offset=robot["angle_offset"], **common,
+            )
+        if robot["builder"] == "mecanum":
+            return mecanum(robot["half_length"], robot["half_width"], robot["wheel_radius"], robot["mass"], **common)
+        return from_seed(robot["alpha"], robot["wheel_distance"], robot["wheel_radius"], robot["mass"], **common)
+    except SpecError:
+        raise
+    except ValueError as error:
+        raise SpecError(f"robot: {error}") from None
+
+
+# --------------------------------------------------------------------------- the drive
+
+
+def _ramp(xp, t, ramp):
+    """Quintic fade-in W(t) from 0 to 1 over [0, ramp] with W', W'' = 0 at both ends."""
+    u = xp.clip(t / ramp, 0.0, 1.0)
+    w = u**3 * (10.0 - 15.0 * u + 6.0 * u**2)
+    w1 = 30.0 * u**2 * (1.0 - u) ** 2 / ramp
+    w2 = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u) / ramp**2
+    return w, w1, w2
+
+
+def _spin(xp, t, ramp):
+    """P(t) = ∫₀ᵗ W: a steady turn at unit rate, faded in with W; returns P, P' = W, P'' = W'."""
+    u = xp.clip(t / ramp, 0.0, 1.0)
+    inside = ramp * u**4 * (2.5 - 3.0 * u + u**2)
+    after = xp.maximum(t - ramp, 0.0)
+    w, w1, _ = _ramp(xp, t, ramp)
+    return inside + after, w, w1
+
+
+def _reference(xp, t, amp, freq, phase, centre, ramp, spin=0.0):
+    """q_ref, q̇_ref, q̈_ref at times t (...,): each (..., 3). amp/freq/phase: (3, K); spin: rad/s."""
+    omega = 2.0 * np.pi * freq
+    arg = omega * t[..., None, None] + phase  # (..., 3, K)
+    s0 = xp.sum(amp * xp.sin(arg), axis=-1)
+    s1 = xp.sum(amp * omega * xp.cos(arg), axis=-1)
+    s2 = -xp.sum(amp * omega**2 * xp.sin(arg), axis=-1)
+    w, w1, w2 = _ramp(xp, t, ramp)
+    w, w1, w2 = w[..., None], w1[..., None], w2[..., None]
+    p0, p1, p2 = _spin(xp, t, ramp)
+    turn = xp.asarray([0.0, 0.0, 1.0]) * spin
+    q = centre + w * s0 + turn * p0[..., None]
+    dq = w1 * s0 + w * s1 + turn * p1[..., None]
+    ddq = w2 * s0 + 2.0 * w1 * s1 + w * s2 + turn * p2[..., None]
+    return q, dq, ddq
+
+
+def _drive_parameters(spec: dict, seed: int):
+    """Amplitudes, frequencies (Hz), phases (each (3, K)) and the bounds' scale factors."""
+    drive = spec["drive"]
+    rng = np.random.default_rng([drive.get("seed", seed), 1])
+    if drive.get("frequencies_hz") is not None:
+        freq = np.tile(np.asarray(drive["frequencies_hz"], float), (3, 1))
+    else:
+        # stratified: one log-uniform frequency in each of n_sines equal bins of log f, so
+        # every log has both slow and fast sines (and the axes' frequencies differ)
+        n = drive["n_sines"]
+        low, high = math.log(drive["min_frequency_hz"]), math.log(drive["max_frequency_hz"])
+        edges = low + (high - low) * np.arange(n) / n
+        freq = np.exp(edges + rng.uniform(0.0, (high - low) / n, (3, n)))
+    phase = rng.uniform(0.0, 2.0 * np.pi, freq.shape)
+    amp = freq ** -drive["amplitude_exponent"]
+    # the bounds hold on a grid 10x finer than the fastest sine's period / 20
+    step = min(0.01, 1.0 / (200.0 * float(freq.max())))
+    t = np.arange(0.0, spec["duration_s"] + step, step)
+    q, dq, ddq = _reference(np, t, amp, freq, phase, np.zeros(3), drive["ramp_s"])
+    scale = np.zeros(3)
+    bounds_xy = (
+        (np.abs(q[:, :2]).max(), drive["amplitude_m"]),
+        (np.hypot(dq[:, 0], dq[:, 1]).max(), drive["max_speed_m_s"]),
+        (np.hypot(ddq[:, 0], ddq[:, 1]).max(), drive["max_accel_m_s2"]),
+    )
+    # the steady turn uses up part of the rate and (while it fades in) acceleration budgets
+    spin = drive["spin_rate_rad_s"]
+    _, spin_rate, spin_accel = _spin(np, t, drive["ramp_s"])
+    bounds_phi = (
+        (np.abs(q[:, 2]).max(), drive["amplitude_rad"]),
+        (np.abs(dq[:, 2]).max(), drive["max_rate_rad_s"] - abs(spin)),
+        (np.abs(ddq[:, 2]).max(), drive["max_angular_accel_rad_s2"] - abs(spin) * np.abs(spin_accel).max()),
+    )
+    if bounds_phi[2][1] <= 0:
+        raise SpecError(
+            "drive.spin_rate_rad_s: fading the turn in over drive.ramp_s needs more than "
+            "drive.max_angular_accel_rad_s2: lengthen the ramp or slow the turn"
+        )
+    scale[:2] = min(limit / peak for peak, limit in bounds_xy)
+    scale[2] = min(limit / peak for peak, limit in bounds_phi)
+    return amp * scale[:, None], freq, phase
+
+
+# --------------------------------------------------------------------------- the simulation
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """The static sample layout: ticks of ``tick_steps`` steps; every pose/joint_every-th tick."""
+
+    n_ticks: int
+    tick_steps: int
+    pose_every: int
+    joint_every: int
+    n_pose: int
+    n_joint: int
+
+
+def _layout(spec: dict) -> _Layout:
+    dt = spec["sim_dt_s"]
+    joint_steps = _steps(spec["rates"]["joint_hz"], dt, "rates.joint_hz")
+    pose_steps = _steps(spec["rates"]["pose_hz"], dt, "rates.pose_hz")
+    tick_steps = math.gcd(joint_steps, pose_steps)
+    # samples at t < duration_s (a little slack for round-off in duration / period)
+    n_ticks = int(math.ceil(spec["duration_s"] / (tick_steps * dt) - 1e-9))
+    pose_every, joint_every = pose_steps // tick_steps, joint_steps // tick_steps
+    return _Layout(
+        n_ticks, tick_steps, pose_every, joint_every,
+        -(-n_ticks // pose_every), -(-n_ticks // joint_every),
+    )
+
+
+def _null_projector(robot) -> np.ndarray:
+    """(N, N) projector onto the torques that produce no body wrench: null(A_b diag(1/ρ))."""
+    from omnijax.robot import effective_geometry, wrench_matrix
+
+    _, rho, _ = effective_geometry(robot)
+    matrix = np.asarray(wrench_matrix(robot), float) / np.asarray(rho, float)[None, :]
+    return np.eye(matrix.shape[1]) - np.linalg.pinv(matrix) @ matrix
+
+
+def _rollout(robot, params, dt, layout: _Layout):
+    """The closed loop of one log; returns the tick states and the mid-step joint samples."""
+    from omnijax.dynamics import twist_rate, wheel_torques
+    from omnijax.frames import world_to_body
+    from omnijax.kinematics import wheel_jacobian
+    from omnijax.simulate import step
+
+    jacobian = wheel_jacobian(robot)  # (N, 3)
+    amp, freq, phase, centre, ramp, spin = (
+        params[k] for k in ("amp", "freq", "phase", "centre", "ramp", "spin")
+    )
+    kp, kd = params["kp"], params["kd"]
+    internal_amp, internal_freq, internal_phase = params["int_amp"], params["int_freq"], params["int_phase"]
+    projector = params["projector"]
+
+    def control(pose, rate, t):
+        ref, dref, _ = _reference(jnp, t, amp, freq, phase, centre, ramp, spin)
+        _, _, ddref = _reference(jnp, t + 0.5 * dt, amp, freq, phase, centre, ramp, spin)
+        command = ddref + kp * (ref - pose) + kd * (dref - rate)
+        arg = 2.0 * jnp.pi * internal_freq * (t + 0.5 * dt) + internal_phase  # (N, K)
+        internal = projector @ jnp.sum(internal_amp * jnp.sin(arg), axis=-1)
+        return wheel_torques(robot, pose, rate, command) + internal
+
+    def wheel_motion(pose, rate, torques):
+        twist = world_to_body(pose, rate)
+        return jacobian @ twist, jacobian @ twist_rate(robot, twist, torques)
+
+    def advance(pose, rate, angle, torques, h):
+        """One RK4 step of length h with the wheel angles integrated by the Hermite rule."""
+        w0, dw0 = wheel_motion(pose, rate, torques)
+        pose1, rate1 = step(robot, pose, rate, torques, h)
+        w1, dw1 = wheel_motion(pose1, rate1, torques)
+        angle1 = angle + 0.5 * h * (w0 + w1) + h * h / 12.0 * (dw0 - dw1)
+        return pose1, rate1, angle1, w1
+
+    def fine_step(carry, j):
+        pose, rate, angle, t0 = carry
+        t = t0 + j * dt
+        pose, rate, angle, _ = advance(pose, rate, angle, control(pose, rate, t), dt)
+        return (pose, rate, angle, t0), None
+
+    def tick(carry, k):
+        pose, rate, angle = carry
+        t0 = k * (layout.tick_steps * dt)
+        torques = control(pose, rate, t0)
+        # the first step in two halves, to sample the joints at its middle
+        pose_m, rate_m, angle_m, speed_m = advance(pose, rate, angle, torques, 0.5 * dt)
+        pose1, rate1, angle1, _ = advance(pose_m, rate_m, angle_m, torques, 0.5 * dt)
+        if layout.tick_steps > 1:
+            (pose1, rate1, angle1, _), _ = jax.lax.scan(
+                fine_step, (pose1, rate1, angle1, t0), jnp.arange(1, layout.tick_steps)
+            )
+        return (pose1, rate1, angle1), (pose, angle_m, speed_m, torques)
+
+    pose0 = centre
+    rate0 = jnp.zeros(3, centre.dtype)
+    angle0 = params["angle0"]
+    _, (poses, angles, speeds, torques) = jax.lax.scan(tick, (pose0, rate0, angle0), jnp.arange(layout.n_ticks))
+    return (
+        poses[:: layout.pose_every],
+        angles[:: layout.joint_every],
+        speeds[:: layout.joint_every],
+        torques[:: layout.joint_every],
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(layout: _Layout):
+    """One jitted, seed-vmapped rollout per sample layout (robot values and dt are traced)."""
+
+    def run(robot, params, dt):
+        return jax.vmap(lambda p: _rollout(robot, p, dt, layout))(params)
+
+    return jax.jit(run)
+
+
+def _seed_parameters(spec: dict, robot, seed: int, projector: np.ndarray) -> dict:
+    n = robot.n_wheels
+    amp, freq, phase = _drive_parameters(spec, seed)
+    controller = spec["controller"]
+    rng = np.random.default_rng([seed, 2])
+    k = controller["internal_n_sines"]
+    int_freq = np.exp(rng.uniform(math.log(0.05), math.log(max(controller["internal_bandwidth_hz"], 0.05)), (n, k)))
+    int_phase = rng.uniform(0.0, 2.0 * np.pi, (n, k))
+    # rms of one wheel's sum of sines is sqrt(k/2)·a; projecting onto the (N-3)-dim null space
+    # keeps (N-3)/N of the power on average: scale so the projected rms is internal_torque_nm
+    kept = max(n - 3, 0) / n
+    a = 0.0 if kept == 0 else controller["internal_torque_nm"] / math.sqrt(k / 2.0 * kept)
+    return {
+        "amp": amp,
+        "freq": freq,
+        "phase": phase,
+        "centre": np.asarray(spec["drive"]["start_pose"], float),
+        "ramp": np.float64(spec["drive"]["ramp_s"]),
+        "spin": np.float64(spec["drive"]["spin_rate_rad_s"]),
+        "kp": np.float64(controller["kp"]),
+        "kd": np.float64(controller["kd"]),
+        "int_amp": np.full((n, k), a),
+        "int_freq": int_freq,
+        "int_phase": int_phase,
+        "projector": projector,
+        "angle0": np.random.default_rng([seed, 5]).uniform(0.0, 2.0 * np.pi, n),
+    }
+
+
+# --------------------------------------------------------------------------- sensors
+
+
+def _round_ns(t: np.ndarray) -> np.ndarray:
+    """Times rounded to whole ns, as float64 seconds that survive writing and reading exactly."""
+    return np.rint(np.asarray(t, np.float64) * 1e9).astype(np.int64) / 1e9
+
+
+def _keep(times: np.ndarray, fraction: float, windows, rng) -> np.ndarray:
+    draw = rng.uniform(size=times.shape[0])  # drawn whatever the fraction: same noise for any spec
+    keep = draw >= fraction
+    for start, end in windows:
+        keep &= ~((times >= start) & (times < end))
+    return keep
+
+
+def _sensors(spec: dict, seed: int, layout: _Layout, poses, angles, speeds, torques) -> Log:
+    noise, dt = spec["noise"], spec["sim_dt_s"]
+    n = angles.shape[1]
+    rng = np.random.default_rng([seed, 3])
+    # the standard normals in a fixed order, whatever the noise levels
+    z_pose = rng.standard_normal((poses.shape[0], 3))
+    z_angle = rng.standard_normal(angles.shape)
+    z_speed = rng.standard_normal(speeds.shape)
+    z_effort = rng.standard_normal(torques.shape)
+
+    t_pose = np.arange(layout.n_pose) * (layout.pose_every * layout.tick_steps * dt)
+    t_joint = np.arange(layout.n_joint) * (layout.joint_every * layout.tick_steps * dt) + 0.5 * dt
+
+    pose = poses + z_pose * np.array([noise["pose_position_m"], noise["pose_position_m"], noise["pose_angle_rad"]])
+    pose[:, 2] -= 2.0 * np.pi * np.floor((pose[0, 2] + np.pi) / (2.0 * np.pi))  # first φ in [−π, π)
+    if pose[0, 2] == -np.pi:
+        pose[:, 2] += 2.0 * np.pi
+    angle = angles
+    if noise["encoder_counts_per_rev"] > 0:
+        quantum = 2.0 * np.pi / noise["encoder_counts_per_rev"]
+        angle = quantum * np.round(angle / quantum)
+    angle = angle + z_angle * noise["wheel_angle_rad"]
+    speed = speeds + z_speed * noise["wheel_speed_rad_s"]
+    effort = torques + z_effort * noise["effort_nm"]
+
+    drops = spec["dropouts"]
+    drop_rng = np.random.default_rng([seed, 4])
+    keep_pose = _keep(t_pose, drops["pose_fraction"], drops["pose_windows"], drop_rng)
+    keep_joint = _keep(t_joint, drops["joint_fraction"], drops["joint_windows"], drop_rng)
+    if keep_pose.sum() < 2 or keep_joint.sum() < 2:
+        raise SpecError("dropouts: they leave fewer than two samples of a stream")
+
+    log_spec = spec["log"]
+    joints = JointStates(
+        time=_round_ns(t_joint[keep_joint] + spec["clock"]["offset_s"]),
+        position=angle[keep_joint],
+        velocity=speed[keep_joint],
+        effort=effort[keep_joint],
+        names=tuple(spec["robot"]["joint_names"]),
+    )
+    track = PoseTrack(
+        time=_round_ns(t_pose[keep_pose]),
+        pose=pose[keep_pose],
+        frame_id=log_spec["frame_id"],
+        child_frame_id=log_spec["child_frame_id"],
+    )
+    origin = int(round(spec["start_time_s"] * 1e9))
+    return Log(joints=joints, pose=track, source="", notes=(), time_origin_ns=origin)
+
+
+# --------------------------------------------------------------------------- digests and truth
+
+
+def _stats(values: np.ndarray) -> list[float]:
+    return [float(v) for v in np.mean(values, axis=0)]
+
+
+def _stamp_ns(log: Log, t: float) -> int:
+    return int(log.time_origin_ns) + int(round(float(t) * 1e9))
+
+
+def signal_digest(log: Log) -> dict:
+    """A summary of a log's recorded signals, to check a file read back against its truth.
+
+    Arguments:
+        log: a :class:`~omnijax.logs.Log` with joints and pose.
+
+    Returns:
+        {"joints": {"names", "count", "first_stamp_ns", "last_stamp_ns", "position_mean",
+        "velocity_mean", "effort_mean"}, "pose": {"count", "first_stamp_ns",
+        "last_stamp_ns", "mean"}}: stamps as absolute integer ns (independent of the time
+        origin a reader picks), means per column.
+    """
+    joints, pose = log.joints, log.pose
+    return {
+        "joints": {
+            "names": list(joints.names),
+            "count": int(joints.time.shape[0]),
+            "first_stamp_ns": _stamp_ns(log, joints.time[0]),
+            "last_stamp_ns": _stamp_ns(log, joints.time[-1]),
+            "position_mean": _stats(joints.position),
+            "velocity_mean": _stats(joints.velocity),
+            "effort_mean": _stats(joints.effort),
+        },
+        "pose": {
+            "count": int(pose.time.shape[0]),
+            "first_stamp_ns": _stamp_ns(log, pose.time[0]),
+            "last_stamp_ns": _stamp_ns(log, pose.time[-1]),
+            "mean": _stats(pose.pose),
+        },
+    }
+
+
+def _floats(value) -> Any:
+    array = np.asarray(value, dtype=float)
+    return float(array) if array.ndim == 0 else array.tolist()
+
+
+def _truth(spec: dict, seed: int, robot, log: Log, motion: dict) -> dict:
+    from omnijax import __version__
+
+    return {
+        "omnijax_version": __version__,
+        "made_by": "omnijax.synthetic.make_log",
+        "name": spec["name"],
+        "seed": int(seed),
+        "drive_seed": int(spec["drive"].get("seed", seed)),
+        "robot": {
+            "builder": spec["robot"]["builder"],
+            "n_wheels": robot.n_wheels,
+            "joint_names": list(spec["robot"]["joint_names"]),
+            "mass": _floats(robot.mass),
+            "inertia": _floats(robot.inertia),
+            "wheel_radius": _floats(robot.wheel_radius),
+            "rolling_friction": _floats(robot.rolling_friction),
+            "wheel_inertia": _floats(robot.wheel_inertia),
+            "viscous_friction": _floats(robot.viscous_friction),
+            "friction_width": _floats(robot.friction_width),
+            "wheel_position": _floats(robot.wheel_position),
+            "wheel_angle": _floats(robot.wheel_angle),
+            "roller_angle": _floats(robot.roller_angle),
+        },
+        "noise": dict(spec["noise"]),
+        "clock_offset_s": spec["clock"]["offset_s"],
+        "clock_offset_meaning": "joint stamps minus pose stamps for the same instant: "
+        "omnijax.signals.resample(joints.time, x, pose.time, offset=clock_offset_s) puts joints on the pose clock",
+        "joint_sample_phase_s": 0.5 * spec["sim_dt_s"],
+        "rates": dict(spec["rates"]),
+        "duration_s": spec["duration_s"],
+        "sim_dt_s": spec["sim_dt_s"],
+        "time_origin_ns": int(log.time_origin_ns),
+        "motion": motion,
+        "signals": signal_digest(log),
+        "spec": spec,
+    }
+
+
+def _motion_summary(robot, poses, speeds, torques, dt_pose) -> dict:
+    rate = np.gradient(poses, dt_pose, axis=0)
+    accel = np.gradient(rate, dt_pose, axis=0)
+    width = float(np.asarray(robot.friction_width))
+    return {
+        "max_speed_m_s": float(np.hypot(rate[:, 0], rate[:, 1]).max()),
+        "max_rate_rad_s": float(np.abs(rate[:, 2]).max()),
+        "rms_accel_m_s2": float(np.sqrt(np.mean(accel[:, 0] ** 2 + accel[:, 1] ** 2))),
+        "rms_angular_accel_rad_s2": float(np.sqrt(np.mean(accel[:, 2] ** 2))),
+        "max_wheel_speed_rad_s": float(np.abs(speeds).max()),
+        "rms_effort_nm": float(np.sqrt(np.mean(torques**2))),
+        "fraction_wheel_speed_within_friction_width": float(np.mean(np.abs(speeds) < width)),
+    }
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def make_logs(spec: dict | None, seeds) -> list[tuple[Log, dict]]:
+    """Simulated logs for several seeds at once: one compilation, the seeds vmapped.
+
+    Arguments:
+        spec: a spec dict (checked by :func:`parse_spec`; a parsed one passes unchanged).
+        seeds: ints ≥ 0.
+
+    Returns:
+        [(log, truth)] in the order of ``seeds``, each as :func:`make_log` returns it.
+    """
+    spec = parse_spec(spec)
+    seeds = [int(s) for s in seeds]
+    for s in seeds:
+        if s < 0:
+            raise SpecError(f"seed: expected an integer >= 0, got {s}")
+    layout = _layout(spec)
+    with jax.enable_x64(True):
+        robot = build_robot(spec, dtype=jnp.float64)
+        projector = _null_projector(robot)
+        per_seed = [_seed_parameters(spec, robot, s, projector) for s in seeds]
+        stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs), jnp.float64), *per_seed)
+        outputs = _compiled(layout)(robot, stacked, jnp.float64(spec["sim_dt_s"]))
+        poses, angles, speeds, torques = (np.asarray(o, np.float64) for o in outputs)
+    results = []
+    for i, s in enumerate(seeds):
+        log = _sensors(spec, s, layout, poses[i], angles[i], speeds[i], torques[i])
+        dt_pose = layout.pose_every * layout.tick_steps * spec["sim_dt_s"]
+        motion = _motion_summary(robot, poses[i], speeds[i], torques[i], dt_pose)
+        results.append((log, _truth(spec, s, robot, log, motion)))
+    return results
+
+
+def make_log(spec: dict | None = None, seed: int | None = None) -> tuple[Log, dict]:
+    """A simulated robot log and its ground truth (see the module docstring for how).
+
+    Arguments:
+        spec: a spec dict as from TOML (keys in the module docstring), or None for defaults.
+        seed: int ≥ 0; None: the spec's ``seed``.
+
+    Returns:
+        (log, truth): an :class:`omnijax.logs.Log` (float64 numpy arrays, times in s relative
+        to ``log.time_origin_ns``) and a JSON-ready dict: the robot's parameters, noise
+        levels, clock offset, rates, seed, the full spec, the omnijax version, a summary of
+        the motion, and ``signals`` = :func:`signal_digest` of the log.
+
+    Raises:
+        SpecError: an unknown key or a bad value, named.
+
+    >>> log, truth = make_log({"duration_s": 1.0, "robot": {"mass": 10.0}})
+    >>> log.joints.position.shape, log.pose.pose.shape, truth["robot"]["mass"]
+    ((100, 3), (100, 3), 10.0)
+    """
+    spec = parse_spec(spec)
+    return make_logs(spec, [spec["seed"] if seed is None else seed])[0]
