@@ -32,7 +32,8 @@ __all__ = [
     "HEADINGS",
 ]
 
-HEADINGS = ("fixed", "tangent", "spin")  # heading modes of circles and figure-eights
+HEADINGS = ("fixed", "tangent", "spin")
+GENERATOR_BATCH_SAMPLES = 2**16  # samples derived at once by from_generator  # heading modes of circles and figure-eights
 
 
 @jax.tree_util.register_dataclass
@@ -111,7 +112,11 @@ def from_generator(generator: Callable, params: Any, duration: float, dt: float,
         accel = jax.jvp(rate_of, (t,), (jnp.ones_like(t),))[1]
         return pose, rate, accel
 
-    sample = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
+    # lax.map over batches of trajectories bounds the memory of the nested derivatives
+    # (about 2**16 samples at a time) whatever the size of the set.
+    batch = max(1, GENERATOR_BATCH_SAMPLES // times.shape[0])
+    per_trajectory = jax.vmap(one, in_axes=(None, 0))
+    sample = jax.jit(lambda p, t: jax.lax.map(lambda q: per_trajectory(q, t), p, batch_size=batch))
     pose, rate, accel = sample(params, times)
     return Trajectories(pose, rate, accel, jnp.asarray(dt, dtype))
 
