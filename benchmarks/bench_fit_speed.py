@@ -32,6 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "bench_fit_speed.json"
 TARGET_S = 10.0  # issue 4: a 10-minute 100 Hz log, end to end, on this machine
@@ -151,26 +153,175 @@ def breakdown(log_path: str, spec_path: str, out: str) -> dict:
 # ---------------------------------------------------------------------------------------------
 # 3. scipy.optimize.least_squares on the numpy residuals
 # ---------------------------------------------------------------------------------------------
+# The residuals of omnijax.identify.residuals.residuals (its module docstring documents the
+# formulation: kinematic odometry blocks with the block start eliminated, impulse-form wrench
+# balance on host-precomputed moments), written again here in numpy from that description, on
+# the same host-prepared arrays (Problem.data.arrays) and with the same whitening
+# (Problem.whitened). The benchmark checks the mirror against omnijax's jitted residuals.
 
-def scipy_baseline(log_path: Path, spec_path: Path) -> dict:
-    """least_squares on the numpy residuals of ``omnijax.identify`` (same data, same start)."""
+def _np_se2_exp(inc):
+    dx, dy, dphi = inc[..., 0], inc[..., 1], inc[..., 2]
+    small = np.abs(dphi) < 1e-4
+    safe = np.where(small, 1.0, dphi)
+    sinc = np.where(small, 1.0 - dphi**2 / 6.0, np.sin(safe) / safe)
+    cosc = np.where(small, dphi / 2.0 - dphi**3 / 24.0, (1.0 - np.cos(safe)) / safe)
+    return np.stack([sinc * dx - cosc * dy, cosc * dx + sinc * dy, dphi], axis=-1)
+
+
+def _np_integrate(increments):
+    """Poses (B, m, 3) from the origin and body increments (B, m-1, 3), exact arcs."""
+    dphi = increments[..., 2]
+    heading = np.concatenate([np.zeros_like(dphi[..., :1]), np.cumsum(dphi, axis=-1)], axis=-1)
+    step = _np_se2_exp(increments)
+    c, s_ = np.cos(heading[..., :-1]), np.sin(heading[..., :-1])
+    wx, wy = c * step[..., 0] - s_ * step[..., 1], s_ * step[..., 0] + c * step[..., 1]
+    zeros = np.zeros_like(wx[..., :1])
+    x = np.concatenate([zeros, np.cumsum(wx, axis=-1)], axis=-1)
+    y = np.concatenate([zeros, np.cumsum(wy, axis=-1)], axis=-1)
+    return np.stack([x, y, heading], axis=-1)
+
+
+class NumpyResiduals:
+    """omnijax's identification residuals in numpy, precomputing what does not depend on θ."""
+
+    def __init__(self, problem):
+        a = problem.data.arrays
+        self.a = a
+        self.layout = problem.layout
+        self.problem = problem
+        t, x = a["wheel_time"], a["wheel_angle"]
+        self.slopes = np.gradient(x, t, axis=0)  # the cubic Hermite tangents (3-point)
+        self.n = problem.layout.n_wheels
+
+    def _physical(self, theta):
+        out = {}
+        for (name, size, kind), sl in zip(self.layout.entries, self.layout.slices().values()):
+            v = theta[sl]
+            out[name] = np.exp(v) if kind == "log" else v
+        return out
+
+    def raw(self, theta):
+        a, n = self.a, self.n
+        p = self._physical(theta)
+        geo = a["geometry"]
+        radius = np.broadcast_to(p["wheel_radius"], (n,))
+        beta = geo["wheel_angle"] + geo["roller_angle"]
+        rho = radius * np.cos(geo["roller_angle"])
+        pos = geo["wheel_position"]
+        lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+        amat = np.stack([-np.sin(beta), np.cos(beta), lever])
+        k = amat.T / rho[:, None]
+        k_pinv = np.linalg.solve(k.T @ k, k.T)
+        offset = float(p["time_offset"][0])
+        # kinematic
+        kin_t = a["kin_time"]
+        nb, m = kin_t.shape
+        ts, xs = a["wheel_time"], a["wheel_angle"]
+        tq = kin_t.reshape(-1) + offset
+        i = np.clip(np.searchsorted(ts, tq, side="right") - 1, 0, len(ts) - 2)
+        h = ts[i + 1] - ts[i]
+        s = np.clip((tq - ts[i]) / h, 0.0, 1.0)[:, None]
+        s2, s3 = s * s, s * s * s
+        ang = ((2 * s3 - 3 * s2 + 1) * xs[i] + (s3 - 2 * s2 + s) * h[:, None] * self.slopes[i]
+               + (-2 * s3 + 3 * s2) * xs[i + 1] + (s3 - s2) * h[:, None] * self.slopes[i + 1])
+        ang = ang.reshape(nb, m, n)
+        path = _np_integrate(np.diff(ang, axis=1) @ k_pinv.T)
+        w = a["kin_mask"]
+        count = np.maximum(w.sum(axis=1), 1.0)
+        q = a["kin_pose"]
+        phi0 = np.sum(w * (q[..., 2] - path[..., 2]), axis=1) / count
+        c, sn = np.cos(phi0)[:, None], np.sin(phi0)[:, None]
+        ex = q[..., 0] - (c * path[..., 0] - sn * path[..., 1])
+        ey = q[..., 1] - (sn * path[..., 0] + c * path[..., 1])
+        cx, cy = np.sum(w * ex, axis=1) / count, np.sum(w * ey, axis=1) / count
+        kin = np.stack([ex - cx[:, None], ey - cy[:, None], q[..., 2] - path[..., 2] - phi0[:, None]], axis=-1)
+        kin = kin * w[..., None]
+        # dynamic (impulse form on the precomputed moments)
+        mass, inertia = float(p["mass"][0]), float(p["inertia"][0])
+        rolling = mass * 9.80665 * np.broadcast_to(p["rolling_friction"], (n,)) / n
+        ground = (a["dyn_torque"] - rolling * a["dyn_friction"]
+                  - np.broadcast_to(p["viscous_friction"], (n,)) * a["dyn_speed"]
+                  + np.broadcast_to(p["wheel_inertia"], (n,)) * a["dyn_dspeed"]) / rho
+        wrench = ground @ amat.T
+        dtwist = a["dyn_dspeed"] @ k_pinv.T
+        second = np.einsum("in,wnm,jm->wij", k_pinv, a["dyn_second"], k_pinv)
+        coriolis = np.stack([-second[:, 2, 1], second[:, 2, 0], np.zeros(len(second))], axis=-1)
+        body = np.array([mass, mass, inertia]) * (-dtwist + coriolis)
+        dyn = (wrench - body) * a["dyn_mask"][:, None]
+        return kin, dyn
+
+    def whitened(self, x):
+        """Whitened residuals (M,) at the free internal parameters x (F,), as Problem.residuals_numpy."""
+        pb = self.problem
+        theta = pb.fixed_theta.copy()
+        theta[pb.free] = x
+        kin, dyn = self.raw(theta)
+        s = np.array([pb.sigma_xy, pb.sigma_xy, pb.sigma_phi])
+        kin_w = kin / s * (pb.row_kin * pb.use["kin"])[:, None, None]
+        inv = np.linalg.inv(np.linalg.cholesky(pb.dyn_cov))
+        dyn_w = dyn @ inv.T * (pb.row_dyn * pb.use["dyn"])[:, None]
+        return np.concatenate([kin_w.reshape(-1), dyn_w.reshape(-1)])
+
+
+def scipy_baseline(log_path: Path, spec_path: Path, report_path: Path) -> dict:
+    """least_squares on numpy residuals (and on omnijax's jitted ones), same data, start and weights.
+
+    Start: omnijax's initial θ (the spec's robot, the clock offset from its cross-correlation).
+    Weights: the noise omnijax estimated at its optimum (from report.json's estimates), so both
+    solvers minimise the same objective as omnijax's final joint stage.
+    """
+    import jax
     from scipy.optimize import least_squares
 
-    from omnijax.identify import load_spec, numpy_problem
+    from omnijax.identify import load_spec, transforms
+    from omnijax.identify.fitting import Problem, _offset_guess
     from omnijax.logs import read_log
 
-    spec = load_spec(spec_path)
-    log = read_log(log_path, spec.mapping)
-    t = time.perf_counter()
-    problem = numpy_problem(log, spec)
-    prep = time.perf_counter() - t
-    t = time.perf_counter()
-    sol = least_squares(problem.residuals, problem.x0, method="trf", x_scale="jac")
-    solve = time.perf_counter() - t
-    estimates = problem.estimates(sol.x)
-    return {"prepare_s": prep, "solve_s": solve, "total_s": prep + solve, "nfev": int(sol.nfev),
-            "njev": int(sol.njev or 0), "status": int(sol.status), "residual_count": int(sol.fun.size),
-            "parameter_count": int(sol.x.size), "cost": float(sol.cost), "estimates": estimates}
+    out: dict = {}
+    with jax.enable_x64(True):
+        spec = load_spec(spec_path)
+        log = read_log(log_path, spec.mapping)
+        t = time.perf_counter()
+        ts = spec.parameters["time_offset"]
+        guess = _offset_guess(log, spec.robot, spec.method.offset_search) if ts.free else ts.initial
+        problem = Problem(log, spec, guess)
+        out["prepare_s"] = time.perf_counter() - t
+        fitted = {p["name"]: p["value"] for p in json.loads(report_path.read_text())["parameters"]}
+        theta_fit = problem.theta0.copy()
+        for i, name in enumerate(problem.names):
+            if fitted.get(name) is not None:
+                theta_fit[i] = float(transforms.to_internal(problem.kinds[i], fitted[name]))
+        problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
+        problem.estimate_noise(theta_fit)
+        mirror = NumpyResiduals(problem)
+        x0 = problem.x0()
+        reference = problem.residuals_numpy(x0)
+        t = time.perf_counter()
+        mine = mirror.whitened(x0)
+        out["numpy_residual_eval_s"] = time.perf_counter() - t
+        out["mirror_max_abs_difference"] = float(np.max(np.abs(mine - reference)))
+        out["mirror_max_abs_residual"] = float(np.max(np.abs(reference)))
+        out["residual_count"], out["parameter_count"] = int(mine.size), int(x0.size)
+        names = [n for n, f in zip(problem.names, problem.free) if f]
+
+        def physical(x):
+            return {n: float(transforms.to_physical(k, v)) for n, k, v in zip(names, problem.kinds[problem.free], x)}
+
+        runs = {}
+        t = time.perf_counter()
+        sol = least_squares(mirror.whitened, x0, jac="2-point", method="trf", x_scale="jac")
+        runs["numpy residuals, 2-point Jacobian"] = dict(
+            solve_s=time.perf_counter() - t, nfev=int(sol.nfev), njev=int(sol.njev or 0), status=int(sol.status),
+            cost=float(sol.cost), estimates=physical(sol.x))
+        t = time.perf_counter()
+        sol = least_squares(problem.residuals_numpy, x0, jac=problem.jacobian_numpy, method="trf", x_scale="jac")
+        runs["omnijax jitted residuals + jacfwd Jacobian"] = dict(
+            solve_s=time.perf_counter() - t, nfev=int(sol.nfev), njev=int(sol.njev or 0), status=int(sol.status),
+            cost=float(sol.cost), estimates=physical(sol.x))
+        out["runs"] = runs
+        out["omnijax_estimates"] = {n: fitted.get(n) for n in names}
+        out["omnijax_cost_at_its_estimate"] = 0.5 * float(np.sum(mirror.whitened(theta_fit[problem.free]) ** 2))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -178,7 +329,7 @@ def scipy_baseline(log_path: Path, spec_path: Path) -> dict:
 def machine() -> dict:
     import jax
 
-    return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
+    return {"load_average_1_5_15": list(os.getloadavg()),"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
             "python": platform.python_version(), "jax": jax.__version__,
             "jax_devices": [str(d) for d in jax.devices()]}
 
@@ -198,9 +349,10 @@ def table(result: dict) -> str:
              ("breakdown: plots", b.get("plots_s")),
              ("breakdown: report", b.get("report_s"))]
     sp = result.get("scipy")
-    if isinstance(sp, dict) and "solve_s" in sp:
-        rows += [("scipy least_squares (numpy residuals): prepare", sp["prepare_s"]),
-                 (f"scipy least_squares: solve ({sp['nfev']} evaluations)", sp["solve_s"])]
+    if isinstance(sp, dict) and "runs" in sp:
+        rows.append(("scipy: Problem preparation (host, numpy)", sp["prepare_s"]))
+        for name, run in sp["runs"].items():
+            rows.append((f"scipy least_squares, {name} ({run['nfev']} evaluations)", run["solve_s"]))
     lines = ["| step | seconds |", "|---|---:|"]
     lines += [f"| {name} | {'' if v is None else f'{v:.2f}'} |" for name, v in rows]
     return "\n".join(lines)
@@ -213,6 +365,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "omnijax-bench-fit-speed")
     parser.add_argument("--no-scipy", action="store_true")
+    parser.add_argument("--log", type=Path, help="fit this log instead of generating one (with --spec)")
+    parser.add_argument("--spec", type=Path, help="the fit spec for --log")
     parser.add_argument("--breakdown", nargs=3, metavar=("LOG", "SPEC", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.breakdown:
@@ -220,7 +374,12 @@ def main(argv=None) -> int:
         return 0
 
     t = time.perf_counter()
-    log, spec = make_bench_log(args.work, args.minutes, args.rate)
+    if args.log is not None:
+        if args.spec is None:
+            parser.error("--log needs --spec")
+        log, spec = args.log, args.spec
+    else:
+        log, spec = make_bench_log(args.work, args.minutes, args.rate)
     generate_s = time.perf_counter() - t
     print(f"log: {log} ({log.stat().st_size / 1e6:.1f} MB; {generate_s:.1f} s to make or find)", file=sys.stderr)
 
@@ -239,7 +398,7 @@ def main(argv=None) -> int:
     if not args.no_scipy:
         print("scipy baseline ...", file=sys.stderr)
         try:
-            result["scipy"] = scipy_baseline(log, spec)
+            result["scipy"] = scipy_baseline(log, spec, args.work / "out-e2e" / "report.json")
         except ImportError as error:  # the numpy formulation is not there (yet)
             result["scipy"] = {"error": f"{type(error).__name__}: {error}"}
     best = result["end_to_end"]["best_s"]

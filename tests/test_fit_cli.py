@@ -48,8 +48,11 @@ MIN_PNG_BYTES = 5_000  # an empty 1-axis Agg figure is already ~10 kB: smaller m
 def run_cli(*argv: str) -> tuple[int, str, str]:
     """(exit status, stdout, stderr) of ``omnijax`` with ``argv``, in this process."""
     out, err = io.StringIO(), io.StringIO()
+    # No persistent compilation cache: it is a process-wide JAX setting, and the other test
+    # modules of this process must run as they would alone.
+    argv = list(argv) + (["--no-compile-cache"] if argv and argv[0] == "fit" else [])
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(list(argv))
+        code = main(argv)
     return code, out.getvalue(), err.getvalue()
 
 
@@ -336,6 +339,14 @@ def test_spec_search_order(tmp_path):
     in_fitting.parent.mkdir()
     in_fitting.write_text("")
     assert fit_command.find_spec(log, cwd=tmp_path / "elsewhere") == in_fitting
+
+
+def test_compile_cache_folder(monkeypatch, tmp_path):
+    monkeypatch.setenv("OMNIJAX_CACHE_DIR", str(tmp_path / "c"))
+    assert fit_command.compile_cache_dir() == tmp_path / "c" / "jax"
+    monkeypatch.delenv("OMNIJAX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert fit_command.compile_cache_dir() == tmp_path / "x" / "omnijax" / "jax"
 
 
 def test_default_sample_found_from_any_directory(tmp_path):

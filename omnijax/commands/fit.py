@@ -58,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", "-q", action="store_true",
                         help="no progress and no reader notes on stderr (warnings and errors still show)")
     parser.add_argument("--no-plots", action="store_true", help="write report.json only, no PNG plots")
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not keep compiled code between runs (default: in $OMNIJAX_CACHE_DIR or "
+                             "~/.cache/omnijax/jax, unless JAX_COMPILATION_CACHE_DIR is set)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -257,6 +260,41 @@ class Progress:
 # The command
 # ---------------------------------------------------------------------------------------------
 
+def compile_cache_dir() -> Path:
+    """Where ``omnijax fit`` keeps compiled XLA code between runs: $OMNIJAX_CACHE_DIR/jax, else
+    $XDG_CACHE_HOME/omnijax/jax, else ~/.cache/omnijax/jax."""
+    root = os.environ.get("OMNIJAX_CACHE_DIR")
+    if root:
+        return Path(root) / "jax"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "omnijax" / "jax"
+
+
+def enable_compile_cache() -> str | None:
+    """Switch on JAX's persistent compilation cache for this process; returns its folder.
+
+    Compiling the fit's residual and Jacobian costs seconds, a large share of a short command's
+    time, and is the same work every run: the cache turns it into a file read from the second
+    run on. Done here, when the command runs, never at import (a library must not change its
+    user's JAX configuration). A folder the user set through JAX_COMPILATION_CACHE_DIR is kept.
+    """
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    try:
+        if not current:
+            path = compile_cache_dir()
+            path.mkdir(parents=True, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", str(path))
+            current = str(path)
+        # Every compiled function, not only those over 1 s: the fit's few dozen small ones add up.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except (OSError, AttributeError):  # unwritable home, or a JAX without these options: no cache
+        return None
+    return current
+
+
 def _preload_matplotlib():
     """Import matplotlib's Agg canvas in a thread while the fit runs (it costs ~0.6 s, the fit's
     compilation and linear algebra release the GIL); a failure here is left to the real import."""
@@ -281,7 +319,7 @@ def _say(text: str, stream=None) -> None:
 
 
 def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
-            plots: bool = True, startup_s: float | None = None) -> tuple[int, dict]:
+            plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None) -> tuple[int, dict]:
     """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
 
     Arguments:
@@ -292,6 +330,7 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
         quiet: no progress or reader notes on stderr.
         plots: write the PNG plots.
         startup_s: seconds the process spent before the command ran (imports), for the timings.
+        compile_cache: the persistent compilation cache folder in use (recorded in the report).
     """
     progress = Progress(enabled=not quiet)
     timings: dict[str, float] = {}
@@ -341,6 +380,7 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
     timings["report_s"] = time.perf_counter() - t
     total = time.perf_counter() - progress.start
     report["timings"].update({"report_s": timings["report_s"], "command_s": total})
+    report["compile_cache"] = compile_cache
     if startup_s is not None:
         report["timings"]["total_s"] = startup_s + total
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -371,6 +411,7 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 def run(args: argparse.Namespace) -> int:
     """Run ``omnijax fit``; returns 0 (converged), 1 (did not converge) or 2 (bad input)."""
     startup_s = process_age_s()
+    cache = None if args.no_compile_cache else enable_compile_cache()
     if not args.logs:
         log, spec = find_sample()
         if args.spec:
@@ -398,7 +439,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 out = Path(args.out) / _stem(log) if several else Path(args.out)
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
-                              startup_s=startup_s)
+                              startup_s=startup_s, compile_cache=cache)
         except InputError as error:
             if not several:
                 raise
