@@ -588,7 +588,13 @@ def _null_projector(robot) -> np.ndarray:
 
 
 def _rollout(robot, params, dt, layout: _Layout):
-    """The closed loop of one log; returns the tick states and the mid-step joint samples."""
+    """The closed loop of one drive; returns the tick states and the mid-step joint samples.
+
+    The internal torques are not part of it: they lie in the null space of the wheels' wrench
+    map, so they change no motion, and :func:`make_logs` adds them to the logged torques
+    afterwards (one rollout then serves every seed that shares the drive). The wheel angles
+    start at 0 here; the random initial angles are added with them.
+    """
     from omnijax.dynamics import twist_rate, wheel_torques
     from omnijax.frames import world_to_body
     from omnijax.kinematics import wheel_jacobian
@@ -599,16 +605,12 @@ def _rollout(robot, params, dt, layout: _Layout):
         params[k] for k in ("amp", "freq", "phase", "centre", "ramp", "spin")
     )
     kp, kd = params["kp"], params["kd"]
-    internal_amp, internal_freq, internal_phase = params["int_amp"], params["int_freq"], params["int_phase"]
-    projector = params["projector"]
 
     def control(pose, rate, t):
         ref, dref, _ = _reference(jnp, t, amp, freq, phase, centre, ramp, spin)
         _, _, ddref = _reference(jnp, t + 0.5 * dt, amp, freq, phase, centre, ramp, spin)
         command = ddref + kp * (ref - pose) + kd * (dref - rate)
-        arg = 2.0 * jnp.pi * internal_freq * (t + 0.5 * dt) + internal_phase  # (N, K)
-        internal = projector @ jnp.sum(internal_amp * jnp.sin(arg), axis=-1)
-        return wheel_torques(robot, pose, rate, command) + internal
+        return wheel_torques(robot, pose, rate, command)
 
     def wheel_motion(pose, rate, torques):
         twist = world_to_body(pose, rate)
@@ -643,7 +645,7 @@ def _rollout(robot, params, dt, layout: _Layout):
 
     pose0 = centre
     rate0 = jnp.zeros(3, centre.dtype)
-    angle0 = params["angle0"]
+    angle0 = jnp.zeros(jacobian.shape[0], centre.dtype)
     _, (poses, angles, speeds, torques) = jax.lax.scan(tick, (pose0, rate0, angle0), jnp.arange(layout.n_ticks))
     return (
         poses[:: layout.pose_every],
@@ -663,18 +665,10 @@ def _compiled(layout: _Layout):
     return jax.jit(run)
 
 
-def _seed_parameters(spec: dict, robot, seed: int, projector: np.ndarray) -> dict:
-    n = robot.n_wheels
-    amp, freq, phase = _drive_parameters(spec, seed)
+def _drive_inputs(spec: dict, drive_seed: int) -> dict:
+    """The rollout's inputs for one drive (the reference and the controller gains)."""
+    amp, freq, phase = _drive_parameters(spec, drive_seed)
     controller = spec["controller"]
-    rng = np.random.default_rng([seed, 2])
-    k = controller["internal_n_sines"]
-    int_freq = np.exp(rng.uniform(math.log(0.05), math.log(max(controller["internal_bandwidth_hz"], 0.05)), (n, k)))
-    int_phase = rng.uniform(0.0, 2.0 * np.pi, (n, k))
-    # rms of one wheel's sum of sines is sqrt(k/2)·a; projecting onto the (N-3)-dim null space
-    # keeps (N-3)/N of the power on average: scale so the projected rms is internal_torque_nm
-    kept = max(n - 3, 0) / n
-    a = 0.0 if kept == 0 else controller["internal_torque_nm"] / math.sqrt(k / 2.0 * kept)
     return {
         "amp": amp,
         "freq": freq,
@@ -684,12 +678,26 @@ def _seed_parameters(spec: dict, robot, seed: int, projector: np.ndarray) -> dic
         "spin": np.float64(spec["drive"]["spin_rate_rad_s"]),
         "kp": np.float64(controller["kp"]),
         "kd": np.float64(controller["kd"]),
-        "int_amp": np.full((n, k), a),
-        "int_freq": int_freq,
-        "int_phase": int_phase,
-        "projector": projector,
-        "angle0": np.random.default_rng([seed, 5]).uniform(0.0, 2.0 * np.pi, n),
     }
+
+
+def _internal_torques(spec: dict, seed: int, projector: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(T, N) N·m internal torques at true times t (T,): smooth random sines, projected."""
+    n = projector.shape[0]
+    controller = spec["controller"]
+    rng = np.random.default_rng([seed, 2])
+    k = controller["internal_n_sines"]
+    high = max(controller["internal_bandwidth_hz"], 0.05)
+    freq = np.exp(rng.uniform(math.log(0.05), math.log(high), (n, k)))
+    phase = rng.uniform(0.0, 2.0 * np.pi, (n, k))
+    # rms of one wheel's sum of sines is sqrt(k/2)·a; projecting onto the (N-3)-dim null space
+    # keeps (N-3)/N of the power on average: scale so the projected rms is internal_torque_nm
+    kept = max(n - 3, 0) / n
+    if kept == 0 or controller["internal_torque_nm"] == 0:
+        return np.zeros((t.shape[0], n))
+    a = controller["internal_torque_nm"] / math.sqrt(k / 2.0 * kept)
+    raw = a * np.sin(2.0 * np.pi * freq * t[:, None, None] + phase).sum(axis=-1)  # (T, N)
+    return raw @ projector.T
 
 
 # --------------------------------------------------------------------------- sensors
@@ -879,18 +887,26 @@ def make_logs(spec: dict | None, seeds) -> list[tuple[Log, dict]]:
         if s < 0:
             raise SpecError(f"seed: expected an integer >= 0, got {s}")
     layout = _layout(spec)
+    # seeds that share a drive share its rollout: only noise and internal torques differ
+    drive_seeds = [spec["drive"].get("seed", s) for s in seeds]
+    unique = list(dict.fromkeys(drive_seeds))
     with jax.enable_x64(True):
         robot = build_robot(spec, dtype=jnp.float64)
         projector = _null_projector(robot)
-        per_seed = [_seed_parameters(spec, robot, s, projector) for s in seeds]
-        stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs), jnp.float64), *per_seed)
+        inputs = [_drive_inputs(spec, d) for d in unique]
+        stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs), jnp.float64), *inputs)
         outputs = _compiled(layout)(robot, stacked, jnp.float64(spec["sim_dt_s"]))
         poses, angles, speeds, torques = (np.asarray(o, np.float64) for o in outputs)
+    dt = spec["sim_dt_s"]
+    t_joint = np.arange(layout.n_joint) * (layout.joint_every * layout.tick_steps * dt) + 0.5 * dt
+    dt_pose = layout.pose_every * layout.tick_steps * dt
     results = []
-    for i, s in enumerate(seeds):
-        log = _sensors(spec, s, layout, poses[i], angles[i], speeds[i], torques[i])
-        dt_pose = layout.pose_every * layout.tick_steps * spec["sim_dt_s"]
-        motion = _motion_summary(robot, poses[i], speeds[i], torques[i], dt_pose)
+    for s, d in zip(seeds, drive_seeds):
+        i = unique.index(d)
+        angle0 = np.random.default_rng([s, 5]).uniform(0.0, 2.0 * np.pi, robot.n_wheels)
+        applied = torques[i] + _internal_torques(spec, s, projector, t_joint)
+        log = _sensors(spec, s, layout, poses[i], angles[i] + angle0, speeds[i], applied)
+        motion = _motion_summary(robot, poses[i], speeds[i], applied, dt_pose)
         results.append((log, _truth(spec, s, robot, log, motion)))
     return results
 
