@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import struct
 
 import numpy as np
 import pytest
@@ -370,3 +371,24 @@ def test_other_channels_are_skipped_not_decoded(tmp_path, log):
     assert sum(held.values()) < len(image)  # the image bytes were not kept
     full = scan_path(path)
     assert {ch.topic: ch.count for ch in full.channels.values()}["/camera/image_raw"] == 31
+
+
+def test_big_endian_cdr_goes_through_mcap_ros2(tmp_path):
+    """A big-endian payload (encapsulation 00 00) must not be read by the little-endian columns."""
+    def payload(k):
+        frame = b"map\0"
+        head = b"\0\0\0\0" + struct.pack(">iI", 5, k * 1000) + struct.pack(">I", len(frame)) + frame
+        head += b"\0" * ((-(len(head) - 4)) % 8)
+        return head + struct.pack(">7d", 0.5 * k, -1.0, 0.0, 0.0, 0.0, np.sin(0.05 * k), np.cos(0.05 * k))
+
+    path = tmp_path / "be.mcap"
+    raw_file(path, [("/pose", msgdefs.ros2_schema_name("pose_stamped"), "ros2msg",
+                     msgdefs.ros2_schema_text("pose_stamped").encode(), "cdr",
+                     [(5 * NS + k * 1000, payload(k)) for k in range(10)])])
+    got = read_log(path)
+    np.testing.assert_array_equal(got.pose.pose[:, 0], 0.5 * np.arange(10))
+    np.testing.assert_allclose(got.pose.pose[:, 2], 0.1 * np.arange(10), rtol=0, atol=PHI_TOL)
+    np.testing.assert_array_equal(got.pose.time, (5 * NS + 1000 * np.arange(10)) / 1e9)
+    scan = scan_path(path)
+    blocks, _ = decode_channel(str(path), next(iter(scan.channels.values())), "pose_stamped")
+    assert not any(b.columnar for b in blocks)
