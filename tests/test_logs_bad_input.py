@@ -113,10 +113,11 @@ def test_truncated_file_keeps_every_intact_chunk(tmp_path, capsys, good, log):
     np.testing.assert_array_equal(got.joints.position, log.joints.position[:n])
     np.testing.assert_array_equal(got.pose.pose[:, :2], log.pose.pose[:len(got.pose.time), :2])
     status, err = inspect(capsys, path)
-    assert status == 0 and any(line.startswith("omnijax inspect: warning: ") and "file truncated" in line
-                               for line in err)
-    status, err = inspect(capsys, path, "--strict")
-    assert status == 2 and "file truncated" in err[-1] and "strict" in err[-1]
+    assert status == 2 and err == [f"omnijax inspect: error: {note}; --allow-damage reads the intact part"]
+    status, err = inspect(capsys, path, "--allow-damage")
+    assert status == 0 and f"omnijax inspect: warning: {note}" in err
+    with pytest.raises(LogError, match="file truncated.*strict: damaged files are refused"):
+        read_log(path, strict=True)
 
 
 # Chunk record: opcode, length, start/end time, size, CRC, "zstd" (4 + 4), records length:
@@ -149,7 +150,9 @@ def test_corrupt_chunk_is_skipped(tmp_path, capsys, log, compression, where, rea
     np.testing.assert_array_equal(got.joints.time, log.joints.time[kept])
     assert any("gap of" in n and "where the file lost data" in n for n in got.notes)
     status, err = inspect(capsys, path)
-    assert status == 0 and any("corrupt chunk" in line for line in err)
+    assert status == 2 and err[-1] == f"omnijax inspect: error: {note}; --allow-damage reads the intact part"
+    status, err = inspect(capsys, path, "--allow-damage")
+    assert status == 0 and f"omnijax inspect: warning: {note}" in err
 
 
 def test_damaged_record_header_resumes_at_next_indexed_chunk(tmp_path, good, log):

@@ -4,9 +4,11 @@ Lists every channel (topic, schema, encodings, message count, rate, duration, la
 gaps over the limit), then what a fit would use (the joint channel and its joint names,
 the pose source) by reading the log as :func:`omnijax.logs.read_log` would. Counts come
 from the summary section when the file has one (a scan gives the message times for rates
-and gaps either way). Damage the reader worked around is printed as warnings on stderr;
-a log a fit could not use (a missing channel, NaN, stamps going backwards, ...) ends with
-the reader's one-line error and exit status 2. ``--json`` prints one JSON object instead.
+and gaps either way). The reader's other notes are printed as warnings on stderr. A log
+a fit could not use (a missing channel, NaN, stamps going backwards, ...) ends with the
+reader's one-line error and exit status 2; so does a damaged file (a truncated file, a
+corrupt chunk), after listing what is intact, unless ``--allow-damage`` (what a fit
+does: keep the intact data, warn). ``--json`` prints one JSON object instead.
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--child-frame", help="the body frame in a TFMessage / Odometry channel")
     parser.add_argument("--stamp", choices=("header", "log_time"), default="header",
                         help="time base: header stamps (default) or log times")
-    parser.add_argument("--strict", action="store_true",
-                        help="exit 2 for damage the reader can work around (corrupt chunks, truncation)")
+    parser.add_argument("--allow-damage", action="store_true",
+                        help="exit 0 for damage the reader works around (corrupt chunks, truncation): warn only")
     parser.add_argument("--max-gap", type=float, default=LogMapping.max_gap_s,
                         help="s, longest gap a fit accepts (default %(default)s)")
 
@@ -102,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         joint_topic=args.joint_topic,
         joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
         pose_topic=args.pose_topic, child_frame=args.child_frame, stamp=args.stamp,
-        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None, strict=args.strict)
+        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None)
     size = sum(f.stat().st_size for f in ([path] if path.is_file() else path.glob("*.mcap") if path.is_dir() else []))
     if size > PROGRESS_BYTES:
         print(f"omnijax inspect: reading {path} ({size / 1e6:.0f} MB) ...", file=sys.stderr)
@@ -127,12 +129,17 @@ def run(args: argparse.Namespace) -> int:
             fit["pose"] = {"topic": p.topic, "frame_id": p.frame_id, "child_frame_id": p.child_frame_id,
                            "samples": int(p.time.size), "start_s": float(p.time[0]), "end_s": float(p.time[-1])}
         fit["time_origin_ns"] = log.time_origin_ns
-    warnings = [n for n in notes if not n.split(": ", 1)[-1].startswith("using ")]
+    damage = [] if args.allow_damage else list(scan.notes)
+    warnings = [n for n in notes if not n.split(": ", 1)[-1].startswith("using ") and n not in damage]
+    if error is None and damage:
+        more = f" (and {len(damage) - 1} more damage notes)" if len(damage) > 1 else ""
+        error = f"{damage[0]}{more}; --allow-damage reads the intact part"
 
     if args.json:
         print(json.dumps({"path": str(path), "files": scan.files, "profiles": scan.profiles,
                           "source": "summary" if summary is not None else "scan",
-                          "channels": rows, "fit": fit, "notes": notes, "error": error}, indent=2))
+                          "channels": rows, "fit": fit, "notes": notes, "damage": list(scan.notes),
+                          "error": error}, indent=2))
     else:
         source = "summary section + scan" if summary is not None else "scan (no summary section)"
         total = sum(r["messages"] for r in rows)
