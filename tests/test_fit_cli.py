@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SHORT_LOG = ROOT / "data" / "omni3_short.mcap"
 SHORT_SPEC = ROOT / "fitting" / "omni3_short.toml"
 SHORT_TRUTH = ROOT / "data" / "omni3_short.truth.json"
-FOUR_WHEEL_SPEC = ROOT / "fitting" / "omni4.toml"
+FOUR_WHEEL_LOG = ROOT / "data" / "omni4.mcap"
 
 needs_sample = pytest.mark.skipif(
     not (SHORT_LOG.is_file() and SHORT_SPEC.is_file() and SHORT_TRUTH.is_file()),
@@ -58,6 +58,20 @@ def run_cli(*argv: str) -> tuple[int, str, str]:
 
 def base_name(name: str) -> str:
     return name.split("[", 1)[0]
+
+
+def true_value(truth_file: dict, name: str) -> float:
+    """The truth of scalar parameter ``name`` from a synthetic truth.json (its "robot" table)."""
+    base = base_name(name)
+    if base == "time_offset":
+        return truth_file["clock_offset_s"]  # joint clock minus pose clock, the fit's sign
+    value = truth_file["robot"][base]
+    if isinstance(value, list):
+        if "[" in name:
+            return value[int(name.split("[")[1].rstrip("]"))]
+        assert len(set(value)) == 1, (name, value)  # a shared parameter has one true value
+        return value[0]
+    return value
 
 
 # ---------------------------------------------------------------------------------------------
@@ -121,11 +135,13 @@ def test_bad_spec_key_is_exit_2(tmp_path):
 
 
 @needs_sample
-@pytest.mark.skipif(not FOUR_WHEEL_SPEC.is_file(), reason="fitting/omni4.toml is not there")
+@pytest.mark.skipif(not FOUR_WHEEL_LOG.is_file(), reason="data/omni4.mcap is not there")
 def test_spec_for_wrong_wheel_count_is_exit_2(tmp_path):
-    code, _, err = run_cli("fit", str(SHORT_LOG), "--spec", str(FOUR_WHEEL_SPEC), "--out", str(tmp_path / "o"))
+    """A 4-wheel log with the 3-wheel spec: refused before any fitting, naming both counts."""
+    code, _, err = run_cli("fit", str(FOUR_WHEEL_LOG), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"))
     assert_one_line_error(code, err)
     assert "4" in err and "3" in err, err
+    assert not (tmp_path / "o" / "report.json").exists()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,7 +183,7 @@ def test_fit_exit_0_and_report_keys(short_fit):
 def test_report_units_and_values_near_truth(short_fit):
     _, _, _, out = short_fit
     report = json.loads((out / "report.json").read_text())
-    truth = json.loads(SHORT_TRUTH.read_text())["parameters"]
+    truth_file = json.loads(SHORT_TRUTH.read_text())
     names = set()
     for p in report["parameters"]:
         base = base_name(p["name"])
@@ -176,9 +192,7 @@ def test_report_units_and_values_near_truth(short_fit):
         if not p["free"]:
             assert p["value"] == pytest.approx(p["initial"], rel=0, abs=0), p  # fixed stays fixed
             continue
-        t = truth[base]
-        if isinstance(t, list):
-            t = t[int(p["name"].split("[")[1].rstrip("]"))]
+        t = true_value(truth_file, p["name"])
         assert p["truth"] == pytest.approx(t, rel=1e-12)
         assert p["identifiable"], p
         assert p["standard_error"] > 0, p
@@ -261,7 +275,8 @@ def translation_log(path: Path) -> None:
     from omnijax.logs import write_log
 
     spec = json.loads(SHORT_TRUTH.read_text())["spec"]
-    spec["drive"] = dict(spec["drive"], amplitude_rad=0.0)  # synthetic's switch for no rotation
+    # synthetic's switches for no rotation: no heading oscillation, no steady spin
+    spec["drive"] = dict(spec["drive"], amplitude_rad=0.0, spin_rate_rad_s=0.0)
     log, _ = synthetic.make_log(spec)
     assert np.ptp(log.pose.pose[:, 2]) < 0.05  # heading noise only: no rotation to learn J from
     write_log(path, log)

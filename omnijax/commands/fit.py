@@ -34,6 +34,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from omnijax.errors import InputError, SpecError
 
 SAMPLE_LOG = Path("data") / "omni3.mcap"
@@ -295,6 +297,20 @@ def enable_compile_cache() -> str | None:
     return current
 
 
+def _check_wheel_count(log, spec, log_path: Path, spec_path: Path) -> None:
+    """The log's joint count must be the spec's wheel count (checked before any fitting work)."""
+    if log.joints is None:
+        return  # the fit says what a log without joint states leaves it
+    n_log = int(np.shape(log.joints.position)[1])
+    n_spec = spec.robot.n_wheels
+    if n_log != n_spec:
+        names = ", ".join(log.joints.names)
+        raise InputError(
+            f"{log_path}: channel {log.joints.topic or '?'} has {n_log} wheel joints ({names}) but the fit spec "
+            f"{spec_path} describes a robot with {n_spec} wheels"
+        )
+
+
 def _preload_matplotlib():
     """Import matplotlib's Agg canvas in a thread while the fit runs (it costs ~0.6 s, the fit's
     compilation and linear algebra release the GIL); a failure here is left to the real import."""
@@ -353,6 +369,7 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
     if not quiet:
         for note in log.notes:
             progress.note(f"note: {note}")
+    _check_wheel_count(log, spec, log_path, spec_path)
     truth_path = _resolve_truth(getattr(spec, "truth", None), spec_path)
     truth = reporting.load_truth(truth_path) if truth_path is not None else None
 
