@@ -1,0 +1,15 @@
+"""Identification: fit specs, residuals, solvers, uncertainty (issue 4).
+
+>>> from omnijax.identify import load_spec, fit   # doctest: +SKIP
+>>> result = fit(read_log("data/omni3.mcap", spec.mapping), load_spec("fitting/omni3.toml"))  # doctest: +SKIP
+
+``fit`` runs in float64 (``jax.enable_x64`` around the fit only). See ``fitting/README.md`` for
+the spec's keys and :mod:`omnijax.identify.residuals` for the residuals.
+"""
+
+from omnijax.identify.fitting import Problem, fit
+from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate, StreamResidual
+from omnijax.identify.spec import FitSpec, load_spec
+
+__all__ = ["load_spec", "fit", "FitSpec", "FitResult", "ParameterEstimate", "StreamResidual",
+           "Identifiability", "Problem"]

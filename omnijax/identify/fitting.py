@@ -1,0 +1,661 @@
+"""``fit(log, spec)``: the stages of an identification, in float64.
+
+1. *kinematic*: wheel radii and the clock offset from the kinematic stream (the offset starts
+   from a cross-correlation of wheel and pose speeds);
+2. *dynamic*: M, J, η, J_w (, b) from the dynamic stream with the radii held, from a
+   Gauss–Newton warm start in the physical parameters (the wrench balance is linear in them);
+3. *joint*: everything free together, each stream whitened by its estimated noise (estimated
+   from its residuals, then the fit repeated once with the new weights);
+4. *covariance*: sandwich with Newey–West scores (default), block bootstrap or plain
+   Gauss–Newton; identifiability from the information's eigen-directions: parameters in an
+   unexcited direction are held at their initial values, refitted without, and reported with
+   no standard error;
+5. *validation*: the joint fit on the first part of the log, residuals predicted on the rest.
+
+One compiled residual+Jacobian function serves every stage (the stages differ only in host-side
+weights and which columns move), so a fit compiles once per problem shape.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from omnijax.errors import InputError
+from omnijax.identify import transforms
+from omnijax.identify.residuals import (
+    Data, Layout, build_layout, prepare, residuals_and_jacobian, unpack, wheel_speed_signal,
+)
+from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate, StreamResidual
+from omnijax.identify.solver import huber_weights, levenberg_marquardt
+from omnijax.identify.spec import PARAMETERS, FitSpec
+from omnijax.identify.uncertainty import auto_lag, block_bootstrap, sandwich, unexcited_directions
+
+__all__ = ["Problem", "fit", "KINEMATIC", "DYNAMIC"]
+
+KINEMATIC = ("wheel_radius", "time_offset")
+DYNAMIC = ("mass", "inertia", "rolling_friction", "wheel_inertia", "viscous_friction")
+OFFSET_SCALE = 0.01  # s: a time-offset standard error above threshold × this counts as unidentified
+LOW_ROTATION = 0.05  # rad/s: below this yaw rate (95th percentile) a log "has no rotation"
+TYPICAL_START = {  # a start for a free positive parameter given as 0, relative to the robot
+    "rolling_friction": lambda robot: 0.02 * float(np.mean(robot.wheel_radius)),
+    "wheel_inertia": lambda robot: 0.01 * float(robot.mass) * float(np.mean(robot.wheel_radius)) ** 2,
+    "viscous_friction": lambda robot: 1e-4,
+}
+
+
+def _stream_names(method: str):
+    if method == "impulse":
+        return ("impulse_force", "N·s"), ("impulse_moment", "N·m·s")
+    return ("wrench_force", "N"), ("wrench_moment", "N·m")
+
+
+class Problem:
+    """A log and a spec turned into whitened residuals of θ, and the bookkeeping around them.
+
+    ``residuals_numpy(x)`` and ``jacobian_numpy(x)`` give the whitened residuals (M,) and their
+    Jacobian (M, F) as numpy arrays in the free internal parameters x (F,) — the same residuals
+    the fit minimises — for use with ``scipy.optimize.least_squares(problem.residuals_numpy,
+    problem.x0(), jac=problem.jacobian_numpy)``.
+    """
+
+    def __init__(self, log, spec: FitSpec, offset_guess: float = 0.0):
+        if log.joints is None:
+            raise InputError(f"{log.source or 'log'}: no wheel joint states to fit")
+        n = spec.robot.n_wheels
+        if np.shape(log.joints.position)[1] != n:
+            raise InputError(
+                f"{log.source or 'log'}: the joint states have {np.shape(log.joints.position)[1]} wheels, "
+                f"the spec's robot has {n}")
+        self.spec = spec
+        self.log = log
+        robot = spec.robot
+        for name, p in spec.parameters.items():
+            if p.free and name in TYPICAL_START and np.all(np.asarray(getattr(robot, name)) == 0):
+                robot = robot.replace(**{name: np.full(np.shape(getattr(robot, name)), TYPICAL_START[name](robot))})
+        self.robot0 = robot
+        self.layout: Layout = build_layout(spec.parameters, robot)
+        scale = 1.0 if spec.torque.source == "effort" else np.asarray(spec.torque.torque_constant)
+        self.data: Data = prepare(log, robot, spec.method, scale, offset_guess)
+        self.names = self.layout.scalar_names()
+        self.kinds = self.layout.kinds()
+        self.owner = [name for name, size, _ in self.layout.entries for _ in range(size)]
+        theta0, free, lower, upper = [], [], [], []
+        for name, size, kind in self.layout.entries:
+            p = spec.parameters[name]
+            if name == "time_offset":
+                value = np.full(size, p.initial if offset_guess == 0.0 else offset_guess)
+            else:
+                value = np.asarray(getattr(robot, name), float)
+                value = np.full(size, float(np.mean(value))) if size == 1 else np.broadcast_to(value, (size,))
+            theta0.extend(transforms.to_internal(kind, value))
+            free.extend([p.free] * size)
+            lo = -np.inf if p.lower is None else (transforms.to_internal(kind, p.lower) if p.lower > 0 or kind != "log" else -np.inf)
+            hi = np.inf if p.upper is None else transforms.to_internal(kind, p.upper)
+            lower.extend([lo] * size)
+            upper.extend([hi] * size)
+        self.theta0 = np.array(theta0)
+        self.free = np.array(free, bool)
+        self.lower = np.array(lower, float)
+        self.upper = np.array(upper, float)
+        self.has_pose = self.data.arrays["kin_time"].shape[0] > 0 and self.data.arrays["kin_mask"].sum() > 0
+        self.has_torque = self.data.arrays["dyn_torque"].shape[0] > 0 and self.data.arrays["dyn_mask"].sum() > 0
+        self.device = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), self.data.arrays)
+        self.sigma_xy = spec.noise.pose_position or 1e-3
+        self.sigma_phi = spec.noise.pose_heading or 1e-3
+        self.dyn_cov = self._assumed_dyn_cov() if spec.noise.torque else np.eye(3)
+        self.use = {"kin": True, "dyn": True}
+        self.row_kin = np.ones(self.data.arrays["kin_time"].shape[0])
+        self.row_dyn = np.ones(self.data.arrays["dyn_torque"].shape[0])
+        self.fixed_theta = self.theta0.copy()
+        self.evaluations = 0
+        self._cache = None
+
+    # --- evaluation
+
+    def raw(self, theta):
+        """Unwhitened residuals and Jacobians at θ (P,), as numpy: (kin, dyn, J_kin, J_dyn)."""
+        key = theta.tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        (kin, dyn), (jk, jd) = residuals_and_jacobian(jnp.asarray(theta, jnp.float64), self.device, self.layout)
+        out = tuple(np.asarray(x) for x in (kin, dyn, jk, jd))
+        self.evaluations += 1
+        self._cache = (key, out)
+        return out
+
+    def _assumed_dyn_cov(self) -> np.ndarray:
+        robot = self.robot0
+        beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
+        rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
+        pos = np.asarray(robot.wheel_position)
+        lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+        a = np.stack([-np.sin(beta), np.cos(beta), lever])
+        psi2 = float(np.mean(self.data.dyn_psi2)) if len(self.data.dyn_psi2) else 1.0
+        return psi2 * (a / rho**2) @ a.T * self.spec.noise.torque**2
+
+    def whitened(self, theta, parts=None):
+        """(kin (B, m, 3), dyn (W, 3), J_kin (B, m, 3, P), J_dyn (W, 3, P)) whitened and row-weighted."""
+        kin, dyn, jk, jd = parts if parts is not None else self.raw(theta)
+        s = np.array([self.sigma_xy, self.sigma_xy, self.sigma_phi])
+        wk = (self.row_kin * self.use["kin"])[:, None, None]
+        kin_w = kin / s * wk
+        jk_w = jk / s[:, None] * wk[..., None]
+        chol = np.linalg.cholesky(self.dyn_cov)
+        inv = np.linalg.inv(chol)
+        wd = (self.row_dyn * self.use["dyn"])[:, None]
+        dyn_w = dyn @ inv.T * wd
+        jd_w = np.einsum("ij,wjp->wip", inv, jd) * wd[..., None]
+        return kin_w, dyn_w, jk_w, jd_w
+
+    def prior_rows(self, theta):
+        """Prior residuals (K,) and Jacobian (K, P) for the free parameters that have a prior."""
+        rows, jac = [], []
+        for i, owner in enumerate(self.owner):
+            p = self.spec.parameters[owner]
+            if p.prior_mean is None or not self.free[i]:
+                continue
+            value = float(transforms.to_physical(self.kinds[i], theta[i]))
+            row = np.zeros(len(theta))
+            row[i] = float(transforms.physical_derivative(self.kinds[i], theta[i])) / p.prior_sd
+            rows.append((value - p.prior_mean) / p.prior_sd)
+            jac.append(row)
+        return np.array(rows), np.array(jac).reshape(len(rows), len(theta))
+
+    def evaluate(self, theta):
+        """Whitened residual vector (M,) and Jacobian (M, P) at θ, priors included."""
+        kin, dyn, jk, jd = self.whitened(theta)
+        pr, pj = self.prior_rows(theta)
+        p = len(theta)
+        r = np.concatenate([kin.reshape(-1), dyn.reshape(-1), pr])
+        j = np.concatenate([jk.reshape(-1, p), jd.reshape(-1, p), pj])
+        return r, j
+
+    def x0(self) -> np.ndarray:
+        """The free internal parameters (F,) at the start (for scipy)."""
+        return self.theta0[self.free].copy()
+
+    def _full(self, x):
+        theta = self.fixed_theta.copy()
+        theta[self.free] = x
+        return theta
+
+    def residuals_numpy(self, x) -> np.ndarray:
+        """Whitened residuals (M,) at the free internal parameters x (F,) (numpy in, numpy out)."""
+        return self.evaluate(self._full(np.asarray(x, float)))[0]
+
+    def jacobian_numpy(self, x) -> np.ndarray:
+        """Their Jacobian (M, F) with respect to x (F,)."""
+        return self.evaluate(self._full(np.asarray(x, float)))[1][:, self.free]
+
+    def physical(self, theta) -> np.ndarray:
+        """Physical values (P,) of θ (P,)."""
+        return np.array([float(transforms.to_physical(k, t)) for k, t in zip(self.kinds, theta)])
+
+    def robot(self, theta):
+        robot, offset = unpack(jnp.asarray(theta), self.layout, jax.tree.map(jnp.asarray, self.data.arrays["geometry"]))
+        return jax.tree.map(np.asarray, robot), float(offset)
+
+    # --- noise
+
+    def estimate_noise(self, theta, which=("kin", "dyn")):
+        """Update each stream's noise from its residuals at θ (where the spec says "estimate")."""
+        kin, dyn, _, _ = self.raw(theta)
+        if "kin" in which and self.has_pose:
+            mask = self.data.arrays["kin_mask"] * self.row_kin[:, None]
+            counts = mask.sum(axis=1)
+            dof = float(np.sum(np.maximum(counts[counts > 0] - 1, 0)))
+            if dof > 0:
+                if self.spec.noise.pose_position is None:
+                    self.sigma_xy = math.sqrt(float(np.sum(kin[..., :2] ** 2 * mask[..., None])) / (2 * dof)) or 1e-12
+                if self.spec.noise.pose_heading is None:
+                    self.sigma_phi = math.sqrt(float(np.sum(kin[..., 2] ** 2 * mask)) / dof) or 1e-12
+        if "dyn" in which and self.has_torque and self.spec.noise.torque is None:
+            mask = self.data.arrays["dyn_mask"] * self.row_dyn
+            count = float(mask.sum())
+            if count > 3:
+                cov = (dyn * mask[:, None]).T @ dyn / count
+                cov = 0.5 * (cov + cov.T)
+                scale = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+                self.dyn_cov = cov + 1e-10 * np.diag(scale**2)
+
+    def solve(self, theta, free, stage, progress, max_iterations=None):
+        huber = self.spec.method.huber_threshold if self.spec.method.loss == "huber" else None
+        return levenberg_marquardt(
+            self.evaluate, theta, free & self.free, self.lower, self.upper,
+            max_iterations=max_iterations or self.spec.method.max_iterations,
+            tolerance=self.spec.method.tolerance, huber=huber, progress=progress, stage=stage)
+
+
+def _offset_guess(log, robot, search: float) -> float:
+    """s, joint clock minus pose clock, maximising the match of wheel and pose world velocities."""
+    if search <= 0 or log.pose is None or len(log.pose.time) < 10:
+        return 0.0
+    tw = np.asarray(log.joints.time, float)
+    tp = np.asarray(log.pose.time, float)
+    pose = np.asarray(log.pose.pose, float)
+    speed = wheel_speed_signal(log.joints)
+    beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
+    rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
+    pos = np.asarray(robot.wheel_position)
+    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+    k = np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
+    twist = speed @ np.linalg.pinv(k).T  # (Tw, 3)
+    # Pose rate by differences over ~0.05 s, which averages the pose noise.
+    dt = float(np.median(np.diff(tp)))
+    h = max(1, int(round(0.025 / dt)))
+    rate = (pose[2 * h:] - pose[:-2 * h]) / (tp[2 * h:] - tp[:-2 * h])[:, None]
+    tc, phi = tp[h:-h], pose[h:-h, 2]
+    c, s = np.cos(phi), np.sin(phi)
+    body = np.stack([c * rate[:, 0] + s * rate[:, 1], -s * rate[:, 0] + c * rate[:, 1], rate[:, 2]], axis=-1)
+    keep = slice(None, None, max(1, len(tc) // 4000))
+    tc, body = tc[keep], body[keep]
+    step = min(0.002, search / 50)
+    best, best_cost = 0.0, np.inf
+    for delta in np.arange(-search, search + step / 2, step):
+        inside = (tc + delta > tw[0]) & (tc + delta < tw[-1])
+        if inside.sum() < 10:
+            continue
+        model = np.stack([np.interp(tc[inside] + delta, tw, twist[:, i]) for i in range(3)], axis=-1)
+        cost = float(np.mean((model - body[inside]) ** 2 / (np.var(body[inside], axis=0) + 1e-12)))
+        if cost < best_cost:
+            best, best_cost = float(delta), cost
+    return best
+
+
+def _warm_start_dynamic(problem: Problem, theta):
+    """Gauss–Newton in the physical dynamic parameters (the balance is linear in them but for M·η)."""
+    mask = np.array([o in DYNAMIC for o in problem.owner]) & problem.free & (problem.kinds == transforms.LOG)
+    if not mask.any() or not problem.has_torque:
+        return theta
+    problem.use = {"kin": False, "dyn": True}
+    theta = theta.copy()
+    for _ in range(4):
+        r, j = problem.evaluate(theta)
+        value = np.exp(theta[mask])
+        jn = j[:, mask] / value  # d r / d p
+        step = np.linalg.lstsq(jn, -r, rcond=None)[0]
+        new = np.maximum(value + step, 1e-3 * value)
+        theta[mask] = np.clip(np.log(new), problem.lower[mask], problem.upper[mask])
+    return theta
+
+
+def _scores(problem: Problem, theta):
+    """Time-ordered per-block scores of each stream (K, P) and the information (P, P)."""
+    kin, dyn, jk, jd = problem.whitened(theta)
+    huber = problem.spec.method.huber_threshold if problem.spec.method.loss == "huber" else None
+    p = len(theta)
+    wk = np.ones_like(kin) if huber is None else huber_weights(kin, huber)
+    wd = np.ones_like(dyn) if huber is None else huber_weights(dyn, huber)
+    s_kin = np.einsum("bjc,bjcp->bp", kin * wk, jk)
+    s_dyn = np.einsum("wc,wcp->wp", dyn * wd, jd)
+    h = np.einsum("bjcp,bjc,bjcq->pq", jk, wk, jk) + np.einsum("wcp,wc,wcq->pq", jd, wd, jd)
+    pr, pj = problem.prior_rows(theta)
+    h_prior = pj.T @ pj if len(pr) else np.zeros((p, p))
+    keep_k = problem.data.arrays["kin_mask"].sum(axis=1) * problem.row_kin > 0
+    keep_d = problem.data.arrays["dyn_mask"] * problem.row_dyn > 0
+    return [s_kin[keep_k], s_dyn[keep_d]], h, h_prior
+
+
+def _covariance(problem: Problem, theta, free):
+    method = problem.spec.method
+    streams, h, h_prior = _scores(problem, theta)
+    idx = np.nonzero(free)[0]
+    hf = (h + h_prior)[np.ix_(idx, idx)]
+    streams_f = [s[:, idx] for s in streams]
+    if method.covariance == "gauss_newton":
+        cov = np.linalg.pinv(hf)
+        label = "Gauss–Newton (JᵀJ)⁻¹ with estimated noise"
+    elif method.covariance == "bootstrap":
+        block = method.hac_lag or max(auto_lag(len(s)) for s in streams_f if len(s))
+        cov = block_bootstrap(hf, streams_f, 2 * block + 1, method.bootstrap_samples, method.seed)
+        cov = cov + np.linalg.pinv(hf) @ h_prior[np.ix_(idx, idx)] @ np.linalg.pinv(hf)
+        label = f"moving-block bootstrap of the scores, block {2 * block + 1}, {method.bootstrap_samples} samples"
+    else:
+        lags = [method.hac_lag if method.hac_lag is not None else auto_lag(len(s)) for s in streams_f]
+        cov = sandwich(hf, streams_f, lags, h_prior[np.ix_(idx, idx)])
+        names = ("kinematic", "dynamic")
+        label = "sandwich, Newey–West lag " + ", ".join(
+            f"{lag} ({name})" for lag, name, s in zip(lags, names, streams_f) if len(s))
+    return cov, hf, label
+
+
+def _excitation(problem: Problem, robot):
+    speed = wheel_speed_signal(problem.log.joints)
+    k = np.asarray(jax.jit(lambda r: jnp.linalg.pinv(
+        (jnp.stack([-jnp.sin(r.wheel_angle + r.roller_angle), jnp.cos(r.wheel_angle + r.roller_angle),
+                    r.wheel_position[:, 0] * jnp.cos(r.wheel_angle + r.roller_angle)
+                    + r.wheel_position[:, 1] * jnp.sin(r.wheel_angle + r.roller_angle)]).T
+         / (r.wheel_radius * jnp.cos(r.roller_angle))[:, None])))(robot))
+    twist = speed @ k.T
+    return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
+
+
+def _warnings_for(direction: dict, problem: Problem, yaw_rate: float) -> str:
+    top = sorted(direction.items(), key=lambda kv: -abs(kv[1]))
+    names = [k for k, v in top if abs(v) > 0.2]
+    if not problem.has_pose and any(n.startswith("wheel_radius") for n in names):
+        return ("the log has no tracked pose: wheel radii, mass, inertia and friction can only be found "
+                "up to a common scale (r–M–J ambiguity); add a pose track or fix the wheel radii")
+    if not problem.has_torque and any(n.split("[")[0] in DYNAMIC for n in names):
+        return "the log has no wheel torques: mass, inertia and friction cannot be identified"
+    if "inertia" in names and yaw_rate < LOW_ROTATION:
+        return (f"inertia: the log has almost no rotation (|φ̇| < {LOW_ROTATION} rad/s in 95 % of it, "
+                f"{yaw_rate:.3f} rad/s); J cannot be identified and is not reported")
+    if "time_offset" in names:
+        return "time_offset: the log's motion is too smooth or too short to tell the clocks apart"
+    combo = " and ".join(names[:4])
+    if yaw_rate < LOW_ROTATION and "mass" in names:
+        return (f"{combo}: without rotation the wheels' spin inertia and the mass act alike on the "
+                "motion; they cannot be told apart (fix one of them)")
+    return f"{combo}: the log does not excite this combination enough to identify it"
+
+
+def _stream_stats(problem: Problem, theta, names):
+    kin, dyn, _, _ = problem.raw(theta)
+    out, series = [], {}
+    km = problem.data.arrays["kin_mask"] > 0
+    if problem.has_pose:
+        xy = kin[..., :2][km]
+        phi = kin[..., 2][km]
+        for name, unit, values, sigma, assumed in (
+            ("pose_position", "m", xy.reshape(-1), problem.sigma_xy, problem.spec.noise.pose_position),
+            ("pose_heading", "rad", phi, problem.sigma_phi, problem.spec.noise.pose_heading),
+        ):
+            out.append(_stat(name, unit, values, sigma, assumed))
+            series[f"residual/{name}"] = values / sigma
+    if problem.has_torque:
+        dm = problem.data.arrays["dyn_mask"] > 0
+        force = dyn[dm][:, :2]
+        moment = dyn[dm][:, 2]
+        (fname, funit), (mname, munit) = names
+        assumed = None
+        if problem.spec.noise.torque is not None:
+            assumed = float(np.sqrt(np.mean(np.diag(problem.dyn_cov)[:2])))
+        out.append(_stat(fname, funit, force.reshape(-1), float(np.sqrt(np.mean(np.diag(problem.dyn_cov)[:2]))), assumed))
+        out.append(_stat(mname, munit, moment, float(np.sqrt(problem.dyn_cov[2, 2])),
+                         None if assumed is None else float(np.sqrt(problem.dyn_cov[2, 2]))))
+        series[f"residual/{fname}"] = force.reshape(-1) / np.sqrt(np.mean(np.diag(problem.dyn_cov)[:2]))
+        series[f"residual/{mname}"] = moment / np.sqrt(problem.dyn_cov[2, 2])
+    return tuple(out), series
+
+
+def _stat(name, unit, values, sigma, assumed):
+    values = np.asarray(values, float)
+    lag1 = 0.0
+    if len(values) > 2 and np.std(values) > 0:
+        lag1 = float(np.corrcoef(values[:-1], values[1:])[0, 1])
+    return StreamResidual(name=name, unit=unit, count=int(len(values)), rms=float(np.sqrt(np.mean(values**2))) if len(values) else 0.0,
+                          mean=float(np.mean(values)) if len(values) else 0.0, noise_estimate=float(sigma),
+                          noise_assumed=assumed, lag1_autocorrelation=lag1)
+
+
+def _plot_series(problem: Problem, robot, offset):
+    """Measured and model wheel speeds and torques on the wheel clock (numpy; for the plots)."""
+    from omnijax.signals import resample, savgol_coeffs
+
+    joints = problem.log.joints
+    t = np.asarray(joints.time, float)
+    speed = wheel_speed_signal(joints)
+    n = speed.shape[1]
+    out = {"time": t, "wheel_speed_measured": speed}
+    beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
+    rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
+    pos = np.asarray(robot.wheel_position)
+    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+    a = np.stack([-np.sin(beta), np.cos(beta), lever])
+    k = a.T / rho[:, None]
+    model = np.full_like(speed, np.nan)
+    log = problem.log
+    if log.pose is not None and len(log.pose.time) > 15:
+        tp = np.asarray(log.pose.time, float)
+        q = np.asarray(log.pose.pose, float)
+        dt = float(np.median(np.diff(tp)))
+        win = max(5, int(round(0.1 / dt)) | 1)
+        c = savgol_coeffs(win, 2, 1, dt)
+        half = win // 2
+        rate = np.full_like(q, np.nan)
+        for i in range(3):
+            rate[half:-half, i] = np.convolve(q[:, i], c[::-1], mode="valid")
+        phi = q[:, 2]
+        body = np.stack([np.cos(phi) * rate[:, 0] + np.sin(phi) * rate[:, 1],
+                         -np.sin(phi) * rate[:, 0] + np.cos(phi) * rate[:, 1], rate[:, 2]], axis=-1)
+        good = np.all(np.isfinite(body), axis=1)
+        body_w = np.asarray(resample(tp[good], body[good], t, offset=-offset))
+        inside = (t - offset >= tp[good][0]) & (t - offset <= tp[good][-1])
+        model = np.where(inside[:, None], body_w @ k.T, np.nan)
+    out["wheel_speed_model"] = model
+    effort = np.asarray(joints.effort, float)
+    scale = 1.0 if problem.spec.torque.source == "effort" else np.asarray(problem.spec.torque.torque_constant)
+    torque = effort * scale
+    out["torque_measured"] = torque
+    dt_w = float(np.median(np.diff(t)))
+    win = max(5, int(round(0.1 / dt_w)) | 1)
+    if len(t) > win and np.all(np.isfinite(speed)):
+        half = win // 2
+        cs, cd = savgol_coeffs(win, 3, 0, dt_w), savgol_coeffs(win, 3, 1, dt_w)
+        ws = np.full_like(speed, np.nan)
+        wd = np.full_like(speed, np.nan)
+        for i in range(n):
+            ws[half:-half, i] = np.convolve(speed[:, i], cs[::-1], mode="valid")
+            wd[half:-half, i] = np.convolve(speed[:, i], cd[::-1], mode="valid")
+        kp = np.linalg.pinv(k)
+        nu, dnu = ws @ kp.T, wd @ kp.T
+        inertial = dnu + np.stack([-nu[:, 2] * nu[:, 1], nu[:, 2] * nu[:, 0], np.zeros(len(nu))], axis=-1)
+        wrench = inertial * np.array([float(robot.mass), float(robot.mass), float(robot.inertia)])
+        forces = wrench @ np.linalg.pinv(a).T
+        g = 9.80665
+        fric = float(robot.mass) * g * np.asarray(robot.rolling_friction) / n * np.tanh(ws / float(robot.friction_width)) \
+            + np.asarray(robot.viscous_friction) * ws
+        t_model = rho * forces + fric + np.asarray(robot.wheel_inertia) * wd
+        # Add the measured torques' null-space part (internal forces that move nothing), so
+        # model and measurement are comparable wheel by wheel for N > 3.
+        f_meas = (torque - fric - np.asarray(robot.wheel_inertia) * wd) / rho
+        null = np.eye(n) - np.linalg.pinv(a) @ a
+        out["torque_model"] = t_model + rho * (f_meas @ null.T)
+    else:
+        out["torque_model"] = np.full_like(torque, np.nan)
+    return out
+
+
+def _run(problem: Problem, theta, progress, timings, stage_prefix=""):
+    """The kinematic, dynamic and joint stages from θ; returns the final solution."""
+    free = problem.free.copy()
+    kin_free = np.array([o in KINEMATIC for o in problem.owner]) & free
+    dyn_free = np.array([o in DYNAMIC for o in problem.owner]) & free
+    if not problem.has_pose:
+        kin_free[:] = False
+    if not problem.has_torque:
+        dyn_free[:] = False
+    t0 = time.perf_counter()
+    if kin_free.any():
+        problem.use = {"kin": True, "dyn": False}
+        sol = problem.solve(theta, kin_free, stage_prefix + "kinematic", progress)
+        problem.estimate_noise(sol.theta, ("kin",))
+        theta = sol.theta
+    timings[stage_prefix + "kinematic"] = timings.get(stage_prefix + "kinematic", 0.0) + time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if dyn_free.any():
+        theta = _warm_start_dynamic(problem, theta)
+        problem.use = {"kin": False, "dyn": True}
+        sol = problem.solve(theta, dyn_free, stage_prefix + "dynamic", progress)
+        problem.estimate_noise(sol.theta, ("dyn",))
+        theta = sol.theta
+    timings[stage_prefix + "dynamic"] = timings.get(stage_prefix + "dynamic", 0.0) + time.perf_counter() - t0
+    t0 = time.perf_counter()
+    problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
+    joint_free = (kin_free | dyn_free)
+    sol = problem.solve(theta, joint_free, stage_prefix + "joint", progress)
+    problem.estimate_noise(sol.theta)
+    total_iterations = sol.iterations
+    sol2 = problem.solve(sol.theta, joint_free, stage_prefix + "joint", progress)
+    problem.estimate_noise(sol2.theta)
+    sol2.iterations += total_iterations
+    timings[stage_prefix + "joint"] = timings.get(stage_prefix + "joint", 0.0) + time.perf_counter() - t0
+    return sol2, joint_free
+
+
+def fit(log, spec: FitSpec, *, progress=None) -> FitResult:
+    """Identify the robot's parameters from a log.
+
+    Arguments:
+        log: an ``omnijax.logs.Log`` (wheel joint states with angles, speeds and efforts, and a
+            tracked pose; either stream may be missing, and the report then says what that
+            leaves unidentified).
+        spec: a :class:`~omnijax.identify.FitSpec` (``load_spec``).
+        progress: optional callable progress(stage, step, total, cost), called from the host
+            between solver iterations.
+
+    Returns:
+        a :class:`~omnijax.identify.FitResult`.
+
+    Raises:
+        InputError: the log does not fit the spec (wheel count) or has nothing to fit.
+    """
+    with jax.enable_x64(True):
+        return _fit(log, spec, progress)
+
+
+def _fit(log, spec: FitSpec, progress) -> FitResult:
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    t0 = time.perf_counter()
+    offset_spec = spec.parameters["time_offset"]
+    guess = offset_spec.initial
+    if offset_spec.free and log.pose is not None and log.joints is not None:
+        guess = _offset_guess(log, spec.robot, spec.method.offset_search) if spec.method.offset_search > 0 else offset_spec.initial
+    problem = Problem(log, spec, guess)
+    if not problem.has_pose and not problem.has_torque:
+        raise InputError(f"{log.source or 'log'}: neither a usable pose track nor wheel torques: nothing to fit")
+    timings["prepare"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    problem.raw(problem.theta0)  # compiles (once per problem shape)
+    timings["compile"] = time.perf_counter() - t0
+
+    sol, joint_free = _run(problem, problem.theta0.copy(), progress, timings)
+    theta = sol.theta
+
+    # --- identifiability: hold what the data cannot see, refit the rest
+    t0 = time.perf_counter()
+    if progress is not None:
+        progress("covariance", 0, None, sol.cost)
+    yaw_rate, _ = _excitation(problem, problem.robot(theta)[0])
+    unidentified_info = []
+    identifiable = np.ones(len(theta), bool)
+    warnings: list[str] = []
+    for _ in range(3):
+        free_now = joint_free & identifiable
+        idx = np.nonzero(free_now)[0]
+        if not len(idx):
+            break
+        streams, h, h_prior = _scores(problem, theta)
+        hf = (h + h_prior)[np.ix_(idx, idx)]
+        scale = np.where(problem.kinds[idx] == transforms.IDENTITY, OFFSET_SCALE, 1.0)
+        values, vectors, unexcited, condition, spread = unexcited_directions(hf, scale, spec.method.identifiable_threshold)
+        bad = spread > spec.method.identifiable_threshold**2
+        if not bad.any():
+            break
+        for j in np.nonzero(unexcited)[0]:
+            direction = {problem.names[idx[i]]: float(vectors[i, j]) for i in range(len(idx)) if abs(vectors[i, j]) > 1e-3}
+            unidentified_info.append({"eigenvalue": float(values[j]), "direction": direction})
+            text = _warnings_for(direction, problem, yaw_rate)
+            if text not in warnings:
+                warnings.append(text)
+        identifiable[idx[bad]] = False
+        theta = theta.copy()
+        theta[~identifiable] = problem.theta0[~identifiable]
+        sol, _ = _run(problem, theta, None, timings, stage_prefix="refit ")
+        sol_free = joint_free & identifiable
+        theta = sol.theta
+    free_final = joint_free & identifiable
+    idx = np.nonzero(free_final)[0]
+    if len(idx):
+        cov_theta, hf, label = _covariance(problem, theta, free_final)
+        scale = np.where(problem.kinds[idx] == transforms.IDENTITY, OFFSET_SCALE, 1.0)
+        values, vectors, unexcited, condition, _ = unexcited_directions(hf, scale, spec.method.identifiable_threshold)
+        rank = int(np.sum(values > 1e-12 * max(float(values.max()), 1e-300)))
+    else:
+        cov_theta, label, condition, rank = np.zeros((0, 0)), "none (nothing identifiable)", math.inf, 0
+    timings["covariance"] = time.perf_counter() - t0
+
+    phys = problem.physical(theta)
+    deriv = np.array([float(transforms.physical_derivative(k, t)) for k, t in zip(problem.kinds, theta)])
+    cov = cov_theta * np.outer(deriv[idx], deriv[idx]) if len(idx) else cov_theta
+    se_full = np.full(len(theta), np.nan)
+    if len(idx):
+        se_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
+    corr = cov / np.outer(sd, sd) if len(idx) else cov
+    initial = problem.physical(problem.theta0)
+    units = {name: PARAMETERS[name][0] for name in PARAMETERS}
+    params = []
+    for i, name in enumerate(problem.names):
+        free_i = bool(problem.free[i])
+        ident = bool(identifiable[i]) and (free_i is False or bool(joint_free[i]))
+        if free_i and not joint_free[i]:
+            warnings.append(f"{name}: the log has no {'pose' if problem.owner[i] in KINEMATIC else 'torques'} to fit it; held at its initial value")
+        params.append(ParameterEstimate(
+            name=name, value=float(phys[i]), standard_error=float(se_full[i]) if free_final[i] else None,
+            initial=float(initial[i]), free=free_i, identifiable=ident, unit=units[problem.owner[i]]))
+
+    robot, offset = problem.robot(theta)
+    names = _stream_names(spec.method.dynamic)
+    stream_stats, series = _stream_stats(problem, theta, names)
+
+    # --- validation: fit the first part, predict the rest
+    t0 = time.perf_counter()
+    validation = None
+    fraction = spec.method.validation_fraction
+    if fraction > 0 and len(idx):
+        validation = _validate(problem, theta, free_final, fraction, names, progress)
+    timings["validation"] = time.perf_counter() - t0
+    series.update(_plot_series(problem, robot, offset))
+    timings["total"] = time.perf_counter() - t_start
+    method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
+              f"odometry blocks ({spec.method.kinematic_window} s), Levenberg–Marquardt, "
+              f"{'Huber' if spec.method.loss == 'huber' else 'least squares'}")
+    message = sol.message + "".join(f"; {note}" for note in problem.data.notes)
+    return FitResult(
+        parameters=tuple(params), robot=robot, free_names=tuple(problem.names[i] for i in idx),
+        covariance=cov, correlation=corr, covariance_method=label, residuals=stream_stats,
+        identifiability=Identifiability(rank=rank, n_free=int(joint_free.sum()), condition_number=float(condition),
+                                        unidentified=tuple(unidentified_info), warnings=tuple(warnings)),
+        converged=bool(sol.converged), iterations=int(sol.iterations), cost=float(sol.cost), message=message,
+        method=method, validation=validation, timings=timings, series=series)
+
+
+def _validate(problem: Problem, theta, free, fraction, names, progress):
+    data = problem.data
+    times = np.concatenate([data.kin_block_time, data.dyn_window_time])
+    t_lo, t_hi = float(np.min(times)), float(np.max(times))
+    split = t_lo + (1 - fraction) * (t_hi - t_lo)
+    saved = (problem.row_kin.copy(), problem.row_dyn.copy(), problem.sigma_xy, problem.sigma_phi, problem.dyn_cov.copy())
+    problem.row_kin = (data.kin_block_time < split).astype(float)
+    problem.row_dyn = (data.dyn_window_time < split).astype(float)
+    problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
+    sol = problem.solve(theta, free, "validation", progress)
+    problem.estimate_noise(sol.theta)
+    kin, dyn, _, _ = problem.raw(sol.theta)
+    streams = {}
+    if problem.has_pose:
+        hold = (data.kin_block_time >= split)[:, None] & (data.arrays["kin_mask"] > 0)
+        dof = math.sqrt(max(data.kin_dof, 1e-12))
+        if hold.any():
+            streams["pose_position"] = {"rms": float(np.sqrt(np.mean(kin[..., :2][hold] ** 2))),
+                                        "noise_floor": float(problem.sigma_xy * dof), "unit": "m"}
+            streams["pose_heading"] = {"rms": float(np.sqrt(np.mean(kin[..., 2][hold] ** 2))),
+                                       "noise_floor": float(problem.sigma_phi * dof), "unit": "rad"}
+    if problem.has_torque:
+        hold = (data.dyn_window_time >= split) & (data.arrays["dyn_mask"] > 0)
+        (fname, funit), (mname, munit) = names
+        if hold.any():
+            streams[fname] = {"rms": float(np.sqrt(np.mean(dyn[hold][:, :2] ** 2))),
+                              "noise_floor": float(np.sqrt(np.mean(np.diag(problem.dyn_cov)[:2]))), "unit": funit}
+            streams[mname] = {"rms": float(np.sqrt(np.mean(dyn[hold][:, 2] ** 2))),
+                              "noise_floor": float(np.sqrt(problem.dyn_cov[2, 2])), "unit": munit}
+    problem.row_kin, problem.row_dyn, problem.sigma_xy, problem.sigma_phi, problem.dyn_cov = saved
+    return {"fit_span_s": [t_lo, split], "predict_span_s": [split, t_hi], "streams": streams}
