@@ -116,3 +116,14 @@ def test_validation_stays_out_of_the_way_of_transformations():
 def test_builder_dtype():
     assert oj.omni(3, 0.05, 0.2, 10.0, dtype=jnp.float32).mass.dtype == jnp.float32
     assert oj.omni(3, 0.05, 0.2, 10.0, dtype=jnp.float64).mass.dtype == jnp.float64
+
+
+def test_public_api_is_complete_and_lazy():
+    import subprocess
+    import sys
+
+    for name in oj.__all__:
+        assert getattr(oj, name) is not None, name
+    code = "import sys, omnijax, omnijax.logs; print('jax' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "False"
