@@ -137,10 +137,15 @@ def test_bad_spec_key_is_exit_2(tmp_path):
 @needs_sample
 @pytest.mark.skipif(not FOUR_WHEEL_LOG.is_file(), reason="data/omni4.mcap is not there")
 def test_spec_for_wrong_wheel_count_is_exit_2(tmp_path):
-    """A 4-wheel log with the 3-wheel spec: refused before any fitting, naming both counts."""
+    """A 4-wheel log with a 3-wheel spec is refused before any fitting, whether the spec names
+    its 3 joints (the reader cannot find them) or leaves the reader to pick the joints."""
     code, _, err = run_cli("fit", str(FOUR_WHEEL_LOG), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"))
-    assert_one_line_error(code, err)
-    assert "4" in err and "3" in err, err
+    assert_one_line_error(code, err, "omni4.mcap", "wheel_front")
+    unnamed = tmp_path / "three_wheels.toml"
+    unnamed.write_text("\n".join(line for line in SHORT_SPEC.read_text().splitlines()
+                                 if not line.startswith("joint_names")) + "\n")
+    code, _, err = run_cli("fit", str(FOUR_WHEEL_LOG), "--spec", str(unnamed), "--out", str(tmp_path / "o"))
+    assert_one_line_error(code, err, "omni4.mcap", "4 wheel joints", "3 wheels")
     assert not (tmp_path / "o" / "report.json").exists()
 
 
