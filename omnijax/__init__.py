@@ -27,11 +27,11 @@ _EXPORTS = {
         "mass_matrix", "effective_mass_matrix", "force_distribution", "smooth_sign", "wheel_friction",
         "wheel_wrench", "wheel_torques", "wheel_torques_body", "twist_rate", "body_acceleration",
     ],
-    "omnijax.simulate": ["step", "simulate", "simulate_kinematic"],
+    "omnijax.rollout": ["step", "simulate", "simulate_kinematic"],
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
-_SUBMODULES = {"robot", "frames", "kinematics", "dynamics", "simulate", "signals", "synthetic",
+_SUBMODULES = {"robot", "frames", "kinematics", "dynamics", "rollout", "signals", "synthetic",
                "logs", "identify", "sweep", "errors", "cli"}
 
 __all__ = [name for names in _EXPORTS.values() for name in names] + ["__version__"]
@@ -59,4 +59,4 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs
     from omnijax.frames import body_to_world, quaternion_to_yaw, unwrap_angle, world_to_body, wrap_angle
     from omnijax.kinematics import body_twist, odometry, wheel_jacobian, wheel_speeds, wheel_speeds_world
     from omnijax.robot import Robot, from_seed, mecanum, omni, wrench_matrix
-    from omnijax.simulate import simulate, simulate_kinematic, step
+    from omnijax.rollout import simulate, simulate_kinematic, step

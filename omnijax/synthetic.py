@@ -26,7 +26,7 @@ How a log is made
    (sums of sines up to ``internal_bandwidth_hz``, rms ``internal_torque_nm`` per wheel)
    projected onto the null space of A_b diag(1/ρ), so they move nothing (DESIGN.md, eq 2.8).
 3. The closed loop runs in a jitted ``lax.scan`` of the core's RK4 step
-   (``omnijax.simulate.step``), torques held over each step of sim_dt_s. The controller
+   (``omnijax.rollout.step``), torques held over each step of sim_dt_s. The controller
    computes step j's torque from the state at its start t_j and the reference acceleration at
    its middle t_j + dt/2, so the held torque is the value of the smooth torque at the middle of
    its step.
@@ -598,7 +598,7 @@ def _rollout(robot, params, dt, layout: _Layout):
     from omnijax.dynamics import twist_rate, wheel_torques
     from omnijax.frames import world_to_body
     from omnijax.kinematics import wheel_jacobian
-    from omnijax.simulate import step
+    from omnijax.rollout import step
 
     jacobian = wheel_jacobian(robot)  # (N, 3)
     amp, freq, phase, centre, ramp, spin = (

@@ -76,3 +76,11 @@ def test_gradient_through_the_rollout_matches_finite_differences():
 
     check_grads(final_heading, (robot.mass, robot.inertia), order=1, modes=("fwd", "rev"),
                               eps=1e-6, atol=1e-6, rtol=1e-6)
+
+
+def test_omnijax_simulate_is_the_function_after_any_import_order():
+    import importlib
+
+    importlib.import_module("omnijax.rollout")
+    importlib.import_module("omnijax.synthetic")
+    assert callable(oj.simulate) and oj.simulate is oj.rollout.simulate

@@ -1,5 +1,8 @@
 """Differentiable rollouts: the forward dynamics integrated with RK4 under ``lax.scan``.
 
+(The module is ``rollout`` rather than ``simulate`` so that ``omnijax.simulate`` is always the
+function: a submodule of that name would replace it as the package's attribute on import.)
+
 The state is the pose q (..., 3) and the body twist ν (..., 3), integrated as
 q̇ = R(φ) ν, ν̇ = forward dynamics (``dynamics.twist_rate``) with the torques held constant over
 each step (zero-order hold, as a motor controller applies them). Integrating ν rather than q̇
