@@ -11,8 +11,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import math
-import shutil
+import re
 from pathlib import Path
 
 import numpy as np
@@ -295,12 +294,20 @@ def test_pure_translation_warns_inertia_unidentifiable(tmp_path):
                                    "--no-plots")
     assert code in (0, 1), stderr
     report = json.loads((tmp_path / "o" / "report.json").read_text())
-    inertia = next(p for p in report["parameters"] if p["name"] == "inertia")
+    by_name = {p["name"]: p for p in report["parameters"]}
+    inertia = by_name["inertia"]
     assert inertia["identifiable"] is False and inertia["value"] is None and inertia["standard_error"] is None
-    assert any("inertia" in w for w in report["warnings"]), report["warnings"]
-    assert "warnings:" in stdout and "inertia" in stdout.split("warnings:")[1]
+    # J itself named (not only wheel_inertia, whose name contains the word)
+    yaw_words = [w for w in report["warnings"] if re.search(r"(?<![\w])(inertia|J)\b(?!\[)", w.replace("wheel_inertia", ""))]
+    assert yaw_words, report["warnings"]
+    assert "warnings:" in stdout and yaw_words[0] in stdout.split("warnings:")[1]
     row = next(line for line in stdout.splitlines() if line.split() and line.split()[0] == "inertia")
     assert "NOT IDENTIFIABLE" in row and "±" not in row
+    # Translation alone still pins the wheel radii (odometry against the tracked pose): the
+    # diagnosis must be about J, not give up on everything.
+    for i in range(3):
+        radius = by_name[f"wheel_radius[{i}]"]
+        assert radius["identifiable"] is True and radius["standard_error"] > 0, radius
 
 
 # ---------------------------------------------------------------------------------------------
