@@ -21,7 +21,8 @@ What is measured, all in this run on this machine:
    reductions per (robot, trajectory) out amortised over T samples.
 4. Scaling of the sharded sweep over 1, 2 and 4 host devices (subprocesses with
    ``XLA_FLAGS=--xla_force_host_platform_device_count=K``), same sweep each time.
-5. Peak resident memory (``resource.getrusage`` ru_maxrss of a fresh subprocess) of chunked
+5. Peak resident memory (VmHWM of a fresh subprocess; ``resource.getrusage`` where there is no
+   /proc — not tracemalloc, which sees none of XLA's buffers) of chunked
    sweeps of G geometries × 1000 trajectories × 1000 samples for two G, and the extrapolation
    to G = 1e5 (memory and time).
 """
@@ -32,7 +33,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import textwrap
@@ -240,7 +240,14 @@ MEMORY_SCRIPT = textwrap.dedent(
     from omnijax.robot import Robot
     from omnijax.sweep import evaluate, sines
     n_robots, n_traj, samples, budget = (int(v) for v in sys.argv[2:6])
-    kib = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    def kib():
+        # VmHWM: this process's own peak RSS. (ru_maxrss would also count the parent's peak,
+        # which Linux carries over fork and exec.)
+        try:
+            with open("/proc/self/status") as status:
+                return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+        except (OSError, StopIteration):
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     traj = sines(n_traj, (samples - 1) * 0.01, 0.01, dtype=np.float32)
     # G geometries built directly as a stacked pytree (4-wheel omni layouts, radius and distance
     # varying), as a large grid would be.
