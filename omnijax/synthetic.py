@@ -22,19 +22,20 @@ How a log is made
 2. A computed-torque controller at the simulation rate 1/sim_dt_s: the inverse dynamics
    (``omnijax.wheel_torques``) of the commanded acceleration q̈_ref + kp (q_ref − q) +
    kd (q̇_ref − q̇), at the measured state — feed-forward and PD feedback mapped to the wheels
-   through the model. For N > 3 wheels, internal torques are added: a smooth random signal
+   through the model (the reference taken at the middle of the step the torque is held). For N > 3 wheels, internal torques are added: a smooth random signal
    (sums of sines up to ``internal_bandwidth_hz``, rms ``internal_torque_nm`` per wheel)
    projected onto the null space of A_b diag(1/ρ), so they move nothing (DESIGN.md, eq 2.8).
 3. The closed loop runs in a jitted ``lax.scan`` of the core's RK4 step
    (``omnijax.rollout.step``), torques held over each step of sim_dt_s. The controller
-   computes step j's torque from the state at its start t_j and the reference acceleration at
-   its middle t_j + dt/2, so the held torque is the value of the smooth torque at the middle of
-   its step.
+   computes step j's torque from the state at its start t_j and the reference at its middle
+   t_j + dt/2, so the held torque is close to the value of a smooth torque at the middle of its
+   step.
 4. Sampling. Pose samples are the state at t = k / pose_hz. Joint samples are taken at the
    middle of a step, t = k / joint_hz + sim_dt_s/2, where the held torque is centred: the
    logged effort is the applied torque, the logged speed is ω = wheel_speeds_world(q, q̇) there
-   and the logged angle is ∫ω dt (integrated per step with the cubic Hermite rule, exact to
-   O(dt⁵)) from a random initial angle per wheel. The joint stamps are the true sample times
+   and the logged angle is ∫ω dt from a random initial angle per wheel, integrated by the
+   trapezoid rule on the simulation's (half-)steps: its error does not grow with time (it
+   telescopes to about h²/12 · |Δω̇| ≈ 1e-6 rad), far below encoder noise. The joint stamps are the true sample times
    plus ``clock.offset_s`` (joint clock minus pose clock).
 5. Noise, independent and Gaussian with the standard deviations of ``[noise]``: on x and y,
    on φ, on each wheel angle (after optional quantisation to ``encoder_counts_per_rev``, by
@@ -595,7 +596,7 @@ def _rollout(robot, params, dt, layout: _Layout):
     afterwards (one rollout then serves every seed that shares the drive). The wheel angles
     start at 0 here; the random initial angles are added with them.
     """
-    from omnijax.dynamics import twist_rate, wheel_torques
+    from omnijax.dynamics import wheel_torques
     from omnijax.frames import world_to_body
     from omnijax.kinematics import wheel_jacobian
     from omnijax.rollout import step
@@ -607,22 +608,17 @@ def _rollout(robot, params, dt, layout: _Layout):
     kp, kd = params["kp"], params["kd"]
 
     def control(pose, rate, t):
-        ref, dref, _ = _reference(jnp, t, amp, freq, phase, centre, ramp, spin)
-        _, _, ddref = _reference(jnp, t + 0.5 * dt, amp, freq, phase, centre, ramp, spin)
+        # the reference (target and feed-forward) at the middle of the step the torque is held
+        ref, dref, ddref = _reference(jnp, t + 0.5 * dt, amp, freq, phase, centre, ramp, spin)
         command = ddref + kp * (ref - pose) + kd * (dref - rate)
         return wheel_torques(robot, pose, rate, command)
 
-    def wheel_motion(pose, rate, torques):
-        twist = world_to_body(pose, rate)
-        return jacobian @ twist, jacobian @ twist_rate(robot, twist, torques)
-
     def advance(pose, rate, angle, torques, h):
-        """One RK4 step of length h with the wheel angles integrated by the Hermite rule."""
-        w0, dw0 = wheel_motion(pose, rate, torques)
+        """One RK4 step of length h, the wheel angles integrated by the trapezoid rule."""
+        w0 = jacobian @ world_to_body(pose, rate)
         pose1, rate1 = step(robot, pose, rate, torques, h)
-        w1, dw1 = wheel_motion(pose1, rate1, torques)
-        angle1 = angle + 0.5 * h * (w0 + w1) + h * h / 12.0 * (dw0 - dw1)
-        return pose1, rate1, angle1, w1
+        w1 = jacobian @ world_to_body(pose1, rate1)
+        return pose1, rate1, angle + 0.5 * h * (w0 + w1), w1
 
     def fine_step(carry, j):
         pose, rate, angle, t0 = carry

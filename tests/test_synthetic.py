@@ -213,6 +213,19 @@ def test_a_drive_seed_shares_the_trajectory_across_noise_seeds():
     assert ta["drive_seed"] == tb["drive_seed"] == 11
 
 
+def test_heading_starts_within_one_turn_and_encoders_quantise():
+    counts = 1024
+    quantum = 2 * np.pi / counts
+    spec = _spec(drive={"start_pose": [0.0, 0.0, 4.0]}, noise=dict(ZERO_NOISE, encoder_counts_per_rev=counts))
+    log, _ = synthetic.make_log(spec, seed=7)
+    base, _ = synthetic.make_log(_spec(drive={"start_pose": [0.0, 0.0, 4.0]}), seed=7)
+    assert log.pose.pose[0, 2] == pytest.approx(4.0 - 2 * np.pi, abs=1e-12)
+    error = log.joints.position - base.joints.position
+    assert np.abs(error).max() <= quantum / 2 + 1e-12
+    assert np.std(error) == pytest.approx(quantum / np.sqrt(12), rel=STD_RTOL)
+    np.testing.assert_allclose(np.round(log.joints.position / quantum), log.joints.position / quantum, atol=1e-9)
+
+
 def test_drive_respects_its_bounds(clean):
     spec, _, truth, _ = clean
     drive = synthetic.parse_spec(spec)["drive"]
@@ -337,6 +350,8 @@ def test_cli_bad_spec_exits_2_naming_the_key(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "robot.mas: unknown key" in err and "bad.toml" in err
     assert not (tmp_path / "x.mcap").exists()
+    assert main(["simulate", "--spec", str(tmp_path / "none.toml"), "--out", str(tmp_path / "x.mcap")]) == 2
+    assert "cannot read the spec" in capsys.readouterr().err
     broken = _write_toml(tmp_path / "broken.toml", "[robot\nmass = 1")
     assert main(["simulate", "--spec", str(broken), "--out", str(tmp_path / "x.mcap")]) == 2
     assert "not valid TOML" in capsys.readouterr().err
