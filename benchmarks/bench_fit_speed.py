@@ -5,7 +5,9 @@ simulated by :mod:`omnijax.synthetic` and written with :func:`omnijax.logs.write
 
 1. **end to end**: ``omnijax fit LOG --spec SPEC --out DIR --quiet`` as a subprocess (the
    console script; a fresh interpreter each time, so import, MCAP decoding, JIT compilation,
-   fit, covariance, validation, report and plots all count), wall clock, ``--repeats`` times;
+   fit, covariance, validation, report and plots all count), wall clock and CPU time: first
+   with an empty persistent compilation cache (a machine's first run: everything compiles),
+   then ``--repeats`` - 1 times with the cache that run filled (every later run);
 2. **breakdown**: the same steps in a fresh interpreter, each timed: import, read, fit (with
    the fit's own stage timings: compile, solve, covariance, ...), a second fit on the same log
    (warm: no compilation), report, plots;
@@ -87,21 +89,32 @@ def omnijax_command() -> list[str]:
 
 
 def end_to_end(log: Path, spec: Path, out: Path, repeats: int) -> dict:
-    """Wall time of ``omnijax fit`` as a subprocess, ``repeats`` times, and its report's timings."""
-    runs = []
+    """Wall and CPU time of ``omnijax fit`` as a subprocess: once with an empty compilation cache
+    (a machine's first run), then ``repeats`` - 1 times with the cache that run filled."""
+    cache = out.parent / (out.name + "-compile-cache")
+    shutil.rmtree(cache, ignore_errors=True)
+    env = dict(os.environ, OMNIJAX_CACHE_DIR=str(cache))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
     cmd = omnijax_command() + ["fit", str(log), "--spec", str(spec), "--out", str(out), "--quiet"]
-    for _ in range(repeats):
+    runs = []
+    for k in range(max(repeats, 2)):
+        before = os.times()
         t = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t
+        after = os.times()
         report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
-        runs.append({"wall_s": wall, "exit_status": proc.returncode, "timings": report.get("timings", {}),
-                     "stderr_tail": proc.stderr[-600:]})
+        runs.append({"cache": "cold" if k == 0 else "warm", "wall_s": wall,
+                     "cpu_s": (after.children_user - before.children_user) + (after.children_system - before.children_system),
+                     "exit_status": proc.returncode, "timings": report.get("timings", {}),
+                     "load_average_1min": os.getloadavg()[0], "stderr_tail": proc.stderr[-600:]})
         if proc.returncode not in (0, 1):
             break
-    walls = [r["wall_s"] for r in runs]
-    return {"command": " ".join(cmd), "runs": runs, "best_s": min(walls), "median_s": sorted(walls)[len(walls) // 2],
-            "report": str(out / "report.json")}
+    cold = [r["wall_s"] for r in runs if r["cache"] == "cold"]
+    warm = sorted(r["wall_s"] for r in runs if r["cache"] == "warm")
+    return {"command": " ".join(cmd), "runs": runs, "cold_s": cold[0] if cold else None,
+            "warm_best_s": warm[0] if warm else None, "warm_median_s": warm[len(warm) // 2] if warm else None,
+            "best_s": min(cold + warm), "report": str(out / "report.json")}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -338,8 +351,9 @@ def table(result: dict) -> str:
     e2e = result["end_to_end"]
     b = result.get("breakdown", {}).get("timings", {})
     stages = b.get("fit_stages_s", {})
-    rows = [("`omnijax fit` end to end, best of %d" % len(e2e["runs"]), e2e["best_s"]),
-            ("  median", e2e["median_s"]),
+    rows = [("`omnijax fit` end to end, empty compilation cache (first run)", e2e["cold_s"]),
+            (f"`omnijax fit` end to end, warm cache, best of {len(e2e['runs']) - 1}", e2e["warm_best_s"]),
+            ("  warm cache, median", e2e["warm_median_s"]),
             ("breakdown: import jax", b.get("import_jax_s")),
             ("breakdown: import omnijax.identify, logs", b.get("import_omnijax_s")),
             ("breakdown: read spec + MCAP", b.get("read_s")),
@@ -401,12 +415,15 @@ def main(argv=None) -> int:
             result["scipy"] = scipy_baseline(log, spec, args.work / "out-e2e" / "report.json")
         except ImportError as error:  # the numpy formulation is not there (yet)
             result["scipy"] = {"error": f"{type(error).__name__}: {error}"}
-    best = result["end_to_end"]["best_s"]
-    result["target_met"] = best < TARGET_S
+    e2e = result["end_to_end"]
+    best = e2e["best_s"]
+    result["target_met"] = {"cold_cache": (e2e["cold_s"] or 1e9) < TARGET_S,
+                            "warm_cache": (e2e["warm_best_s"] or 1e9) < TARGET_S}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2, default=str) + "\n")
     print(table(result))
-    print(f"\nend to end best {best:.2f} s vs target {TARGET_S:.0f} s: {'met' if result['target_met'] else 'MISSED'}")
+    for k, met in result["target_met"].items():
+        print(f"end to end ({k.replace('_', ' ')}) vs target {TARGET_S:.0f} s: {'met' if met else 'MISSED'}")
     print(f"results: {RESULTS}")
     return 0
 

@@ -335,7 +335,8 @@ def _say(text: str, stream=None) -> None:
 
 
 def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
-            plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None) -> tuple[int, dict]:
+            plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None,
+            jax_import_s: float | None = None) -> tuple[int, dict]:
     """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
 
     Arguments:
@@ -347,11 +348,14 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
         plots: write the PNG plots.
         startup_s: seconds the process spent before the command ran (imports), for the timings.
         compile_cache: the persistent compilation cache folder in use (recorded in the report).
+        jax_import_s: seconds ``import jax`` took before this call, for the timings.
     """
     progress = Progress(enabled=not quiet)
     timings: dict[str, float] = {}
     if startup_s is not None:
         timings["startup_s"] = startup_s
+    if jax_import_s is not None:
+        timings["import_jax_s"] = jax_import_s
     t = time.perf_counter()
     progress.stage("importing")
     from omnijax.identify import fit, load_spec
@@ -399,7 +403,8 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
     report["timings"].update({"report_s": timings["report_s"], "command_s": total})
     report["compile_cache"] = compile_cache
     if startup_s is not None:
-        report["timings"]["total_s"] = startup_s + total
+        # process start to now: interpreter, `import jax`, the cache setup, then this function
+        report["timings"]["total_s"] = (process_age_s() or startup_s + total)
     out_dir.mkdir(parents=True, exist_ok=True)
     report_path = reporting.write_report(report, out_dir / "report.json")
     progress.finish(f"done in {total:.1f} s: {report_path}" + (f" and {len(written)} plots" if written else ""))
@@ -428,6 +433,10 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 def run(args: argparse.Namespace) -> int:
     """Run ``omnijax fit``; returns 0 (converged), 1 (did not converge) or 2 (bad input)."""
     startup_s = process_age_s()
+    t = time.perf_counter()
+    import jax  # noqa: F401  (the bulk of the import cost, timed on its own)
+
+    jax_import_s = time.perf_counter() - t
     cache = None if args.no_compile_cache else enable_compile_cache()
     if not args.logs:
         log, spec = find_sample()
@@ -456,7 +465,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 out = Path(args.out) / _stem(log) if several else Path(args.out)
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
-                              startup_s=startup_s, compile_cache=cache)
+                              startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s)
         except InputError as error:
             if not several:
                 raise
@@ -464,5 +473,5 @@ def run(args: argparse.Namespace) -> int:
             _say(f"omnijax fit: error: {' '.join(str(error).split())}")
             code = 2
         status = max(status, code)
-        startup_s = None  # the process start cost belongs to the first fit only
+        startup_s = jax_import_s = None  # the process start cost belongs to the first fit only
     return status
