@@ -12,6 +12,7 @@ import contextlib
 import io
 import json
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -321,7 +322,7 @@ class _Terminal(io.StringIO):
 
 def test_progress_redraws_one_line_on_a_tty():
     stream = _Terminal()
-    progress = fit_command.Progress(stream)
+    progress = fit_command.Progress(stream, tick=False)
     progress.stage("reading log")
     progress("kinematic", 1, 50, 12.5)
     progress.note("note: something the reader chose")
@@ -334,6 +335,17 @@ def test_progress_redraws_one_line_on_a_tty():
     assert "dynamic  iteration 3  cost 1.25" in text
     assert text.endswith("\n") and text.rstrip().endswith("done")  # padded over the longer line
     assert set(progress.stages) == {"reading log", "kinematic", "dynamic"}
+
+
+def test_progress_ticks_through_a_silent_stage_on_a_tty():
+    stream = _Terminal()
+    progress = fit_command.Progress(stream)
+    progress.stage("compiling")
+    time.sleep(2.5 * fit_command.TICK_S)
+    progress.abort()
+    text = stream.getvalue()
+    assert text.count("compiling") >= 3  # the first draw and at least two ticks
+    assert text.endswith("\r") and "\n" not in text  # the line is cleared for what follows
 
 
 def test_progress_prints_a_line_per_stage_elsewhere():

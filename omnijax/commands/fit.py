@@ -31,6 +31,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +45,7 @@ DEFAULT_OUT = Path("omnijax-out")
 # A terminal progress line is redrawn at most this often: more is flicker, and each redraw is a
 # write the fit's host loop waits for.
 REDRAW_INTERVAL_S = 0.1
+TICK_S = 0.5  # on a TTY, the line is redrawn at least this often even when the fit is silent
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -181,10 +183,12 @@ class Progress:
     """Renders the fit's progress on a stream: one line redrawn in place on a TTY, else a line per stage.
 
     Called as ``progress(stage, step, total, cost)`` (the ``omnijax.identify.fit`` callback);
-    :meth:`stage` marks the command's own stages (reading, report, plots).
+    :meth:`stage` marks the command's own stages (reading, report, plots). On a TTY a
+    background thread also redraws the line every :data:`TICK_S` seconds, so the elapsed time
+    keeps moving through long silent steps (compilation) and a person sees it is alive.
     """
 
-    def __init__(self, stream=None, enabled: bool = True, label: str = "omnijax fit"):
+    def __init__(self, stream=None, enabled: bool = True, label: str = "omnijax fit", tick: bool = True):
         self.stream = sys.stderr if stream is None else stream
         self.enabled = enabled
         self.label = label
@@ -194,11 +198,21 @@ class Progress:
         self.current: str | None = None
         self.stage_start = self.start
         self.stages: dict[str, float] = {}
+        self._state: tuple = ("", 0, None, None)
         self._last_draw = 0.0
         self._width = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._ticker = None
+        if self.enabled and self.tty and tick:
+            self._ticker = threading.Thread(target=self._tick, name="omnijax-progress", daemon=True)
+            self._ticker.start()
 
-    def _elapsed(self) -> float:
-        return time.perf_counter() - self.start
+    def _tick(self) -> None:
+        while not self._stop.wait(TICK_S):
+            with self._lock:
+                if self.current is not None and not self._stop.is_set():
+                    self._draw(time.perf_counter())
 
     def _close_stage(self, now: float) -> None:
         if self.current is not None:
@@ -215,46 +229,68 @@ class Progress:
             self.stream.write(text + "\n")
         self.stream.flush()
 
+    def _draw(self, now: float) -> None:
+        stage, step, total, cost = self._state
+        parts = [f"{self.label} [{now - self.start:6.1f} s] {stage}"]
+        if step:
+            parts.append(f"iteration {step}" + (f"/{total}" if total else ""))
+        if cost is not None:
+            parts.append(f"cost {cost:.6g}")
+        self._last_draw = now
+        self._write_line("  ".join(parts))
+
     def note(self, text: str) -> None:
         """Print ``text`` on its own line (above the progress line on a TTY)."""
         if not self.enabled:
             return
-        if self.tty and self._width:
-            self.stream.write("\r" + " " * self._width + "\r")
-            self._width = 0
-            self._last_draw = 0.0  # redraw the progress line at the next call
-        self.stream.write(text + "\n")
-        self.stream.flush()
+        with self._lock:
+            if self.tty and self._width:
+                self.stream.write("\r" + " " * self._width + "\r")
+                self._width = 0
+                self._last_draw = 0.0  # redraw the progress line at the next call
+            self.stream.write(text + "\n")
+            self.stream.flush()
 
     def stage(self, name: str) -> None:
         """Start the command's own stage ``name`` (closes the previous one)."""
         self(name, 0, None, None)
 
     def __call__(self, stage: str, step: int = 0, total: int | None = None, cost: float | None = None) -> None:
-        now = time.perf_counter()
-        changed = stage != self.current
-        if changed:
-            self._close_stage(now)
-            self.current, self.stage_start = stage, now
-        if self.tty:
-            if not changed and now - self._last_draw < REDRAW_INTERVAL_S:
-                return
-            self._last_draw = now
-            parts = [f"{self.label} [{now - self.start:6.1f} s] {stage}"]
-            if step:
-                parts.append(f"iteration {step}" + (f"/{total}" if total else ""))
-            if cost is not None:
-                parts.append(f"cost {cost:.6g}")
-            self._write_line("  ".join(parts))
-        elif changed:
-            self._write_line(f"{self.label} [{now - self.start:6.1f} s] {stage}")
+        with self._lock:
+            now = time.perf_counter()
+            changed = stage != self.current
+            if changed:
+                self._close_stage(now)
+                self.current, self.stage_start = stage, now
+            self._state = (stage, step, total, cost)
+            if self.tty:
+                if changed or now - self._last_draw >= REDRAW_INTERVAL_S:
+                    self._draw(now)
+            elif changed:
+                self._write_line(f"{self.label} [{now - self.start:6.1f} s] {stage}")
+
+    def abort(self) -> None:
+        """Stop redrawing and clear the progress line (before an error message is printed)."""
+        self._stop.set()
+        if self._ticker is not None:
+            self._ticker.join()
+        with self._lock:
+            if self.enabled and self.tty and self._width:
+                self.stream.write("\r" + " " * self._width + "\r")
+                self.stream.flush()
+                self._width = 0
+            self.current = None
 
     def finish(self, message: str = "done") -> dict[str, float]:
         """End the last stage, print ``message`` and return {stage: seconds}."""
-        now = time.perf_counter()
-        self._close_stage(now)
-        self.current = None
-        self._write_line(f"{self.label} [{now - self.start:6.1f} s] {message}", final=True)
+        self._stop.set()
+        if self._ticker is not None:
+            self._ticker.join()
+        with self._lock:
+            now = time.perf_counter()
+            self._close_stage(now)
+            self.current = None
+            self._write_line(f"{self.label} [{now - self.start:6.1f} s] {message}", final=True)
         return dict(self.stages)
 
 
@@ -351,6 +387,17 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
         jax_import_s: seconds ``import jax`` took before this call, for the timings.
     """
     progress = Progress(enabled=not quiet)
+    try:
+        return _fit_one(progress, log_path, spec_path, out_dir, as_json=as_json, quiet=quiet, plots=plots,
+                        startup_s=startup_s, compile_cache=compile_cache, jax_import_s=jax_import_s)
+    except BaseException:
+        progress.abort()  # no redraw over the error line the CLI prints next
+        raise
+
+
+def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool, quiet: bool,
+             plots: bool, startup_s: float | None, compile_cache: str | None,
+             jax_import_s: float | None) -> tuple[int, dict]:
     timings: dict[str, float] = {}
     if startup_s is not None:
         timings["startup_s"] = startup_s
@@ -384,9 +431,9 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
     timings["fit_total_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    progress.stage("writing plots")
     written = []
     if plots:
+        progress.stage("writing plots")
         if preload is not None:
             preload.join()
         from omnijax.identify.plots import write_plots
