@@ -28,8 +28,10 @@ start time before working in float32.
 
 from __future__ import annotations
 
+import functools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -134,6 +136,12 @@ def resample(t_src, x_src, t_dst, offset=0.0, method: str = "linear"):
     if offset.ndim != 0:
         raise InputError(f"offset: expected a scalar, got shape {tuple(offset.shape)}")
 
+    return _resample(t_src, x_src, t_dst, offset, method)
+
+
+@functools.partial(jax.jit, static_argnames="method")
+def _resample(t_src, x_src, t_dst, offset, method: str):
+    # jitted so that an eager call compiles one kernel, not one per operation (inlined under jit)
     tq = t_dst + offset
     n = t_src.shape[0]
     # index of the segment [t_i, t_{i+1}] holding tq; integer, so no gradient flows here
@@ -203,13 +211,18 @@ def fir_response(coeffs, freq_hz, rate_hz: float):
 
 def _correlate_valid(x, coeffs: np.ndarray):
     """(T - L + 1, ...) Σ_j c[j] x[k + j] for every full window (x: (T, ...), c: (L,))."""
+    x = jnp.asarray(x)
+    # the coefficients take x's dtype: float32 signals stay float32
+    return _correlate(x, jnp.asarray(np.asarray(coeffs, np.float64), dtype=x.dtype))
+
+
+@jax.jit
+def _correlate(x, coeffs):
     length = coeffs.shape[0]
     n_out = x.shape[0] - length + 1
-    # python floats are weakly typed: the output keeps x's dtype (float32 stays float32)
-    out = float(coeffs[0]) * x[0:n_out]
-    for j in range(1, length):  # L shifted slices: cheap, and traced once under jit
-        if coeffs[j] != 0.0:
-            out = out + float(coeffs[j]) * x[j : j + n_out]
+    out = coeffs[0] * x[0:n_out]
+    for j in range(1, length):  # L shifted slices: cheap, and traced once
+        out = out + coeffs[j] * x[j : j + n_out]
     return out
 
 

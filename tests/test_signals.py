@@ -89,6 +89,15 @@ def test_offset_gradient_closed_form_and_finite_differences():
     np.testing.assert_allclose(per_point, slopes, rtol=1e-9)
 
 
+def test_resample_vmaps_over_offsets_like_a_loop():
+    t = np.arange(50) * 0.02
+    x = np.stack([np.sin(t), np.cos(2 * t)], axis=-1)
+    offsets = np.array([-0.013, 0.0, 0.007, 0.031])
+    batched = jax.vmap(lambda c: signals.resample(t, x, t[5:-5], offset=c, method="cubic"))(offsets)
+    for k, c in enumerate(offsets):
+        np.testing.assert_allclose(batched[k], signals.resample(t, x, t[5:-5], offset=c, method="cubic"), atol=ROUNDOFF)
+
+
 def test_resample_jits_with_traced_offset_and_keeps_float32():
     t = np.arange(100, dtype=np.float32) * 0.01
     x = np.cos(t).astype(np.float32)

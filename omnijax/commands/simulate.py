@@ -21,6 +21,10 @@ from omnijax.errors import InputError, SpecError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``omnijax simulate``."""
+    parser.epilog = (
+        "Spec keys: [robot], [drive], [controller], [rates], [noise], [clock], [dropouts], [log]; "
+        "each is documented in data/README.md and in the omnijax.synthetic module docstring."
+    )
     parser.add_argument("--spec", type=Path, help="simulation spec (TOML); default: all defaults")
     parser.add_argument("--out", type=Path, required=True, help="the MCAP log to write")
     parser.add_argument("--encoding", choices=("ros2", "json"), help="override the spec's log.encoding")
