@@ -266,6 +266,20 @@ def test_json_output_is_the_report(tmp_path):
     assert "omnijax fit [" not in stderr  # --quiet: no progress
 
 
+@needs_sample
+def test_no_convergence_is_exit_1_with_the_report_written(tmp_path):
+    """One iteration per solve cannot converge: exit 1, said on stderr, the report still written."""
+    spec = tmp_path / "one_iteration.toml"
+    text = SHORT_SPEC.read_text().replace("[method]", "[method]\nmax_iterations = 1", 1)
+    text = re.sub(r'^truth = .*$', f'truth = "{SHORT_TRUTH.as_posix()}"', text, flags=re.M)
+    spec.write_text(text)
+    code, stdout, stderr = run_cli("fit", str(SHORT_LOG), "--spec", str(spec), "--out", str(tmp_path / "o"),
+                                   "--no-plots", "--quiet")
+    assert code == 1, stderr
+    assert "did not converge" in stderr and "NOT CONVERGED" in stdout
+    assert json.loads((tmp_path / "o" / "report.json").read_text())["converged"] is False
+
+
 # ---------------------------------------------------------------------------------------------
 # A pure-translation log: J is reported unidentifiable, with no number
 # ---------------------------------------------------------------------------------------------
