@@ -174,8 +174,13 @@ def shape_for(batch: int) -> tuple[int, int, int]:
     return batch // (samples * n_traj), n_traj, samples
 
 
-_pairs_jit = jax.jit(lambda robot, mask, features: jax.vmap(
-    lambda c: jax.vmap(lambda f: core.pair_metrics(c, f))(features))(jax.vmap(core.wheel_coefficients)(robot, mask)))
+def _pairs_fn(robot, mask, features):
+    coefficients = jax.vmap(core.wheel_coefficients)(robot, mask)
+    return jax.vmap(lambda c: jax.vmap(lambda f: core.pair_metrics(c, f))(features))(coefficients)
+
+
+# Compiled as the timed kernel is (the same XLA:CPU options), so the check covers its codegen.
+_pairs_jit = jax.jit(_pairs_fn, compiler_options=core.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
 
 
 def throughput(batch: int, dtype, numpy_limit: int) -> dict:
@@ -185,12 +190,17 @@ def throughput(batch: int, dtype, numpy_limit: int) -> dict:
     args = (robot, mask, features, np.asarray(np.inf, dtype), np.asarray(np.inf, dtype))
     device_args = jax.device_put(args)
     start = time.perf_counter()
-    compiled = core._chunk_summary.lower(*device_args).compile()
+    compiled = core.chunk_kernel().lower(*device_args).compile()
     compile_s = time.perf_counter() - start
     run_s = best_time(lambda: jax.block_until_ready(compiled(*device_args)))
     row = {"batch": n_robots * n_traj * samples, "robots": n_robots, "trajectories": n_traj,
            "samples": samples, "compile_s": compile_s, "jax_s": run_s,
            "jax_samples_per_s": n_robots * n_traj * samples / run_s}
+    if jax.default_backend() == "cpu" and batch >= 10**5:
+        # The same kernel with XLA:CPU's default (MLIR) fusion emitters, for the record.
+        plain = jax.jit(core._summary_only).lower(*device_args).compile()
+        row["jax_default_emitters_samples_per_s"] = row["batch"] / best_time(
+            lambda: jax.block_until_ready(plain(*device_args)))
     if batch <= numpy_limit:
         coeffs = numpy_coefficients(robot)
         numpy_s = best_time(lambda: numpy_sweep(coeffs, features), min_seconds=0.05, repeats=2 if batch >= 1e6 else 3)
@@ -204,6 +214,9 @@ def throughput(batch: int, dtype, numpy_limit: int) -> dict:
         scale = np.max(np.abs(reference), axis=(0, 1)) + 1e-30
         row["max_relative_difference_vs_numpy"] = float(np.max(np.abs(pairs - reference) / scale))
         assert row["max_relative_difference_vs_numpy"] < tolerance, row
+        summary = compiled(*device_args)
+        peak = np.asarray(summary["peak_torque"])
+        assert np.allclose(peak, reference[..., 2].max(axis=1), rtol=tolerance), "timed kernel != numpy"
     return row
 
 

@@ -26,6 +26,7 @@ from omnijax.sweep.core import (
     trajectory_features,
     wheel_coefficients,
 )
+from omnijax.sweep.spec import SweepSpec, build_robots, build_trajectories, load_spec
 from omnijax.sweep.trajectories import (
     Trajectories,
     circles,
@@ -41,6 +42,10 @@ __all__ = [
     "METRICS",
     "Limits",
     "SweepResult",
+    "SweepSpec",
+    "build_robots",
+    "build_trajectories",
+    "load_spec",
     "Trajectories",
     "chunk_size",
     "circles",

@@ -70,6 +70,7 @@ __all__ = [
     "pair_metrics",
     "evaluate",
     "chunk_size",
+    "chunk_kernel",
 ]
 
 # name -> (unit, "min" if smaller is better else "max", description)
@@ -352,8 +353,35 @@ def _chunk(robot: Robot, mask, features, max_speed, max_torque):
     return summary, per_pair
 
 
-_chunk_summary = jax.jit(lambda *args: _chunk(*args)[0])
-_chunk_full = jax.jit(_chunk)
+# XLA:CPU's newer (MLIR) fusion emitters compile the variadic time reduction of pair_metrics to
+# scalar code; its classic emitters vectorise it: 3–4× the throughput on this project's CPUs,
+# the same results to rounding (benchmarks/bench_sweep.py). The option is passed to these two
+# jitted functions only, and only when the sweep runs on CPU devices; nothing global changes.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def _summary_only(*args):
+    return _chunk(*args)[0]
+
+
+_KERNELS = {
+    (False, False): jax.jit(_summary_only),
+    (True, False): jax.jit(_chunk),
+    (False, True): jax.jit(_summary_only, compiler_options=CPU_COMPILER_OPTIONS),
+    (True, True): jax.jit(_chunk, compiler_options=CPU_COMPILER_OPTIONS),
+}
+
+
+def chunk_kernel(per_trajectory: bool = False, platform: str | None = None):
+    """The jitted chunk evaluation: (robot, mask, features, max_speed, max_torque) -> summaries.
+
+    Args:
+        per_trajectory: also return the per-(robot, trajectory) results.
+        platform: the devices' platform ("cpu", "gpu", …; default: JAX's default backend);
+            on "cpu" the kernel is compiled with :data:`CPU_COMPILER_OPTIONS`.
+    """
+    platform = jax.default_backend() if platform is None else platform
+    return _KERNELS[(bool(per_trajectory), platform == "cpu")]
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -517,6 +545,7 @@ def evaluate(
     max_speed = np.asarray(limits.max_wheel_speed, dtype)
     max_torque = np.asarray(limits.max_torque, dtype)
     report = _progress_line if progress is True else (progress or None)
+    kernel = chunk_kernel(per_trajectory, mesh.devices.flat[0].platform)
 
     summaries, pairs = [], []
     for piece in sharding.chunk_slices(n_robots, size):
@@ -525,10 +554,10 @@ def evaluate(
         fields, chunk_mask = sharding.shard_batch(chunk, mesh)
         args = (Robot(**fields), chunk_mask, features, max_speed, max_torque)
         if per_trajectory:
-            summary, per_pair = _chunk_full(*args)
+            summary, per_pair = kernel(*args)
             pairs.append(jax.tree.map(lambda x: x[:count], sharding.gather(per_pair)))
         else:
-            summary = _chunk_summary(*args)
+            summary = kernel(*args)
         summaries.append(jax.tree.map(lambda x: x[:count], sharding.gather(summary)))
         if report:
             report(piece.stop, n_robots)
