@@ -84,7 +84,7 @@ class Problem:
         self.names = self.layout.scalar_names()
         self.kinds = self.layout.kinds()
         self.owner = [name for name, size, _ in self.layout.entries for _ in range(size)]
-        theta0, free, lower, upper = [], [], [], []
+        theta0, free, lower, upper, initial = [], [], [], [], []
         for name, size, kind in self.layout.entries:
             p = spec.parameters[name]
             if name == "time_offset":
@@ -93,12 +93,14 @@ class Problem:
                 value = np.asarray(getattr(robot, name), float)
                 value = np.full(size, float(np.mean(value))) if size == 1 else np.broadcast_to(value, (size,))
             theta0.extend(transforms.to_internal(kind, value))
+            initial.extend(np.asarray(value, float).tolist())
             free.extend([p.free] * size)
             lo = -np.inf if p.lower is None else (transforms.to_internal(kind, p.lower) if p.lower > 0 or kind != "log" else -np.inf)
             hi = np.inf if p.upper is None else transforms.to_internal(kind, p.upper)
             lower.extend([lo] * size)
             upper.extend([hi] * size)
         self.theta0 = np.array(theta0)
+        self.initial_values = np.array(initial)
         self.free = np.array(free, bool)
         self.lower = np.array(lower, float)
         self.upper = np.array(upper, float)
@@ -267,9 +269,9 @@ def _offset_guess(log, robot, search: float) -> float:
     return best
 
 
-def _warm_start_dynamic(problem: Problem, theta):
+def _warm_start_dynamic(problem: Problem, theta, free):
     """Gauss–Newton in the physical dynamic parameters (the balance is linear in them but for M·η)."""
-    mask = np.array([o in DYNAMIC for o in problem.owner]) & problem.free & (problem.kinds == transforms.LOG)
+    mask = free & (problem.kinds == transforms.LOG)
     if not mask.any() or not problem.has_torque:
         return theta
     problem.use = {"kin": False, "dyn": True}
@@ -462,9 +464,9 @@ def _plot_series(problem: Problem, robot, offset):
     return out
 
 
-def _run(problem: Problem, theta, progress, timings, stage_prefix=""):
-    """The kinematic, dynamic and joint stages from θ; returns the final solution."""
-    free = problem.free.copy()
+def _stages(problem: Problem, theta, progress, timings, stage_prefix="", hold=None):
+    """The kinematic and dynamic stages from θ (entries in ``hold`` stay put): (θ, joint free mask)."""
+    free = problem.free.copy() if hold is None else problem.free & ~hold
     kin_free = np.array([o in KINEMATIC for o in problem.owner]) & free
     dyn_free = np.array([o in DYNAMIC for o in problem.owner]) & free
     if not problem.has_pose:
@@ -480,23 +482,61 @@ def _run(problem: Problem, theta, progress, timings, stage_prefix=""):
     timings[stage_prefix + "kinematic"] = timings.get(stage_prefix + "kinematic", 0.0) + time.perf_counter() - t0
     t0 = time.perf_counter()
     if dyn_free.any():
-        theta = _warm_start_dynamic(problem, theta)
+        theta = _warm_start_dynamic(problem, theta, dyn_free)
         problem.use = {"kin": False, "dyn": True}
         sol = problem.solve(theta, dyn_free, stage_prefix + "dynamic", progress)
         problem.estimate_noise(sol.theta, ("dyn",))
         theta = sol.theta
     timings[stage_prefix + "dynamic"] = timings.get(stage_prefix + "dynamic", 0.0) + time.perf_counter() - t0
+    problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
+    joint_free = kin_free | dyn_free
+    if not problem.has_pose and problem.has_torque:
+        # The radii still enter the dynamics (ν = K⁺(r) ω, forces T/ρ): keep them free, so that
+        # the information shows the r–M–J scale direction instead of hiding it behind a guess.
+        joint_free |= np.array([o == "wheel_radius" for o in problem.owner]) & free
+    return theta, joint_free
+
+
+def _joint(problem: Problem, theta, free, progress, timings, stage_prefix=""):
+    """Everything in ``free`` together, twice: the second time with the noise re-estimated."""
     t0 = time.perf_counter()
     problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
-    joint_free = (kin_free | dyn_free)
-    sol = problem.solve(theta, joint_free, stage_prefix + "joint", progress)
+    sol = problem.solve(theta, free, stage_prefix + "joint", progress)
     problem.estimate_noise(sol.theta)
-    total_iterations = sol.iterations
-    sol2 = problem.solve(sol.theta, joint_free, stage_prefix + "joint", progress)
+    sol2 = problem.solve(sol.theta, free, stage_prefix + "joint", progress)
     problem.estimate_noise(sol2.theta)
-    sol2.iterations += total_iterations
+    sol2.iterations += sol.iterations
     timings[stage_prefix + "joint"] = timings.get(stage_prefix + "joint", 0.0) + time.perf_counter() - t0
-    return sol2, joint_free
+    return sol2
+
+
+def _unidentified(problem: Problem, theta, free, threshold, yaw_rate):
+    """(mask of parameters in unexcited directions, [direction dicts], [warnings]) at θ."""
+    idx = np.nonzero(free)[0]
+    bad = np.zeros(len(theta), bool)
+    if not len(idx):
+        return bad, [], []
+    problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
+    _, h, h_prior = _scores(problem, theta)
+    hf = (h + h_prior)[np.ix_(idx, idx)]
+    scale = np.where(problem.kinds[idx] == transforms.IDENTITY, OFFSET_SCALE, 1.0)
+    values, vectors, unexcited, _, _ = unexcited_directions(hf, scale, threshold)
+    directions, texts = [], []
+    for j in np.nonzero(unexcited)[0]:
+        v = vectors[:, j]
+        # Components at rounding level are not part of the direction.
+        involved = np.abs(v) > 1e-6
+        spread = v[involved] ** 2 / max(values[j], 1e-300)
+        hit = idx[involved][spread > threshold**2]
+        if not len(hit):
+            continue
+        bad[hit] = True
+        direction = {problem.names[idx[i]]: float(v[i]) for i in range(len(idx)) if abs(v[i]) > 1e-3}
+        directions.append({"eigenvalue": float(values[j]), "direction": direction})
+        text = _warnings_for(direction, problem, yaw_rate)
+        if text not in texts:
+            texts.append(text)
+    return bad, directions, texts
 
 
 def fit(log, spec: FitSpec, *, progress=None) -> FitResult:
@@ -536,41 +576,52 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
     problem.raw(problem.theta0)  # compiles (once per problem shape)
     timings["compile"] = time.perf_counter() - t0
 
-    sol, joint_free = _run(problem, problem.theta0.copy(), progress, timings)
-    theta = sol.theta
+    theta, joint_free = _stages(problem, problem.theta0.copy(), progress, timings)
 
-    # --- identifiability: hold what the data cannot see, refit the rest
+    # --- identifiability: hold what the data cannot see (at their initial values), fit the rest
+    yaw_rate, _ = _excitation(problem, problem.robot(theta)[0])
+    identifiable = np.ones(len(theta), bool)
+    unidentified_info: list[dict] = []
+    warnings: list[str] = []
+    threshold = spec.method.identifiable_threshold
+    radius = np.array([o == "wheel_radius" for o in problem.owner])
+    if not problem.has_pose and problem.has_torque and np.any(radius & problem.free):
+        # Scaling every r_i by s scales the wheel-derived motion by s and so M, J by 1/s² and η by
+        # s²; only the centripetal term (∝ s²) breaks this, weakly. Report the ambiguity (the
+        # user can fix the radii to fit the rest) rather than numbers that ride on a guess.
+        scaled = np.array([o in ("wheel_radius", "mass", "inertia", "rolling_friction", "viscous_friction")
+                           for o in problem.owner]) & joint_free
+        identifiable &= ~scaled
+        warnings.append(_warnings_for({"wheel_radius[0]": 1.0}, problem, yaw_rate))
+        unidentified_info.append({"eigenvalue": 0.0, "direction": {
+            name: float(w) for name, w in zip(problem.names, np.where(radius, 1.0, np.where(
+                np.isin(problem.owner, ["mass", "inertia"]), -2.0, np.where(
+                    np.isin(problem.owner, ["rolling_friction"]), 2.0, 0.0))) / math.sqrt(15.0)) if w and scaled[problem.names.index(name)]}})
+        theta = problem.theta0.copy()
+        theta, _ = _stages(problem, theta, None, timings, stage_prefix="refit ", hold=~identifiable)
+    joint_done = False
+    for _ in range(5):
+        bad, directions, texts = _unidentified(problem, theta, joint_free & identifiable, threshold, yaw_rate)
+        if bad.any():
+            unidentified_info.extend(directions)
+            warnings.extend(t for t in texts if t not in warnings)
+            identifiable &= ~bad
+            theta = theta.copy()
+            theta[~identifiable] = problem.theta0[~identifiable]
+            theta, _ = _stages(problem, theta, None, timings, stage_prefix="refit ", hold=~identifiable)
+            joint_done = False
+            continue
+        if joint_done:  # checked after the joint fit too
+            break
+        sol = _joint(problem, theta, joint_free & identifiable, progress, timings)
+        theta = sol.theta
+        joint_done = True
+    if not joint_done:
+        sol = _joint(problem, theta, joint_free & identifiable, progress, timings)
+        theta = sol.theta
     t0 = time.perf_counter()
     if progress is not None:
         progress("covariance", 0, None, sol.cost)
-    yaw_rate, _ = _excitation(problem, problem.robot(theta)[0])
-    unidentified_info = []
-    identifiable = np.ones(len(theta), bool)
-    warnings: list[str] = []
-    for _ in range(3):
-        free_now = joint_free & identifiable
-        idx = np.nonzero(free_now)[0]
-        if not len(idx):
-            break
-        streams, h, h_prior = _scores(problem, theta)
-        hf = (h + h_prior)[np.ix_(idx, idx)]
-        scale = np.where(problem.kinds[idx] == transforms.IDENTITY, OFFSET_SCALE, 1.0)
-        values, vectors, unexcited, condition, spread = unexcited_directions(hf, scale, spec.method.identifiable_threshold)
-        bad = spread > spec.method.identifiable_threshold**2
-        if not bad.any():
-            break
-        for j in np.nonzero(unexcited)[0]:
-            direction = {problem.names[idx[i]]: float(vectors[i, j]) for i in range(len(idx)) if abs(vectors[i, j]) > 1e-3}
-            unidentified_info.append({"eigenvalue": float(values[j]), "direction": direction})
-            text = _warnings_for(direction, problem, yaw_rate)
-            if text not in warnings:
-                warnings.append(text)
-        identifiable[idx[bad]] = False
-        theta = theta.copy()
-        theta[~identifiable] = problem.theta0[~identifiable]
-        sol, _ = _run(problem, theta, None, timings, stage_prefix="refit ")
-        sol_free = joint_free & identifiable
-        theta = sol.theta
     free_final = joint_free & identifiable
     idx = np.nonzero(free_final)[0]
     if len(idx):
@@ -590,14 +641,17 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
         se_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
     corr = cov / np.outer(sd, sd) if len(idx) else cov
-    initial = problem.physical(problem.theta0)
+    initial = problem.initial_values
+    # Held parameters keep their spec value exactly (not exp(log(value))).
+    phys = np.where(theta == problem.theta0, initial, phys)
     units = {name: PARAMETERS[name][0] for name in PARAMETERS}
     params = []
     for i, name in enumerate(problem.names):
         free_i = bool(problem.free[i])
         ident = bool(identifiable[i]) and (free_i is False or bool(joint_free[i]))
         if free_i and not joint_free[i]:
-            warnings.append(f"{name}: the log has no {'pose' if problem.owner[i] in KINEMATIC else 'torques'} to fit it; held at its initial value")
+            what = "tracked pose" if problem.owner[i] in KINEMATIC else "wheel torques"
+            warnings.append(f"{name}: the log has no {what} to fit it; held at its initial value")
         params.append(ParameterEstimate(
             name=name, value=float(phys[i]), standard_error=float(se_full[i]) if free_final[i] else None,
             initial=float(initial[i]), free=free_i, identifiable=ident, unit=units[problem.owner[i]]))

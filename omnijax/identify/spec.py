@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from omnijax.errors import SpecError
-from omnijax.robot import DEFAULT_FRICTION_WIDTH, Robot, from_seed, mecanum, omni
+from omnijax.robot import DEFAULT_FRICTION_WIDTH, Robot, mecanum, omni
 
 __all__ = ["FitSpec", "ParameterSpec", "NoiseSpec", "MethodSpec", "TorqueSpec", "load_spec", "PARAMETERS"]
 
@@ -104,7 +105,7 @@ class MethodSpec:
     bootstrap_samples: int = 200
     validation_fraction: float = 0.3
     offset_search: float = 0.25
-    identifiable_threshold: float = 1.0
+    identifiable_threshold: float = 0.5
     seed: int = 0
 
 
@@ -144,16 +145,23 @@ class _Where:
 
 def _number(where, table, key, value, *, positive=False, nonnegative=False, integer=False, low=None, high=None):
     kind = "an integer" if integer else "a number"
+    if low is not None and high is None and not (positive or nonnegative):
+        kind += f" >= {low}"
+        low_text = True
+    else:
+        low_text = False
     ok = isinstance(value, int) if integer else isinstance(value, (int, float))
     if isinstance(value, bool) or not ok or (not integer and not math.isfinite(value)):
         cond = " > 0" if positive else (" >= 0" if nonnegative else "")
+        if low_text:
+            cond = ""
         raise where.error(table, key, kind + cond, value)
     if positive and not value > 0:
         raise where.error(table, key, f"{kind} > 0", value)
     if nonnegative and value < 0:
         raise where.error(table, key, f"{kind} >= 0", value)
     if low is not None and value < low:
-        raise where.error(table, key, f"{kind} >= {low}", value)
+        raise where.error(table, key, kind if low_text else f"{kind} >= {low}", value)
     if high is not None and value > high:
         raise where.error(table, key, f"{kind} <= {high}", value)
     return value
@@ -258,17 +266,26 @@ def _build(where, table, layout, n, kw) -> Robot:
             _numbers(where, "robot", f"wheel_position[{i}]", p, 2)
         angles = [_number(where, "robot", f"wheel_angle[{i}]", a) for i, a in enumerate(table["wheel_angle"])]
         roller = _numbers(where, "robot", "roller_angle", table.get("roller_angle", 0.0), n)
-        robot = from_seed(angles, 1.0, kw["wheel_radius"], kw["mass"], inertia=kw.get("inertia"),
-                          rolling_friction=kw["rolling_friction"], wheel_inertia=kw["wheel_inertia"],
-                          viscous_friction=kw["viscous_friction"], friction_width=kw["friction_width"],
-                          dtype=np.float64)
         inertia = kw.get("inertia")
-        if inertia is None:
+        if inertia is None:  # eq 2.2 with R = the farthest wheel
             inertia = 0.5 * kw["mass"] * float(np.max(np.hypot(*np.asarray(position, float).T))) ** 2
-        return robot.replace(
-            wheel_position=np.asarray(position, float),
-            roller_angle=np.broadcast_to(np.asarray(roller, float), (n,)).copy(),
-            inertia=np.asarray(inertia, float),
+
+        def wheel(value):
+            return jnp.broadcast_to(jnp.asarray(value, jnp.float64), (n,))
+
+        return Robot(
+            wheel_position=jnp.asarray(position, jnp.float64),
+            wheel_angle=jnp.asarray(angles, jnp.float64),
+            wheel_radius=wheel(kw["wheel_radius"]),
+            roller_angle=wheel(roller),
+            mass=jnp.asarray(kw["mass"], jnp.float64),
+            inertia=jnp.asarray(inertia, jnp.float64),
+            rolling_friction=wheel(kw["rolling_friction"]) if isinstance(kw["rolling_friction"], list)
+            else jnp.asarray(kw["rolling_friction"], jnp.float64),
+            wheel_inertia=wheel(kw["wheel_inertia"]),
+            viscous_friction=wheel(kw["viscous_friction"]) if isinstance(kw["viscous_friction"], list)
+            else jnp.asarray(kw["viscous_friction"], jnp.float64),
+            friction_width=jnp.asarray(kw["friction_width"], jnp.float64),
         )
 
 

@@ -1,0 +1,209 @@
+"""fit(): recovery on the short sample, the result's contract, covariance sanity, frozen parameters,
+no recompilation, identifiability (pure translation, no pose), Huber against outliers, and the
+residual Jacobian against finite differences.
+
+Logs: ``data/omni3_short.mcap`` read with ``omnijax.logs.read_log`` (15 s, 100 Hz) and short
+simulated logs from ``omnijax.synthetic.make_log`` (10 s). Each distinct log shape compiles the
+residual function once; the fixtures are module-scoped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from omnijax import synthetic
+from omnijax.identify import fit, load_spec
+from omnijax.identify import residuals as residual_module
+from omnijax.identify.fitting import Problem
+from omnijax.logs import read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+SHORT = "omni3_short"
+# Acceptance on the full samples is 2 standard errors (measured in benchmarks/); a unit test must
+# not fail by chance, so it allows 3.5 (a 1-in-2000 event per parameter if the errors are true).
+Z_LIMIT = 3.5
+# Relative error limits of issue 4 (1 % for M, J, r_i; 5 % for η), doubled for a 15 s log.
+RELATIVE = {"mass": 0.02, "inertia": 0.02, "wheel_radius": 0.02, "rolling_friction": 0.10}
+SIM_SECONDS = 10.0
+ROBOT_GUESS = {"layout": "omni", "wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
+               "inertia": 0.25, "rolling_friction": 0.002, "wheel_inertia": 1e-4}
+SIM_ROBOT = {"builder": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
+             "mass": 12.0, "inertia": 0.215, "rolling_friction": 1e-3, "wheel_inertia": 2e-4}
+
+
+def true_value(truth: dict, name: str) -> float:
+    base = name.split("[")[0]
+    if base == "time_offset":
+        return truth["clock_offset_s"]
+    value = truth["robot"][base]
+    if isinstance(value, list):
+        return value[int(name.split("[")[1].rstrip("]"))] if "[" in name else value[0]
+    return value
+
+
+@pytest.fixture(scope="module")
+def short():
+    path = ROOT / "data" / f"{SHORT}.mcap"
+    if not path.is_file():
+        pytest.skip("data/omni3_short.mcap not there")
+    spec = load_spec(ROOT / "fitting" / f"{SHORT}.toml")
+    log = read_log(path, spec.mapping)
+    truth = json.loads((ROOT / "data" / f"{SHORT}.truth.json").read_text())
+    return log, spec, truth, fit(log, spec)
+
+
+def test_recovers_the_short_sample(short):
+    _, _, truth, result = short
+    assert result.converged, result.message
+    for p in result.parameters:
+        if not p.free:
+            continue
+        assert p.identifiable and p.standard_error is not None and p.standard_error > 0, p
+        true = true_value(truth, p.name)
+        z = (p.value - true) / p.standard_error
+        assert abs(z) < Z_LIMIT, (p.name, p.value, true, p.standard_error)
+        base = p.name.split("[")[0]
+        if base in RELATIVE:
+            assert abs(p.value / true - 1) < RELATIVE[base], (p.name, p.value, true)
+
+
+def test_result_contract(short):
+    log, spec, _, result = short
+    body = json.loads(json.dumps(result.to_dict()))
+    for key in ("parameters", "robot", "free_names", "covariance", "correlation", "covariance_method",
+                "residuals", "identifiability", "converged", "iterations", "cost", "message", "method",
+                "validation", "timings"):
+        assert key in body, key
+    assert "series" not in body
+    n = log.joints.position.shape[1]
+    names = [p.name for p in result.parameters]
+    assert names[:2] == ["mass", "inertia"] and [f"wheel_radius[{i}]" for i in range(n)] == names[2:2 + n]
+    assert result.estimate("mass") == result.parameters[0].value
+    with pytest.raises(KeyError):
+        result.estimate("colour")
+    t = result.series["time"]
+    for key in ("wheel_speed_measured", "wheel_speed_model", "torque_measured", "torque_model"):
+        assert result.series[key].shape == (len(t), n), key
+    assert {s.name for s in result.residuals} == {"pose_position", "pose_heading", "impulse_force", "impulse_moment"}
+    for s in result.residuals:
+        assert f"residual/{s.name}" in result.series
+    val = result.validation
+    assert val["fit_span_s"][1] == val["predict_span_s"][0]
+    for stream in val["streams"].values():
+        # Predicting the held-out part of a simulated log of the model itself: at the noise floor.
+        assert 0.7 < stream["rms"] / stream["noise_floor"] < 1.4, val
+    # The fitted robot holds the estimates.
+    assert float(result.robot.mass) == pytest.approx(result.estimate("mass"), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(result.robot.wheel_radius),
+                               [result.estimate(f"wheel_radius[{i}]") for i in range(n)], rtol=1e-12)
+
+
+def test_covariance_sanity(short):
+    result = short[3]
+    cov = result.covariance
+    free = [p for p in result.parameters if p.name in result.free_names]
+    assert cov.shape == (len(free), len(free))
+    np.testing.assert_allclose(cov, cov.T, rtol=1e-10, atol=0)
+    assert np.min(np.linalg.eigvalsh(cov)) > 0
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), [p.standard_error for p in free], rtol=1e-12)
+    np.testing.assert_allclose(np.diag(result.correlation), 1.0, rtol=1e-12)
+    assert np.all(np.abs(result.correlation) <= 1 + 1e-12)
+    assert result.covariance_method.startswith("sandwich, Newey–West")
+    assert result.identifiability.rank == len(free)
+
+
+def test_frozen_parameters_stay_fixed_and_no_recompilation(short):
+    log, spec, _, _ = short
+    before = residual_module.residuals_and_jacobian._cache_size()
+    frozen = dataclasses.replace(spec, parameters=dict(spec.parameters, mass=dataclasses.replace(
+        spec.parameters["mass"], free=False)))
+    result = fit(log, frozen)
+    # Same log shape and parameter layout: the compiled residual function is reused.
+    assert residual_module.residuals_and_jacobian._cache_size() == before
+    mass = result.parameter("mass")
+    assert not mass.free and mass.standard_error is None
+    assert mass.value == mass.initial == float(spec.robot.mass)
+    assert "mass" not in result.free_names
+
+
+def _sim_log(seed, **drive):
+    spec = {"duration_s": SIM_SECONDS, "robot": SIM_ROBOT, "clock": {"offset_s": 0.004}, "drive": drive}
+    return synthetic.make_log(spec, seed)
+
+
+def test_pure_translation_leaves_inertia_unidentified():
+    log, truth = _sim_log(7, amplitude_rad=0.0)
+    # Without rotation J_w and M act alike on translation (DESIGN.md: J_w shows through ω × v), so
+    # hold J_w at a known value here: the test is about J.
+    spec = load_spec({"robot": dict(ROBOT_GUESS, wheel_inertia=2e-4),
+                      "parameters": {"wheel_inertia": {"free": False}}})
+    result = fit(log, spec)
+    inertia = result.parameter("inertia")
+    assert inertia.free and not inertia.identifiable and inertia.standard_error is None
+    assert inertia.value == inertia.initial  # not estimated: held at the guess
+    assert any(w.startswith("inertia:") and "rotation" in w for w in result.identifiability.warnings)
+    assert any("inertia" in d["direction"] for d in result.identifiability.unidentified)
+    assert "inertia" not in result.free_names
+    # The translation still pins the rest.
+    for name in ("mass", "wheel_radius[0]", "rolling_friction"):
+        p = result.parameter(name)
+        assert p.identifiable and abs(p.value - true_value(truth, name)) < Z_LIMIT * p.standard_error, p
+
+
+def test_no_pose_reports_the_scale_ambiguity():
+    # Without a pose, scaling every r_i by s scales the body motion by s and M, J by 1/s², except
+    # in the centripetal term ω × ν (∝ s²): a log that turns while it translates breaks the
+    # ambiguity weakly. A pure translation leaves it exact.
+    log, _ = _sim_log(8, amplitude_rad=0.0)
+    log = dataclasses.replace(log, pose=None)
+    spec = load_spec({"robot": ROBOT_GUESS, "parameters": {"time_offset": {"free": False}}})
+    result = fit(log, spec)
+    for name in ("mass", "inertia", "wheel_radius[0]"):
+        p = result.parameter(name)
+        assert not p.identifiable and p.standard_error is None, p
+    assert any("r–M–J" in w for w in result.identifiability.warnings), result.identifiability.warnings
+
+
+def test_huber_resists_torque_outliers():
+    log, truth = _sim_log(9)
+    rng = np.random.default_rng(0)
+    effort = log.joints.effort.copy()
+    spikes = rng.random(effort.shape) < 0.01  # 1 % of the samples
+    effort[spikes] += rng.choice([-1.0, 1.0], spikes.sum()) * 2.0  # 2 N·m: 200× the noise
+    bad = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=effort))
+    raw = {"robot": ROBOT_GUESS, "method": {"validation_fraction": 0.0}}
+    plain = fit(bad, load_spec(raw))
+    robust = fit(bad, load_spec(dict(raw, method={"validation_fraction": 0.0, "loss": "huber"})))
+    true = true_value(truth, "mass")
+    assert abs(robust.estimate("mass") / true - 1) < RELATIVE["mass"]
+    assert abs(robust.estimate("mass") - true) < abs(plain.estimate("mass") - true)
+
+
+def test_jacobian_matches_finite_differences():
+    log, _ = _sim_log(10)
+    spec = load_spec({"robot": ROBOT_GUESS})
+    with jax.enable_x64(True):
+        problem = Problem(log, spec, 0.004)
+        theta = problem.theta0 + 0.01 * np.random.default_rng(1).standard_normal(len(problem.theta0))
+        kin, dyn, jk, jd = problem.raw(theta)
+        step = 1e-6  # in log units (relative) and s: central differences err O(step²) ≈ 1e-12
+        # The cubic resampling is C¹ in the offset: its second derivative jumps at sample times,
+        # where a central difference errs by O(step · jump); allow 1e-4 of the column's scale.
+        for i in range(len(theta)):
+            e = np.zeros_like(theta)
+            e[i] = step
+            kp, dp, _, _ = problem.raw(theta + e)
+            km, dm, _, _ = problem.raw(theta - e)
+            np.testing.assert_allclose(jk[..., i], (kp - km) / (2 * step), rtol=1e-5, atol=1e-4 * np.abs(jk[..., i]).max())
+            np.testing.assert_allclose(jd[..., i], (dp - dm) / (2 * step), rtol=1e-5, atol=1e-9 * np.abs(jd[..., i]).max())
+        # The numpy interface returns the same whitened residuals the solver uses.
+        r, j = problem.evaluate(theta)
+        problem.fixed_theta = theta.copy()
+        np.testing.assert_array_equal(problem.residuals_numpy(theta[problem.free]), r)
+        np.testing.assert_array_equal(problem.jacobian_numpy(theta[problem.free]), j[:, problem.free])
