@@ -124,32 +124,52 @@ PARAMETERS = ["wheel_position", "wheel_angle", "wheel_radius", "roller_angle", "
               "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width"]
 
 
-@pytest.mark.parametrize("name", PARAMETERS)
-def test_gradients_for_every_parameter_including_zero_wheel_speed(name):
+@pytest.fixture(scope="module")
+def gradient_problem():
+    """Torques and forward accelerations as jitted functions of every robot parameter, flattened."""
+    from jax.flatten_util import ravel_pytree
+
     robot = oj.mecanum(0.2, 0.15, 0.05, 8.0, inertia=0.4, wheel_inertia=1e-3, rolling_friction=2e-3,
                        viscous_friction=0.01, dtype=jnp.float64)
     # the second sample stands still: every wheel at ω = 0, the kink of the friction sign
     pose = jnp.array([[0.1, 0.2, 0.3], [0.0, 0.0, 0.0]])
     rate = jnp.array([[0.3, -0.2, 0.5], [0.0, 0.0, 0.0]])
     accel = jnp.array([[0.2, 0.1, -0.4], [0.5, -0.3, 0.2]])
-    value = getattr(robot, name)
+    vector, unravel = ravel_pytree(robot)
+    held_torques = oj.wheel_torques(robot, pose, rate, accel)
 
-    @jax.jit  # check_grads calls these many times: compile once, not dispatch op by op
-    def torques(parameter):
-        return oj.wheel_torques(robot.replace(**{name: parameter}), pose, rate, accel)
+    def outputs(parameters):
+        robot_ = unravel(parameters)
+        return jnp.concatenate([oj.wheel_torques(robot_, pose, rate, accel).ravel(),
+                                oj.body_acceleration(robot_, pose, rate, held_torques).ravel()])
 
-    @jax.jit
-    def accelerations(parameter):
-        return oj.body_acceleration(robot.replace(**{name: parameter}), pose, rate, torques(value))
+    names = [jax.tree_util.keystr(path)[1:] for path, leaf in jax.tree_util.tree_flatten_with_path(robot)[0]
+             for _ in range(np.size(leaf))]
+    return jax.jit(outputs), vector, names
 
-    check_grads(torques, (value,), order=1, modes=("fwd", "rev"), atol=GRADIENT, rtol=GRADIENT, eps=FD_STEP)
-    check_grads(accelerations, (value,), order=1, modes=("fwd", "rev"), atol=GRADIENT, rtol=GRADIENT, eps=FD_STEP)
-    gradient = jax.jacrev(torques)(value)
-    assert np.all(np.isfinite(np.asarray(gradient)))
+
+def test_gradients_by_check_grads_fwd_and_rev(gradient_problem):
+    outputs, vector, _ = gradient_problem
+    check_grads(outputs, (vector,), order=1, modes=("fwd", "rev"), atol=GRADIENT, rtol=GRADIENT, eps=FD_STEP)
+
+
+def test_gradients_for_every_parameter_including_zero_wheel_speed(gradient_problem):
+    # check_grads above tests one random direction; here every parameter's column of the
+    # Jacobian, forward and reverse mode, against its own central difference.
+    outputs, vector, names = gradient_problem
+    forward, reverse = jax.jacfwd(outputs)(vector), jax.jacrev(outputs)(vector)
+    assert set(names) == set(PARAMETERS)
+    for k, name in enumerate(names):
+        step = jnp.zeros_like(vector).at[k].set(FD_STEP)
+        difference = (outputs(vector + step) - outputs(vector - step)) / (2 * FD_STEP)
+        scale = 1.0 + float(jnp.max(jnp.abs(difference)))
+        assert np.all(np.isfinite(forward[:, k])), name
+        np.testing.assert_allclose(forward[:, k], difference, atol=GRADIENT * scale, err_msg=name)
+        np.testing.assert_allclose(reverse[:, k], forward[:, k], atol=1e-12 * scale, err_msg=name)
 
 
 def test_gradient_with_respect_to_the_motion_is_finite_at_rest():
     robot = oj.omni(3, 0.05, 0.2, 10.0, rolling_friction=1e-3, dtype=jnp.float64)
     zero = jnp.zeros(3)
-    check_grads(lambda rate: oj.wheel_torques(robot, zero, rate, zero), (zero,), order=2,
+    check_grads(jax.jit(lambda rate: oj.wheel_torques(robot, zero, rate, zero)), (zero,), order=2,
                 modes=("fwd", "rev"), atol=GRADIENT, rtol=GRADIENT, eps=FD_STEP)
