@@ -275,7 +275,8 @@ def format_warnings(result) -> list[str]:
         combo = " ".join(f"{w:+.2f}·{name}" for name, w in top)
         lines.append(
             f"the data do not constrain the combination {combo} (information eigenvalue "
-            f"{direction.get('eigenvalue', float('nan')):.2g}); those parameters are not reported"
+            f"{direction.get('eigenvalue', float('nan')):.2g}); those of them marked NOT IDENTIFIABLE are held "
+            f"at their initial values and not reported"
         )
     if ident.rank < ident.n_free and not lines:
         lines.append(
