@@ -280,6 +280,48 @@ def test_no_convergence_is_exit_1_with_the_report_written(tmp_path):
     assert json.loads((tmp_path / "o" / "report.json").read_text())["converged"] is False
 
 
+@needs_sample
+def test_several_logs_one_report_each_and_the_worst_status(tmp_path):
+    """Two logs: the good one is fitted and reported, the bad one gets its error line; exit 2."""
+    bad = tmp_path / "elsewhere" / SHORT_LOG.name  # same stem as the good log, another folder
+    bad.parent.mkdir()
+    bad.write_text("not an MCAP file\n")
+    code, stdout, stderr = run_cli("fit", str(SHORT_LOG), str(bad), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"),
+                                   "--json", "--quiet", "--no-plots")
+    assert code == 2
+    bodies = [json.loads(line) for line in stdout.splitlines()]
+    assert len(bodies) == 1 and Path(bodies[0]["log"]["path"]) == SHORT_LOG
+    stem = SHORT_LOG.name.removesuffix(".mcap")
+    assert (tmp_path / "o" / stem / "report.json").is_file()
+    assert not (tmp_path / "o" / f"{stem}-2" / "report.json").exists()
+    errors = [line for line in stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and str(bad) in errors[0]
+
+
+def test_report_json_is_strict_json(short_fit):
+    _, _, _, out = short_fit
+
+    def refuse(constant):
+        raise AssertionError(f"report.json holds {constant}, which strict JSON readers reject")
+
+    json.loads((out / "report.json").read_text(), parse_constant=refuse)
+
+
+def test_truth_file_errors_name_the_file(tmp_path):
+    from omnijax.errors import InputError
+    from omnijax.identify.report import load_truth
+
+    broken = tmp_path / "broken.truth.json"
+    broken.write_text("{not json")
+    with pytest.raises(InputError, match="broken.truth.json.*not JSON"):
+        load_truth(broken)
+    with pytest.raises(InputError, match="missing.truth.json"):
+        load_truth(tmp_path / "missing.truth.json")
+    odd = tmp_path / "odd.truth.json"
+    odd.write_text(json.dumps({"robot": {"mass": 3.0, "wheel_radius": [0.1, 0.2]}, "clock_offset_s": -0.01}))
+    assert load_truth(odd) == {"mass": 3.0, "wheel_radius[0]": 0.1, "wheel_radius[1]": 0.2, "time_offset": -0.01}
+
+
 # ---------------------------------------------------------------------------------------------
 # A pure-translation log: J is reported unidentifiable, with no number
 # ---------------------------------------------------------------------------------------------

@@ -501,16 +501,22 @@ def run(args: argparse.Namespace) -> int:
         raise SpecError(f"fit spec {args.spec}: no such file")
     several = len(jobs) > 1
     status = 0
+    used: set[str] = set()
     for log, spec in jobs:
+        # One folder per log, by stem; logs that share a stem (run1/log.mcap, run2/log.mcap) get -2, -3, ...
+        stem, k = _stem(log), 1
+        while (name := stem if k == 1 else f"{stem}-{k}") in used:
+            k += 1
+        used.add(name)
         try:
             if spec is None:
                 spec = find_spec(log)
                 if not args.quiet:
                     _say(f"omnijax fit: using the fit spec {spec} for {log}")
             if args.out is None:
-                out = DEFAULT_OUT / _stem(log)
+                out = DEFAULT_OUT / name
             else:
-                out = Path(args.out) / _stem(log) if several else Path(args.out)
+                out = Path(args.out) / name if several else Path(args.out)
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
                               startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s)
         except InputError as error:
