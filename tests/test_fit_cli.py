@@ -393,7 +393,8 @@ def test_progress_redraws_one_line_on_a_tty():
     assert set(progress.stages) == {"reading log", "kinematic", "dynamic"}
 
 
-def test_progress_ticks_through_a_silent_stage_on_a_tty():
+def test_progress_ticks_through_a_silent_stage_on_a_tty(monkeypatch):
+    monkeypatch.setattr(fit_command, "TICK_S", 0.05)  # the ticker's period, shortened for the test
     stream = _Terminal()
     progress = fit_command.Progress(stream)
     progress.stage("compiling")
