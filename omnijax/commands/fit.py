@@ -53,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("logs", nargs="*", metavar="LOG.mcap",
                         help="MCAP log(s) to fit, one fit each (default: the sample data/omni3.mcap)")
     parser.add_argument("--spec", metavar="SPEC.toml",
-                        help="fit spec (default: <stem>.toml beside the log, or fitting/<stem>.toml)")
+                        help="fit spec (default: fitting/<stem>.toml, else <stem>.fit.toml or <stem>.toml beside the log)")
     parser.add_argument("--out", metavar="DIR",
                         help="folder for report.json and the plots (default ./omnijax-out/<log stem>/; "
                              "with several logs, DIR/<log stem>/)")
