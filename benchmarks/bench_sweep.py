@@ -373,8 +373,8 @@ def main(argv=None) -> int:
     for row in results["sharded_scaling"]["rows"]:
         row["speedup"] = row["samples_per_s"] / base
 
-    fractions = (32, 128) if quick else (256, 1024)
-    # 65 (quick) or 262 robots per chunk at 1000 trajectories: the larger run takes 2 or 4 chunks.
+    fractions = (32, 128) if quick else (256, 1024, 8192)
+    # 65 (quick) or 262 robots per chunk at 1000 trajectories: the larger runs take 2, 4 or 32 chunks.
     budget = (4 if quick else 16) * 2**20
     memory_rows = []
     for geometries in fractions:
@@ -399,12 +399,16 @@ def main(argv=None) -> int:
         },
     }
     results["machine"]["load_average_end"] = os.getloadavg()
+    results["per_batch"] = {
+        name: [{"batch": r["batch"], "speedup_vs_numpy": r.get("speedup_vs_numpy"),
+                "fraction_of_roofline": r["fraction_of_roofline"]} for r in rows if r["batch"] >= 1e5]
+        for name, rows in results["throughput"].items()}
     results["targets"] = {
         "speedup_vs_numpy_at_batch_ge_1e5": {
             name: min(r["speedup_vs_numpy"] for r in rows if r["batch"] >= 1e5 and "speedup_vs_numpy" in r)
             for name, rows in results["throughput"].items()},
         "fraction_of_roofline_at_batch_ge_1e5": {
-            name: max(r["fraction_of_roofline"] for r in rows if r["batch"] >= 1e5)
+            name: min(r["fraction_of_roofline"] for r in rows if r["batch"] >= 1e5)
             for name, rows in results["throughput"].items()},
         "goal": {"speedup_vs_numpy": 10.0, "fraction_of_roofline": 0.4},
     }
