@@ -480,11 +480,7 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
 def run(args: argparse.Namespace) -> int:
     """Run ``omnijax fit``; returns 0 (converged), 1 (did not converge) or 2 (bad input)."""
     startup_s = process_age_s()
-    t = time.perf_counter()
-    import jax  # noqa: F401  (the bulk of the import cost, timed on its own)
-
-    jax_import_s = time.perf_counter() - t
-    cache = None if args.no_compile_cache else enable_compile_cache()
+    # Arguments first: a mistyped path is refused at once, before a second of importing JAX.
     if not args.logs:
         log, spec = find_sample()
         if args.spec:
@@ -499,6 +495,11 @@ def run(args: argparse.Namespace) -> int:
             jobs.append((log, Path(args.spec) if args.spec else None))
     if args.spec and not Path(args.spec).is_file():
         raise SpecError(f"fit spec {args.spec}: no such file")
+    t = time.perf_counter()
+    import jax  # noqa: F401  (the bulk of the import cost, timed on its own)
+
+    jax_import_s = time.perf_counter() - t
+    cache = None if args.no_compile_cache else enable_compile_cache()
     several = len(jobs) > 1
     status = 0
     used: set[str] = set()
