@@ -88,7 +88,7 @@ def plot_series(path, time, measured, model, *, quantity: str, unit: str, names=
     axes[0, 1].set_title(f"measured and model, {ZOOM_S:g} s, every sample", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("time [s]")
     axes[-1, 1].set_xlabel("time [s]")
-    step = f" (left: every {k}th sample)" if k > 1 else ""
+    step = f" (left: one sample in {k})" if k > 1 else ""
     fig.suptitle(f"{quantity}: the fitted model against the log{step}", fontsize=11)
     fig.savefig(path)
     return Path(path)
