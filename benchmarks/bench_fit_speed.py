@@ -15,7 +15,7 @@ simulated by :mod:`omnijax.synthetic` and written with :func:`omnijax.logs.write
    (``omnijax.identify``'s numpy formulation, from the same starting point), timed in the same
    run, so the solver's share can be compared with a conventional numpy/scipy fit.
 
-Prints a table and JSON; writes benchmarks/results/bench_fit_speed.json. The generated log is
+Prints a table (stderr) and the JSON results (stdout); writes benchmarks/results/bench_fit_speed.json. The generated log is
 kept in ``--work`` (default: a folder in the system temp dir) and reused when it is there.
 
     /tmp/venv/bin/python benchmarks/bench_fit_speed.py [--minutes 10] [--rate 100] [--repeats 3]
@@ -403,8 +403,9 @@ def main(argv=None) -> int:
     print("end to end ...", file=sys.stderr)
     result["end_to_end"] = end_to_end(log, spec, args.work / "out-e2e", args.repeats)
     print("breakdown ...", file=sys.stderr)
+    clean = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}  # cold: no cache
     proc = subprocess.run([sys.executable, __file__, "--breakdown", str(log), str(spec), str(args.work / "out-bd")],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=clean)
     if proc.returncode == 0:
         result["breakdown"] = json.loads(proc.stdout.strip().splitlines()[-1])
     else:
@@ -416,15 +417,17 @@ def main(argv=None) -> int:
         except ImportError as error:  # the numpy formulation is not there (yet)
             result["scipy"] = {"error": f"{type(error).__name__}: {error}"}
     e2e = result["end_to_end"]
-    best = e2e["best_s"]
     result["target_met"] = {"cold_cache": (e2e["cold_s"] or 1e9) < TARGET_S,
                             "warm_cache": (e2e["warm_best_s"] or 1e9) < TARGET_S}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2, default=str) + "\n")
-    print(table(result))
+    # The table for people on stderr, the JSON for machines on stdout.
+    print(table(result), file=sys.stderr)
     for k, met in result["target_met"].items():
-        print(f"end to end ({k.replace('_', ' ')}) vs target {TARGET_S:.0f} s: {'met' if met else 'MISSED'}")
-    print(f"results: {RESULTS}")
+        print(f"end to end ({k.replace('_', ' ')}) vs target {TARGET_S:.0f} s: {'met' if met else 'MISSED'}",
+              file=sys.stderr)
+    print(f"results: {RESULTS}", file=sys.stderr)
+    print(json.dumps(result, default=str))
     return 0
 
 
