@@ -15,8 +15,9 @@ simulated by :mod:`omnijax.synthetic` and written with :func:`omnijax.logs.write
    (``omnijax.identify``'s numpy formulation, from the same starting point), timed in the same
    run, so the solver's share can be compared with a conventional numpy/scipy fit.
 
-Prints a table (stderr) and the JSON results (stdout); writes benchmarks/results/bench_fit_speed.json. The generated log is
-kept in ``--work`` (default: a folder in the system temp dir) and reused when it is there.
+Prints a table (stderr) and the JSON results (stdout), and writes the JSON to
+benchmarks/results/bench_fit_speed.json. The generated log is kept in ``--work`` (default: a
+folder in the system temp dir) and reused when it is there.
 
     /tmp/venv/bin/python benchmarks/bench_fit_speed.py [--minutes 10] [--rate 100] [--repeats 3]
 """
