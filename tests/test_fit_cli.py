@@ -368,6 +368,50 @@ def test_pure_translation_warns_inertia_unidentifiable(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
+# The text report on a real result, with its diagnostics changed
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def short_result():
+    if not (SHORT_LOG.is_file() and SHORT_SPEC.is_file()):
+        pytest.skip("short sample not there")
+    from omnijax.identify import fit, load_spec
+    from omnijax.logs import read_log
+
+    spec = load_spec(SHORT_SPEC)
+    return fit(read_log(SHORT_LOG, spec.mapping), spec)  # same shapes as the CLI's fit: no recompile
+
+
+def test_unidentifiable_parameter_prints_no_number(short_result):
+    import dataclasses
+
+    from omnijax.identify.report import format_table
+
+    params = tuple(dataclasses.replace(p, identifiable=False, standard_error=None) if p.name == "inertia" else p
+                   for p in short_result.parameters)
+    text = format_table(dataclasses.replace(short_result, parameters=params))
+    row = next(line for line in text.splitlines() if line.split()[0] == "inertia")
+    assert "NOT IDENTIFIABLE" in row
+    assert f"{short_result.estimate('inertia'):.3f}"[:4] not in row  # no digits of the held value
+
+
+def test_unconstrained_direction_is_worded_unless_a_warning_names_it(short_result):
+    import dataclasses
+
+    from omnijax.identify.report import format_warnings
+
+    direction = {"eigenvalue": 1e-9, "direction": {"inertia": 0.95, "mass": -0.3}}
+
+    def warnings(texts):
+        ident = dataclasses.replace(short_result.identifiability, unidentified=(direction,), warnings=texts)
+        return format_warnings(dataclasses.replace(short_result, identifiability=ident))
+
+    assert warnings(("inertia: no rotation",)) == ["inertia: no rotation"]
+    worded = warnings(("wheel_inertia: something else",))  # names wheel_inertia, not inertia
+    assert len(worded) == 2 and "+0.95·inertia" in worded[1] and "-0.30·mass" in worded[1]
+
+
+# ---------------------------------------------------------------------------------------------
 # Pieces without a fit
 # ---------------------------------------------------------------------------------------------
 

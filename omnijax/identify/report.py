@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import platform
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -269,8 +270,9 @@ def format_warnings(result) -> list[str]:
     for direction in ident.unidentified:
         weights = direction.get("direction", {})
         top = sorted(weights.items(), key=lambda kv: -abs(kv[1]))[:3]
-        # A direction dominated by a parameter a warning already names is that warning's subject.
-        if not top or top[0][0] in named:
+        # A direction dominated by a parameter a warning already names is that warning's subject
+        # (a whole-word match: "wheel_inertia" does not name "inertia").
+        if not top or re.search(rf"(?<![\w\[]){re.escape(top[0][0])}(?![\w\[])", named):
             continue
         combo = " ".join(f"{w:+.2f}·{name}" for name, w in top)
         lines.append(
