@@ -276,11 +276,12 @@ MEMORY_SCRIPT = textwrap.dedent(
         viscous_friction=np.full(n_robots, 1e-3, np.float32), friction_width=np.full(n_robots, 0.05, np.float32))
     before = kib()
     start = time.perf_counter()
-    result = evaluate(robot, traj, dtype=np.float32, memory_budget=budget)
-    first = time.perf_counter() - start
-    start = time.perf_counter()
-    result = evaluate(robot, traj, dtype=np.float32, memory_budget=budget)  # compiled: the steady rate
-    seconds = time.perf_counter() - start
+    result = evaluate(robot, traj, dtype=np.float32, memory_budget=budget, progress=len(sys.argv) > 6)
+    first = seconds = time.perf_counter() - start
+    if len(sys.argv) <= 6:  # a second, compiled call gives the steady rate
+        start = time.perf_counter()
+        result = evaluate(robot, traj, dtype=np.float32, memory_budget=budget)
+        seconds = time.perf_counter() - start
     print(json.dumps({"geometries": n_robots, "trajectories": n_traj, "samples": traj.samples,
                       "rss_before_sweep_MiB": before / 1024, "peak_rss_MiB": kib() / 1024,
                       "first_call_s": first, "seconds": seconds,
@@ -290,10 +291,10 @@ MEMORY_SCRIPT = textwrap.dedent(
 )
 
 
-def run_script(script: str, args: list, env_extra: dict | None = None) -> dict:
+def run_script(script: str, args: list, env_extra: dict | None = None, timeout: float = 900) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu", **(env_extra or {}))
     done = subprocess.run([sys.executable, "-c", script, str(ROOT), *map(str, args)], env=env,
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=timeout)
     if done.returncode != 0:
         raise RuntimeError(done.stderr[-2000:])
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -328,11 +329,29 @@ def plot(path: Path, results: dict) -> None:
     plt.close(figure)
 
 
+def full_scale(out: Path) -> int:
+    """Run the 1e5-geometry sweep once in a subprocess (single call, compilation included)."""
+    path = out / "bench_sweep.json"
+    results = json.loads(path.read_text())
+    print("full-scale sweep: 100000 geometries x 1000 trajectories x 1000 samples", file=sys.stderr)
+    row = run_script(MEMORY_SCRIPT, [100_000, 1000, 1000, 16 * 2**20, "once"], timeout=3600)
+    row["load_average_end"] = os.getloadavg()
+    results["chunked_memory"]["full_scale_run"] = row
+    path.write_text(json.dumps(results, indent=1))
+    print(json.dumps(row, indent=1))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")
     parser.add_argument("--out", default=str(HERE / "results"), help="results folder")
+    parser.add_argument("--full-scale", action="store_true",
+                        help="only run the whole 1e5 × 1000 × 1000 chunked sweep once (about 10 min on 2 "
+                             "cores) and add it to the existing bench_sweep.json")
     args = parser.parse_args(argv)
+    if args.full_scale:
+        return full_scale(Path(args.out))
     quick = args.quick
     results = {"quick": quick, "machine": machine(), "throughput": {}, "roofline": {}, "bandwidth": {}}
     log = lambda *a: print(*a, file=sys.stderr, flush=True)

@@ -36,7 +36,8 @@ the rolling-friction normal force M g / N.
 Memory stays bounded: robots go through the kernel in chunks (a host loop, whose size comes
 from ``memory_budget``), each chunk's per-(robot, trajectory) reductions are reduced over
 trajectories at once, and only per-robot results are kept (per-trajectory results on request).
-The chunk's robot axis is sharded across a device mesh (:mod:`omnijax.sharding`).
+The chunk's robot axis is sharded across a device mesh (:mod:`omnijax.sharding`). On CPU the
+kernel is compiled with :data:`CPU_COMPILER_OPTIONS` (see :func:`chunk_kernel`).
 """
 
 from __future__ import annotations
@@ -374,8 +375,8 @@ def _chunk(robot: Robot, mask, features, max_speed, max_torque):
 
 
 # XLA:CPU's newer (MLIR) fusion emitters compile the variadic time reduction of pair_metrics to
-# scalar code; its classic emitters vectorise it: 3–4× the throughput on this project's CPUs,
-# the same results to rounding (benchmarks/bench_sweep.py). The option is passed to these two
+# scalar code; its classic emitters vectorise it: 4–6× the throughput on this project's CPUs,
+# the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py). The option is passed to these two
 # jitted functions only, and only when the sweep runs on CPU devices; nothing global changes.
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
