@@ -1,0 +1,881 @@
+"""Fleet fits: many logs identified at once, with the single fit's method and results.
+
+``fit_many(logs, spec)`` returns, for every log, the :class:`~omnijax.identify.FitResult` that
+``fit(log, spec)`` returns (to rounding: the test compares them), but runs the logs together:
+
+1. *host preparation, per log*: the clock-offset search (vectorised over the candidate offsets)
+   and :class:`~omnijax.identify.fitting.Problem` (``residuals.prepare``: kinematic blocks and
+   dynamic-window moments), as the single fit does.
+2. *stacking*: each log's arrays are stacked along a new leading *log axis*. Logs of equal
+   shape stack as they are; unequal ones are padded to the longest (kinematic blocks and samples
+   per block, dynamic windows, wheel samples) with a mask of 0 on the padded rows, which the
+   residuals multiply by: a padded row's residual and Jacobian row are exact zeros, so padding
+   changes neither the estimate nor the covariance. Wheel series are padded by continuing
+   their last step linearly, which keeps the interpolation's end slope (and so every real
+   residual) unchanged.
+3. *one jitted evaluation for all logs*: residuals and Jacobian (``residuals._with_jacobian``,
+   the single fit's own function), the whitening of ``Problem.whitened`` and the normal
+   equations JᵀWJ, JᵀWr and the cost (W: Huber's IRLS weights or 1) per log, mapped over the
+   log axis. The log axis is sharded across ``devices`` (a 1-D ``jax.sharding.Mesh``, see
+   :mod:`omnijax.sharding`; ``shard_map`` keeps each log's work on the device holding it).
+4. *batched Levenberg–Marquardt*: the single fit's ``solver.levenberg_marquardt`` run as one
+   state machine over every log: each round evaluates every log's next point in one call;
+   a log that converged stops moving while the others go on; the damped normal equations of
+   all logs are solved as one stacked (K, F, F) ``numpy.linalg.solve``. Its rules (λ updates,
+   12 tries, the three stopping tests, bounds by projection) are the single solver's.
+5. *per log, on the host*: the noise re-estimates, identifiability, covariance, residual
+   statistics and validation of the single fit — D1's functions (``Problem.estimate_noise``,
+   ``_unidentified``, ``_covariance``, ``_stream_stats``, ``_validate``, ``_plot_series``)
+   served with the batch's residuals, so they compute exactly what they compute for ``fit``.
+
+Logs that leave the common path — no usable pose track or no torques, or a parameter the data
+do not identify (the single fit then holds it and refits the rest) — are fitted by ``fit``
+itself, one by one, after the batch; their results are the single fit's by construction.
+
+Bad input: every log is checked (and prepared) before any fitting starts; the first log that
+cannot be fitted raises :class:`~omnijax.errors.InputError` naming its index and source, and
+no result is returned (a fleet run that silently drops a robot would be worse). A fit that runs
+but does not converge is reported in its result (``converged=False``), as for ``fit``.
+
+>>> from omnijax.identify import fit_many, load_spec           # doctest: +SKIP
+>>> results = fit_many([log_a, log_b], load_spec("fitting/omni3.toml"))   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import PartitionSpec
+
+from omnijax import sharding
+from omnijax.errors import InputError
+from omnijax.identify import fitting as _fitting
+from omnijax.identify import transforms
+from omnijax.identify.fitting import DYNAMIC, KINEMATIC, Problem
+from omnijax.identify.residuals import Layout, _with_jacobian, unpack, wheel_speed_signal
+from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate
+from omnijax.identify.solver import Solution, huber_weights, robust_cost
+from omnijax.identify.spec import PARAMETERS, FitSpec
+
+__all__ = ["fit_many", "FleetInfo"]
+
+_MAX_TRIES = 12  # damping increases per iteration before a step is declared impossible (as the solver)
+
+
+@dataclasses.dataclass
+class FleetInfo:
+    """How a fleet fit went, for benchmarks and tests (``fit_many(..., info=FleetInfo())`` fills it).
+
+    Attributes:
+        batched: indices of the logs fitted in the batch.
+        single: indices fitted one by one by ``fit`` (and why, in ``reasons``).
+        rounds: batched evaluations (each evaluates every log of its group once).
+        unserved: residual evaluations the batch did not provide (each one a single-log call;
+            0 when the batch served every evaluation the per-log code asked for).
+        timings: s per stage of the whole fleet fit.
+        devices: the number of devices the log axis was sharded over.
+    """
+
+    batched: list = dataclasses.field(default_factory=list)
+    single: list = dataclasses.field(default_factory=list)
+    reasons: dict = dataclasses.field(default_factory=dict)
+    rounds: int = 0
+    unserved: int = 0
+    timings: dict = dataclasses.field(default_factory=dict)
+    devices: int = 1
+
+
+class _Fallback(Exception):
+    """This log leaves the batched path; ``fit`` fits it alone."""
+
+
+# ----------------------------------------------------------------------------- per-log problem
+
+
+class _FleetProblem(Problem):
+    """``Problem`` whose residual evaluations come from the batch (and pre-solved validation)."""
+
+    def __init__(self, log, spec, offset_guess):
+        super().__init__(log, spec, offset_guess)
+        self.served: dict = {}
+        self.presolved: dict = {}
+        self.unserved = 0
+        self.has_prior = any(spec.parameters[o].prior_mean is not None and self.free[i]
+                             for i, o in enumerate(self.owner))
+
+    def serve(self, theta, parts):
+        # Only the current point is asked for again (noise, scores, statistics): keep just it.
+        self.served = {np.asarray(theta, float).tobytes(): parts}
+
+    def raw(self, theta):
+        key = np.asarray(theta, float).tobytes()
+        if key in self.served:
+            return self.served[key]
+        self.unserved += 1
+        return super().raw(theta)
+
+    def solve(self, theta, free, stage, progress, max_iterations=None):
+        key = (stage, np.asarray(theta, float).tobytes(), np.asarray(free & self.free).tobytes())
+        if key in self.presolved:
+            return dataclasses.replace(self.presolved.pop(key))
+        return super().solve(theta, free, stage, progress, max_iterations)
+
+    def weights(self):
+        """Whitening of ``Problem.whitened`` as arrays: s (3,), kin rows (B,), inv(chol) (3, 3), dyn rows (W,)."""
+        s = np.array([self.sigma_xy, self.sigma_xy, self.sigma_phi], float)
+        inv = np.linalg.inv(np.linalg.cholesky(self.dyn_cov))
+        return dict(s=s, kin_rows=(self.row_kin * self.use["kin"]).astype(float), inv=inv,
+                    dyn_rows=(self.row_dyn * self.use["dyn"]).astype(float))
+
+    @property
+    def huber(self) -> float:
+        return self.spec.method.huber_threshold if self.spec.method.loss == "huber" else math.inf
+
+
+# ------------------------------------------------------------------------- host preparation
+
+
+def _offset_guess(log, robot, search: float) -> float:
+    """``fitting._offset_guess`` with the candidate offsets evaluated together (same grid, same cost)."""
+    if search <= 0 or log.pose is None or len(log.pose.time) < 10:
+        return 0.0
+    tw = np.asarray(log.joints.time, float)
+    tp = np.asarray(log.pose.time, float)
+    pose = np.asarray(log.pose.pose, float)
+    speed = wheel_speed_signal(log.joints)
+    k = _wheel_matrix(robot)
+    twist = speed @ np.linalg.pinv(k).T
+    dt = float(np.median(np.diff(tp)))
+    h = max(1, int(round(0.025 / dt)))
+    rate = (pose[2 * h:] - pose[:-2 * h]) / (tp[2 * h:] - tp[:-2 * h])[:, None]
+    tc, phi = tp[h:-h], pose[h:-h, 2]
+    c, s = np.cos(phi), np.sin(phi)
+    body = np.stack([c * rate[:, 0] + s * rate[:, 1], -s * rate[:, 0] + c * rate[:, 1], rate[:, 2]], axis=-1)
+    keep = slice(None, None, max(1, len(tc) // 4000))
+    tc, body = tc[keep], body[keep]
+    step = min(0.002, search / 50)
+    deltas = np.arange(-search, search + step / 2, step)
+    query = tc[None, :] + deltas[:, None]  # (D, n): the same sums as tc[inside] + delta
+    inside = (query > tw[0]) & (query < tw[-1])
+    count = inside.sum(axis=1)
+    model = np.stack([np.interp(query.reshape(-1), tw, twist[:, i]).reshape(query.shape) for i in range(3)], axis=-1)
+    weight = inside[..., None].astype(float)
+    n = np.maximum(count, 1)[:, None]
+    mean = np.einsum("dn,nc->dc", inside.astype(float), body) / n
+    var = np.sum(weight * (body[None] - mean[:, None]) ** 2, axis=1) / n
+    cost = np.sum(weight * (model - body[None]) ** 2 / (var[:, None, :] + 1e-12), axis=(1, 2)) / (3 * n[:, 0])
+    cost = np.where(count >= 10, cost, np.inf)
+    if not np.any(np.isfinite(cost)):
+        return 0.0
+    return float(deltas[int(np.argmin(cost))])
+
+
+def _wheel_matrix(robot) -> np.ndarray:
+    beta = np.asarray(robot.wheel_angle, float) + np.asarray(robot.roller_angle, float)
+    rho = np.asarray(robot.wheel_radius, float) * np.cos(np.asarray(robot.roller_angle, float))
+    pos = np.asarray(robot.wheel_position, float)
+    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+    return np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
+
+
+def _yaw_rate(problem: Problem, robot) -> float:
+    """``fitting._excitation``'s yaw rate (95th percentile of |ω|), in numpy (no compilation per call)."""
+    twist = wheel_speed_signal(problem.log.joints) @ np.linalg.pinv(_wheel_matrix(robot)).T
+    return float(np.percentile(np.abs(twist[:, 2]), 95))
+
+
+def _name(i: int, log) -> str:
+    return f"logs[{i}]" + (f" ({log.source})" if getattr(log, "source", None) else "")
+
+
+def _build_problem(i, log, spec: FitSpec) -> _FleetProblem:
+    """The single fit's preparation of one log (offset guess, Problem), errors naming the log."""
+    try:
+        offset = spec.parameters["time_offset"]
+        guess = offset.initial
+        if offset.free and log.pose is not None and log.joints is not None and spec.method.offset_search > 0:
+            guess = _offset_guess(log, spec.robot, spec.method.offset_search)
+        problem = _FleetProblem(log, spec, guess)
+    except InputError as error:
+        raise InputError(f"{_name(i, log)}: {error}") from None
+    except (ValueError, TypeError, IndexError, np.linalg.LinAlgError) as error:
+        raise InputError(f"{_name(i, log)}: cannot prepare the log for fitting: {error}") from None
+    if not problem.has_pose and not problem.has_torque:
+        raise InputError(f"{_name(i, log)}: neither a usable pose track nor wheel torques: nothing to fit")
+    return problem
+
+
+# ---------------------------------------------------------------------------- stacking, padding
+
+
+def _pad_axis(a: np.ndarray, axis: int, size: int, mode: str) -> np.ndarray:
+    extra = size - a.shape[axis]
+    if extra <= 0:
+        return a
+    if mode == "zero":
+        widths = [(0, 0)] * a.ndim
+        widths[axis] = (0, extra)
+        return np.pad(a, widths)
+    if mode == "edge":
+        return np.concatenate([a, np.repeat(np.take(a, [-1], axis=axis), extra, axis=axis)], axis=axis)
+    # "linear": continue the last step (keeps the cubic interpolation's end slope, see module doc)
+    last = np.take(a, [-1], axis=axis)
+    step = last - np.take(a, [-2], axis=axis)
+    shape = [1] * a.ndim
+    shape[axis] = extra
+    ramp = np.arange(1, extra + 1, dtype=float).reshape(shape)
+    return np.concatenate([a, last + ramp * step], axis=axis)
+
+
+# per key: (axis -> (size name, mode)); zero padding where a mask of 0 covers the padded rows
+_PADDING = {
+    "wheel_time": {0: ("T", "linear")},
+    "wheel_angle": {0: ("T", "linear")},
+    "kin_time": {0: ("B", "edge"), 1: ("m", "edge")},
+    "kin_pose": {0: ("B", "zero"), 1: ("m", "zero")},
+    "kin_mask": {0: ("B", "zero"), 1: ("m", "zero")},
+    "dyn_torque": {0: ("W", "zero")},
+    "dyn_friction": {0: ("W", "zero")},
+    "dyn_speed": {0: ("W", "zero")},
+    "dyn_dspeed": {0: ("W", "zero")},
+    "dyn_second": {0: ("W", "zero")},
+    "dyn_mask": {0: ("W", "zero")},
+}
+
+
+def _sizes(arrays: dict) -> dict:
+    b, m = arrays["kin_time"].shape
+    return {"T": arrays["wheel_time"].shape[0], "B": b, "m": m, "W": arrays["dyn_mask"].shape[0]}
+
+
+def _stack_data(problems) -> tuple[dict, dict]:
+    """Stacked (K, ...) host arrays of every problem's data, padded to the largest sizes; the sizes."""
+    sizes = [_sizes(p.data.arrays) for p in problems]
+    top = {k: max(s[k] for s in sizes) for k in sizes[0]}
+    unknown = set(problems[0].data.arrays) - set(_PADDING) - {"geometry"}
+    if unknown:  # a new array in residuals.prepare: refuse rather than pad it wrongly
+        raise NotImplementedError(f"fit_many: no padding rule for the residual data {sorted(unknown)}")
+
+    def padded(arrays):
+        out = {"geometry": arrays["geometry"]}
+        for key, rules in _PADDING.items():
+            a = np.asarray(arrays[key], float)
+            for axis, (size, mode) in rules.items():
+                a = _pad_axis(a, axis, top[size], mode)
+            out[key] = a
+        return out
+
+    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]),
+                           *[padded(p.data.arrays) for p in problems])
+    return stacked, top
+
+
+def _stack_weights(problems, top) -> dict:
+    ws = [p.weights() for p in problems]
+    return dict(
+        s=np.stack([w["s"] for w in ws]),
+        inv=np.stack([w["inv"] for w in ws]),
+        kin_rows=np.stack([_pad_axis(w["kin_rows"], 0, top["B"], "zero") for w in ws]),
+        dyn_rows=np.stack([_pad_axis(w["dyn_rows"], 0, top["W"], "zero") for w in ws]),
+        huber=np.array([p.huber for p in problems], float),
+    )
+
+
+# ------------------------------------------------------------------------ the batched evaluation
+
+
+def _evaluate_one(theta, data, weights, layout: Layout):
+    """One log: (cost, g (P,), H (P, P), raw parts) of the whitened residuals at θ (P,)."""
+    (kin, dyn), (jk, jd) = _with_jacobian(theta, data, layout)
+    s = weights["s"]
+    wk = weights["kin_rows"][:, None, None]
+    kin_w = kin / s * wk
+    jk_w = jk / s[:, None] * wk[..., None]
+    inv = weights["inv"]
+    wd = weights["dyn_rows"][:, None]
+    dyn_w = dyn @ inv.T * wd
+    jd_w = jnp.einsum("ij,wjp->wip", inv, jd) * wd[..., None]
+    p = theta.shape[0]
+    r = jnp.concatenate([kin_w.reshape(-1), dyn_w.reshape(-1)])
+    jac = jnp.concatenate([jk_w.reshape(-1, p), jd_w.reshape(-1, p)])
+    c = weights["huber"]
+    a = jnp.abs(r)
+    inside = a <= c
+    # Huber's IRLS weights and cost (c = inf: least squares; the other branch is never chosen)
+    w = jnp.where(inside, 1.0, c / jnp.maximum(a, 1e-300))
+    cost = 0.5 * jnp.sum(jnp.where(inside, a * a, 2 * c * a - c * c))
+    jw = jac * w[:, None]
+    return cost, jw.T @ r, jw.T @ jac, (kin, dyn, jk, jd)
+
+
+@functools.lru_cache(maxsize=16)
+def _evaluator(layout: Layout, devices: tuple, map_over_logs: bool):
+    """The jitted evaluation of every log: (θ (K, P), data, weights) -> (cost, g, H, raw), log axis sharded."""
+    one = functools.partial(_evaluate_one, layout=layout)
+
+    def local(theta, data, weights):
+        if map_over_logs:
+            # CPU: a loop over the logs inside one XLA call keeps each log's kernels as fast as a
+            # single fit's (vmapped gathers and searches measured 1.6x slower per log).
+            return jax.lax.map(lambda x: one(*x), (theta, data, weights))
+        return jax.vmap(one)(theta, data, weights)
+
+    if len(devices) == 1:
+        return jax.jit(local)
+    mesh = sharding.batch_mesh(list(devices))
+    spec = PartitionSpec(mesh.axis_names[0])
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec))
+
+
+class _Batch:
+    """A group of logs sharing a parameter layout, stacked on the device(s)."""
+
+    def __init__(self, problems, devices, info: FleetInfo):
+        self.problems = problems
+        self.devices = tuple(devices)
+        self.mesh = sharding.batch_mesh(list(self.devices))
+        self.k = len(problems)
+        self.layout = problems[0].layout
+        self.info = info
+        data, self.top = _stack_data(problems)
+        data, _ = sharding.pad_to_multiple(data, len(self.devices))
+        self.k_padded = jax.tree.leaves(data)[0].shape[0]
+        self.data = self._put(data)
+        platform = self.devices[0].platform
+        self.fn = _evaluator(self.layout, self.devices, platform == "cpu")
+        self.weights = None
+
+    def _put(self, tree):
+        if len(self.devices) == 1:
+            return jax.device_put(jax.tree.map(lambda a: np.asarray(a, np.float64), tree), self.devices[0])
+        return sharding.shard_batch(jax.tree.map(lambda a: np.asarray(a, np.float64), tree), self.mesh)
+
+    def set_weights(self):
+        """Upload every log's current whitening (noise estimates, row weights, stream use)."""
+        w, _ = sharding.pad_to_multiple(_stack_weights(self.problems, self.top), len(self.devices))
+        self.weights = self._put(w)
+
+    def evaluate(self, thetas: np.ndarray):
+        """(cost (K,), g (K, P), H (K, P, P)) at θ (K, P), priors added on the host; and the raw outputs."""
+        thetas = np.asarray(thetas, float)
+        padded, _ = sharding.pad_to_multiple(thetas, len(self.devices))
+        cost, g, h, raw = self.fn(self._put(padded), self.data, self.weights)
+        self.info.rounds += 1
+        cost = np.array(sharding.gather(cost)[: self.k])
+        g = np.array(sharding.gather(g)[: self.k])
+        h = np.array(sharding.gather(h)[: self.k])
+        for i, p in enumerate(self.problems):
+            if not p.has_prior:
+                continue
+            pr, pj = p.prior_rows(thetas[i])
+            if len(pr):
+                wp = huber_weights(pr, p.huber)
+                cost[i] += robust_cost(pr, None if math.isinf(p.huber) else p.huber)
+                g[i] += pj.T @ (wp * pr)
+                h[i] += (pj * wp[:, None]).T @ pj
+        return cost, g, h, raw
+
+    def unpack_raw(self, raw, i, row=None):
+        """Log i's (kin, dyn, J_kin, J_dyn) numpy arrays (row ``row`` of ``raw``, default i), padding removed."""
+        size = _sizes(self.problems[i].data.arrays)
+        b, m, w = size["B"], size["m"], size["W"]
+        kin, dyn, jk, jd = raw
+        j = i if row is None else row
+        return (np.ascontiguousarray(kin[j, :b, :m]), np.ascontiguousarray(dyn[j, :w]),
+                np.ascontiguousarray(jk[j, :b, :m]), np.ascontiguousarray(jd[j, :w]))
+
+
+# ---------------------------------------------------------------------- batched Levenberg–Marquardt
+
+
+def _solve_steps(h, g, lam, free_idx):
+    """Damped Gauss–Newton steps of the solver for a group sharing free indices: (steps, singular mask)."""
+    hf = h[:, free_idx[:, None], free_idx[None, :]]
+    gf = g[:, free_idx]
+    diag = np.diagonal(hf, axis1=1, axis2=2)
+    d = np.maximum(diag, 1e-12 * np.maximum(np.max(diag, axis=1, keepdims=True), 1e-300))
+    a = hf + lam[:, None, None] * (d[:, :, None] * np.eye(len(free_idx))[None])
+    try:
+        return -np.linalg.solve(a, gf[..., None])[..., 0], np.zeros(len(h), bool)
+    except np.linalg.LinAlgError:
+        steps = np.zeros_like(gf)
+        singular = np.zeros(len(h), bool)
+        for j in range(len(h)):
+            try:
+                steps[j] = -np.linalg.solve(a[j], gf[j])
+            except np.linalg.LinAlgError:
+                singular[j] = True
+        return steps, singular
+
+
+def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_iterations=None):
+    """``solver.levenberg_marquardt`` for the active logs together: {i: (Solution, raw parts at θ)}.
+
+    Arguments:
+        active: indices of the logs to solve (the others are evaluated but do not move).
+        theta0: (K, P) start points; free: (K, P) bool, the entries each log moves.
+    """
+    probs = batch.problems
+    k = batch.k
+    lower = np.stack([p.lower for p in probs])
+    upper = np.stack([p.upper for p in probs])
+    free = np.asarray(free, bool) & np.stack([p.free for p in probs])
+    max_it = np.array([max_iterations or p.spec.method.max_iterations for p in probs])
+    tol = np.array([p.spec.method.tolerance for p in probs])
+    theta = np.clip(np.asarray(theta0, float), lower, upper)
+    running = np.zeros(k, bool)
+    running[list(active)] = True
+    batch.set_weights()
+    cost, g, h, raw = batch.evaluate(theta)
+    held = {i: raw for i in range(k)}  # which round's outputs hold each log's current point
+    out = {}
+    messages = [""] * k
+    converged = np.zeros(k, bool)
+    iteration = np.zeros(k, int)
+    for i in np.nonzero(running & ~free.any(axis=1))[0]:
+        out[i] = Solution(theta[i].copy(), float(cost[i]), 0, True, "nothing free")
+        running[i] = False
+    lam = np.full(k, 1e-4)
+    tries = np.zeros(k, int)
+    iteration[running] = 1
+    trial = theta.copy()
+    gradient = np.zeros(k)
+
+    def finish(i, message, ok):
+        messages[i], converged[i], running[i] = message, ok, False
+
+    def propose(idx):
+        """Steps for logs ``idx`` from (h, g, λ); singular systems raise λ tenfold (one try each)."""
+        idx = np.asarray(idx, int)
+        while len(idx):
+            groups: dict = {}
+            for i in idx:
+                groups.setdefault(free[i].tobytes(), []).append(i)
+            retry = []
+            for members in groups.values():
+                members = np.array(members)
+                fi = np.nonzero(free[members[0]])[0]
+                steps, singular = _solve_steps(h[members], g[members], lam[members], fi)
+                for j, i in enumerate(members):
+                    if singular[j]:
+                        lam[i] *= 10
+                        tries[i] += 1
+                        if tries[i] >= _MAX_TRIES:
+                            finish(i, "no step decreases the cost (at a minimum to working precision)", True)
+                        else:
+                            retry.append(i)
+                        continue
+                    t = theta[i].copy()
+                    t[fi] = np.clip(theta[i, fi] + steps[j], lower[i, fi], upper[i, fi])
+                    trial[i] = t
+            idx = np.array(retry, int)
+
+    def start_iteration(idx):
+        for i in idx:
+            fi = free[i]
+            gradient[i] = float(np.max(np.abs(g[i, fi]))) if fi.any() else 0.0
+        tries[idx] = 0
+        propose(idx)
+
+    start_iteration(np.nonzero(running)[0])
+    while running.any():
+        points = np.where(running[:, None], trial, theta)
+        cost_new, g_new, h_new, raw_new = batch.evaluate(points)
+        idx = np.nonzero(running)[0]
+        accepted = idx[np.isfinite(cost_new[idx]) & (cost_new[idx] <= cost[idx])]
+        rejected = np.setdiff1d(idx, accepted)
+        restart = []
+        for i in accepted:
+            decrease = cost[i] - cost_new[i]
+            moved = float(np.max(np.abs(trial[i] - theta[i])))
+            theta[i], cost[i], g[i], h[i] = trial[i], cost_new[i], g_new[i], h_new[i]
+            held[i] = raw_new
+            lam[i] = max(lam[i] / 5.0, 1e-12)
+            if decrease <= tol[i] * max(cost[i], 1e-300) and moved < 1e-6:
+                finish(i, "converged: cost and step stopped changing", True)
+            elif gradient[i] < 1e-12 * max(cost[i], 1.0):
+                finish(i, "converged: gradient vanished", True)
+            elif iteration[i] >= max_it[i]:
+                finish(i, "iteration limit reached", False)
+            else:
+                iteration[i] += 1
+                restart.append(i)
+        again = []
+        for i in rejected:
+            lam[i] *= 6.0
+            tries[i] += 1
+            if tries[i] >= _MAX_TRIES:
+                finish(i, "no step decreases the cost (at a minimum to working precision)", True)
+            else:
+                again.append(i)
+        start_iteration(np.array(restart, int))
+        propose(np.array(again, int))
+        if progress is not None and len(accepted):
+            moving = int(running.sum())
+            progress(f"{stage} ({moving}/{len(active)} logs moving)" if moving else stage,
+                     int(iteration[list(active)].max()), int(max_it.max()), float(np.sum(cost[list(active)])))
+    for i in active:
+        if i not in out:
+            out[i] = Solution(theta[i].copy(), float(cost[i]), int(iteration[i]), bool(converged[i]), messages[i])
+    # Each log's residuals at its solution, fetched from the round that evaluated it.
+    rounds: dict = {}
+    for i in active:
+        rounds.setdefault(id(held[i]), (held[i], []))[1].append(i)
+    for raw_round, members in rounds.values():
+        picked = _take(raw_round, members)
+        for j, i in enumerate(members):
+            probs[i].serve(out[i].theta, batch.unpack_raw(picked, i, j))
+    return {i: out[i] for i in active}
+
+
+def _take(raw, members):
+    """Host copies of the rows ``members`` of a round's raw outputs (one gather per array)."""
+    index = np.asarray(members, int)
+    if jax.process_count() > 1:  # pragma: no cover - several processes
+        return jax.tree.map(lambda a: a[index], sharding.gather(raw))
+    return jax.tree.map(lambda a: np.asarray(a[index]), raw)
+
+
+def _serve_at(batch: _Batch, thetas, idx):
+    """Evaluate logs ``idx`` at their θ and serve the residuals to their problems (current weights)."""
+    batch.set_weights()
+    _, _, _, raw = batch.evaluate(thetas)
+    idx = list(idx)
+    picked = _take(raw, idx)
+    for j, i in enumerate(idx):
+        batch.problems[i].serve(thetas[i], batch.unpack_raw(picked, i, j))
+
+
+# ---------------------------------------------------------------------------- the stages, batched
+
+
+def _set_use(problems, idx, kin, dyn):
+    for i in idx:
+        p = problems[i]
+        p.use = {"kin": kin if isinstance(kin, bool) else p.has_pose,
+                 "dyn": dyn if isinstance(dyn, bool) else p.has_torque}
+
+
+def _warm_start_batched(batch: _Batch, thetas, dyn_free, idx, timings):
+    """``fitting._warm_start_dynamic`` for logs ``idx`` together (4 Gauss–Newton steps each)."""
+    probs = batch.problems
+    masks = {i: dyn_free[i] & (probs[i].kinds == transforms.LOG) for i in idx}
+    todo = [i for i in idx if masks[i].any() and probs[i].has_torque]
+    if not todo:
+        return thetas
+    _set_use(probs, todo, False, True)
+    for _ in range(4):
+        _serve_at(batch, thetas, todo)
+        for i in todo:
+            p, mask = probs[i], masks[i]
+            r, j = p.evaluate(thetas[i])
+            value = np.exp(thetas[i][mask])
+            jn = j[:, mask] / value
+            step = np.linalg.lstsq(jn, -r, rcond=None)[0]
+            new = np.maximum(value + step, 1e-3 * value)
+            thetas[i][mask] = np.clip(np.log(new), p.lower[mask], p.upper[mask])
+    return thetas
+
+
+def _stages_batched(batch: _Batch, idx, progress, timings):
+    """``fitting._stages`` (no held parameters) for logs ``idx``: (θ (K, P), joint free (K, P))."""
+    probs = batch.problems
+    k = batch.k
+    thetas = np.stack([p.theta0.copy() for p in probs])
+    kin_free = np.zeros((k, thetas.shape[1]), bool)
+    dyn_free = np.zeros_like(kin_free)
+    for i in idx:
+        p = probs[i]
+        kin_free[i] = np.array([o in KINEMATIC for o in p.owner]) & p.free & p.has_pose
+        dyn_free[i] = np.array([o in DYNAMIC for o in p.owner]) & p.free & p.has_torque
+    t0 = time.perf_counter()
+    kin_idx = [i for i in idx if kin_free[i].any()]
+    if kin_idx:
+        _set_use(probs, kin_idx, True, False)
+        sols = _lm_batched(batch, kin_idx, thetas, kin_free, "kinematic", progress)
+        for i in kin_idx:
+            probs[i].estimate_noise(sols[i].theta, ("kin",))
+            thetas[i] = sols[i].theta
+    timings["kinematic"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dyn_idx = [i for i in idx if dyn_free[i].any()]
+    if dyn_idx:
+        thetas = _warm_start_batched(batch, thetas, dyn_free, dyn_idx, timings)
+        _set_use(probs, dyn_idx, False, True)
+        sols = _lm_batched(batch, dyn_idx, thetas, dyn_free, "dynamic", progress)
+        for i in dyn_idx:
+            probs[i].estimate_noise(sols[i].theta, ("dyn",))
+            thetas[i] = sols[i].theta
+    timings["dynamic"] = time.perf_counter() - t0
+    _set_use(probs, idx, None, None)
+    return thetas, kin_free | dyn_free
+
+
+def _joint_batched(batch: _Batch, idx, thetas, free, progress, timings):
+    """``fitting._joint`` for logs ``idx``: two solves, the noise re-estimated after each."""
+    probs = batch.problems
+    t0 = time.perf_counter()
+    _set_use(probs, idx, None, None)
+    first = _lm_batched(batch, idx, thetas, free, "joint", progress)
+    for i in idx:
+        probs[i].estimate_noise(first[i].theta)
+    start = thetas.copy()
+    for i in idx:
+        start[i] = first[i].theta
+    second = _lm_batched(batch, idx, start, free, "joint", progress)
+    for i in idx:
+        probs[i].estimate_noise(second[i].theta)
+        second[i].iterations += first[i].iterations
+    timings["joint"] = time.perf_counter() - t0
+    return second
+
+
+def _presolve_validation(batch: _Batch, idx, thetas, frees, progress, timings):
+    """The solve of ``fitting._validate`` (fit on the first part) for logs ``idx`` together.
+
+    Each problem gets the row weights ``_validate`` sets; the solutions are handed to
+    ``_validate`` through ``_FleetProblem.solve``, the weights restored.
+    """
+    probs = batch.problems
+    todo = [i for i in idx if probs[i].spec.method.validation_fraction > 0 and frees[i].any()]
+    if not todo:
+        return
+    saved = {}
+    for i in todo:
+        p = probs[i]
+        data = p.data
+        times = np.concatenate([data.kin_block_time, data.dyn_window_time])
+        t_lo, t_hi = float(np.min(times)), float(np.max(times))
+        split = t_lo + (1 - p.spec.method.validation_fraction) * (t_hi - t_lo)
+        saved[i] = (p.row_kin, p.row_dyn, p.use)
+        p.row_kin = (data.kin_block_time < split).astype(float)
+        p.row_dyn = (data.dyn_window_time < split).astype(float)
+    _set_use(probs, todo, None, None)
+    sols = _lm_batched(batch, todo, thetas, frees, "validation", progress)
+    for i in todo:
+        p = probs[i]
+        key = ("validation", np.asarray(thetas[i], float).tobytes(), np.asarray(frees[i] & p.free).tobytes())
+        p.presolved[key] = sols[i]
+        p.row_kin, p.row_dyn, p.use = saved[i]
+
+
+# ------------------------------------------------------------------------------- the result
+
+
+def _result(problem: _FleetProblem, theta, sol, joint_free, identifiable, unidentified_info, warnings,
+            robot_unpacked, timings, progress, validate: bool) -> FitResult:
+    """The tail of ``fitting._fit`` (covariance, estimates, statistics, validation, FitResult) for one log."""
+    spec = problem.spec
+    t0 = time.perf_counter()
+    free_final = joint_free & identifiable
+    idx = np.nonzero(free_final)[0]
+    if len(idx):
+        cov_theta, hf, label = _fitting._covariance(problem, theta, free_final)
+        scale = np.where(problem.kinds[idx] == transforms.IDENTITY, _fitting.OFFSET_SCALE, 1.0)
+        values, vectors, unexcited, condition, _ = _fitting.unexcited_directions(
+            hf, scale, spec.method.identifiable_threshold)
+        rank = int(np.sum(values > 1e-12 * max(float(values.max()), 1e-300)))
+    else:
+        cov_theta, label, condition, rank = np.zeros((0, 0)), "none (nothing identifiable)", math.inf, 0
+    timings["covariance"] = time.perf_counter() - t0
+
+    phys = problem.physical(theta)
+    deriv = np.array([float(transforms.physical_derivative(k, t)) for k, t in zip(problem.kinds, theta)])
+    cov = cov_theta * np.outer(deriv[idx], deriv[idx]) if len(idx) else cov_theta
+    se_full = np.full(len(theta), np.nan)
+    if len(idx):
+        se_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
+    corr = cov / np.outer(sd, sd) if len(idx) else cov
+    initial = problem.initial_values
+    phys = np.where(theta == problem.theta0, initial, phys)
+    units = {name: PARAMETERS[name][0] for name in PARAMETERS}
+    warnings = list(warnings)
+    params = []
+    for i, name in enumerate(problem.names):
+        free_i = bool(problem.free[i])
+        ident = bool(identifiable[i]) and (free_i is False or bool(joint_free[i]))
+        if free_i and not joint_free[i]:
+            what = "tracked pose" if problem.owner[i] in KINEMATIC else "wheel torques"
+            warnings.append(f"{name}: the log has no {what} to fit it; held at its initial value")
+        params.append(ParameterEstimate(
+            name=name, value=float(phys[i]), standard_error=float(se_full[i]) if free_final[i] else None,
+            initial=float(initial[i]), free=free_i, identifiable=ident, unit=units[problem.owner[i]]))
+
+    robot, offset = robot_unpacked
+    names = _fitting._stream_names(spec.method.dynamic)
+    stream_stats, series = _fitting._stream_stats(problem, theta, names)
+    t0 = time.perf_counter()
+    validation = None
+    if validate and spec.method.validation_fraction > 0 and len(idx):
+        validation = _fitting._validate(problem, theta, free_final, spec.method.validation_fraction, names, None)
+    timings["validation"] = timings.get("validation", 0.0) + time.perf_counter() - t0
+    series.update(_fitting._plot_series(problem, robot, offset))
+    method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
+              f"odometry blocks ({spec.method.kinematic_window} s), Levenberg–Marquardt, "
+              f"{'Huber' if spec.method.loss == 'huber' else 'least squares'}")
+    message = sol.message + "".join(f"; {note}" for note in problem.data.notes)
+    return FitResult(
+        parameters=tuple(params), robot=robot, free_names=tuple(problem.names[i] for i in idx),
+        covariance=cov, correlation=corr, covariance_method=label, residuals=stream_stats,
+        identifiability=Identifiability(rank=rank, n_free=int(joint_free.sum()), condition_number=float(condition),
+                                        unidentified=tuple(unidentified_info), warnings=tuple(warnings)),
+        converged=bool(sol.converged), iterations=int(sol.iterations), cost=float(sol.cost), message=message,
+        method=method, validation=validation, timings=dict(timings), series=series)
+
+
+@functools.lru_cache(maxsize=16)
+def _robots_fn(layout: Layout):
+    return jax.jit(jax.vmap(lambda theta, geometry: unpack(theta, layout, geometry)))
+
+
+def _robots(batch: _Batch, thetas, idx):
+    """The fitted robots and time offsets of logs ``idx`` (one jitted unpack for all)."""
+    geometry = jax.tree.map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]),
+                            *[batch.problems[i].data.arrays["geometry"] for i in idx])
+    robots, offsets = _robots_fn(batch.layout)(jnp.asarray(thetas[idx]), geometry)
+    robots = jax.tree.map(np.asarray, robots)
+    offsets = np.asarray(offsets)
+    return {i: (jax.tree.map(lambda a: np.asarray(a[j]), robots), float(offsets[j])) for j, i in enumerate(idx)}
+
+
+def _fit_group(batch: _Batch, idx, progress, timings, info) -> dict:
+    """The batched common path of ``fitting._fit`` for logs ``idx`` of one batch: {i: FitResult}; the
+    logs that leave it are not in the result."""
+    probs = batch.problems
+    thetas, joint_free = _stages_batched(batch, idx, progress, timings)
+    stage_robots = _robots(batch, thetas, idx)
+    yaw = {i: _yaw_rate(probs[i], stage_robots[i][0]) for i in idx}
+    identifiable = {i: np.ones(thetas.shape[1], bool) for i in idx}
+    alive = []
+    for i in idx:
+        bad, _, _ = _fitting._unidentified(probs[i], thetas[i], joint_free[i], probs[i].spec.method.identifiable_threshold, yaw[i])
+        if bad.any():
+            info.reasons[i] = "a parameter the data do not identify (held and refitted)"
+        else:
+            alive.append(i)
+    if not alive:
+        return {}
+    sols = _joint_batched(batch, alive, thetas, joint_free, progress, timings)
+    for i in alive:
+        thetas[i] = sols[i].theta
+    done = []
+    for i in alive:
+        bad, _, _ = _fitting._unidentified(probs[i], thetas[i], joint_free[i], probs[i].spec.method.identifiable_threshold, yaw[i])
+        if bad.any():
+            info.reasons[i] = "a parameter the data do not identify after the joint fit (held and refitted)"
+        else:
+            done.append(i)
+    if progress is not None:
+        progress("covariance", 0, None, float(sum(sols[i].cost for i in done)))
+    t0 = time.perf_counter()
+    # _covariance and _stream_stats read the residuals at the joint optimum (served by the joint
+    # solve); _validate those at its own optimum: the validation solve serves them, kept beside.
+    joint_served = {i: probs[i].served for i in done}
+    _presolve_validation(batch, done, thetas, joint_free, progress, timings)
+    for i in done:
+        probs[i].served = {**joint_served[i], **probs[i].served}
+    timings["validation"] = time.perf_counter() - t0
+    final_robots = _robots(batch, thetas, done) if done else {}
+    results = {}
+    for i in done:
+        results[i] = _result(probs[i], thetas[i], sols[i], joint_free[i], identifiable[i], [], [], final_robots[i],
+                             timings, progress, validate=True)
+    return results
+
+
+# ------------------------------------------------------------------------------- entry point
+
+
+def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None, devices=None,
+             info: FleetInfo | None = None) -> list[FitResult]:
+    """Identify the parameters of many logs at once; each result is what ``fit(log, spec)`` returns.
+
+    Arguments:
+        logs: K ``omnijax.logs.Log`` (any lengths and rates; logs of one robot layout are
+            batched together, padded to the longest).
+        spec_or_specs: one :class:`~omnijax.identify.FitSpec` for every log, or a sequence of K.
+        progress: optional progress(stage, step, total, cost), called from the host between
+            batched solver iterations (stage names as ``fit``'s, with the count of logs still
+            moving; cost summed over the batch), then once per log fitted alone.
+        devices: the devices to shard the log axis over (default ``jax.devices()``).
+        info: an optional :class:`FleetInfo` to fill with how the fit went.
+
+    Returns:
+        K :class:`~omnijax.identify.FitResult`, in the order of ``logs``. ``timings`` of a
+        batched result are the whole batch's stage times (``"batch_size"`` says how many logs
+        shared them).
+
+    Raises:
+        InputError: ``spec_or_specs`` does not match ``logs``, or a log cannot be fitted (named
+            by its index and source); raised before any fitting.
+    """
+    logs = list(logs)
+    if not logs:
+        raise InputError("logs: expected at least one log, got none")
+    if isinstance(spec_or_specs, FitSpec):
+        specs = [spec_or_specs] * len(logs)
+    else:
+        specs = list(spec_or_specs)
+        if len(specs) != len(logs):
+            raise InputError(f"spec_or_specs: expected one FitSpec or {len(logs)} (one per log), got {len(specs)}")
+        for j, s in enumerate(specs):
+            if not isinstance(s, FitSpec):
+                raise InputError(f"spec_or_specs[{j}]: expected a FitSpec, got {type(s).__name__}")
+    info = FleetInfo() if info is None else info
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise InputError("devices: expected at least one device, got none")
+    info.devices = len(devices)
+    with jax.enable_x64(True):
+        return _fit_many(logs, specs, progress, devices, info)
+
+
+def _fit_many(logs, specs, progress, devices, info: FleetInfo):
+    timings: dict = {}
+    t_start = time.perf_counter()
+    t0 = time.perf_counter()
+    problems = [_build_problem(i, log, spec) for i, (log, spec) in enumerate(zip(logs, specs))]
+    timings["prepare"] = time.perf_counter() - t0
+    groups: dict = {}
+    single = []
+    for i, p in enumerate(problems):
+        if not (p.has_pose and p.has_torque):
+            info.reasons[i] = "no usable pose track or no wheel torques"
+            single.append(i)
+            continue
+        groups.setdefault(p.layout, []).append(i)
+    results: list = [None] * len(logs)
+    for members in groups.values():
+        t0 = time.perf_counter()
+        batch = _Batch([problems[i] for i in members], devices, info)
+        batch.set_weights()
+        batch.evaluate(np.stack([p.theta0 for p in batch.problems]))  # compiles (once per shape)
+        group_timings = {"prepare": timings["prepare"], "compile": time.perf_counter() - t0}
+        fitted = _fit_group(batch, list(range(batch.k)), progress, group_timings, info)
+        group_timings["total"] = time.perf_counter() - t_start
+        for j, i in enumerate(members):
+            if j in fitted:
+                r = fitted[j]
+                times = dict(group_timings)
+                times["batch_size"] = float(len(members))
+                results[i] = dataclasses.replace(r, timings=times)
+                info.batched.append(i)
+                info.unserved += problems[i].unserved
+            else:
+                info.reasons[i] = info.reasons.pop(j, "left the batched path")
+                single.append(i)
+        timings.update(group_timings)
+    for i in sorted(single):
+        results[i] = _fitting.fit(logs[i], specs[i], progress=progress)
+        info.single.append(i)
+    timings["total"] = time.perf_counter() - t_start
+    info.timings = timings
+    return results
