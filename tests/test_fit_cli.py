@@ -442,7 +442,9 @@ def test_progress_ticks_through_a_silent_stage_on_a_tty(monkeypatch):
     stream = _Terminal()
     progress = fit_command.Progress(stream)
     progress.stage("compiling")
-    time.sleep(2.5 * fit_command.TICK_S)
+    deadline = time.monotonic() + 5.0  # generous: a loaded CI machine may schedule the ticker late
+    while stream.getvalue().count("compiling") < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
     progress.abort()
     text = stream.getvalue()
     assert text.count("compiling") >= 3  # the first draw and at least two ticks
