@@ -114,7 +114,7 @@ def test_covariance_sanity(short):
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), [p.standard_error for p in free], rtol=1e-12)
     np.testing.assert_allclose(np.diag(result.correlation), 1.0, rtol=1e-12)
     assert np.all(np.abs(result.correlation) <= 1 + 1e-12)
-    assert result.covariance_method.startswith("sandwich, Newey–West")
+    assert result.covariance_method.startswith("sandwich (leave-one-block-out scores), Newey–West")
     assert result.identifiability.rank == len(free)
 
 

@@ -75,7 +75,7 @@ def test_minimal_spec_defaults(tmp_path):
         ("[method]\nmax_iterations = 'ten'\n", "[method] max_iterations: expected an integer >= 1, got 'ten'"),
         ("[method]\nmax_iteration = 10\n", "[method] max_iteration: unknown key"),
         ("[method]\ndynamic = 'magic'\n", "[method] dynamic: expected one of 'impulse', 'savgol'"),
-        ("[method]\nkinematic_window = -1.0\n", "[method] kinematic_window: expected a number >= 0.02"),
+        ("[method]\nkinematic_window = 0.001\n", "[method] kinematic_window: expected 0 (the whole log) or a number >= 0.02"),
         ("[noise]\ntorque = 'guess'\n", "[noise] torque: expected one of 'estimate'"),
         ("[noise]\ntorque = -0.1\n", "[noise] torque: expected a number > 0"),
         ("[parameters.mass]\nfree = 'yes'\n", "[parameters.mass] free: expected true or false"),

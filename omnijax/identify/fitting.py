@@ -286,29 +286,76 @@ def _warm_start_dynamic(problem: Problem, theta, free):
     return theta
 
 
-def _scores(problem: Problem, theta):
+def _scores(problem: Problem, theta, with_blocks=False):
     """Time-ordered per-block scores of each stream (K, P) and the information (P, P)."""
     kin, dyn, jk, jd = problem.whitened(theta)
     huber = problem.spec.method.huber_threshold if problem.spec.method.loss == "huber" else None
     p = len(theta)
     wk = np.ones_like(kin) if huber is None else huber_weights(kin, huber)
     wd = np.ones_like(dyn) if huber is None else huber_weights(dyn, huber)
-    s_kin = np.einsum("bjc,bjcp->bp", kin * wk, jk)
+    # Kinematic scores per chunk of ``covariance_block`` seconds of pose samples (a nuisance block
+    # may be longer: its samples' noise is independent, so its chunks' scores are too).
+    chunk = _chunk_index(problem)
+    per_sample = np.einsum("bjc,bjcp->bjp", kin * wk, jk).reshape(-1, p)
+    s_kin_all = np.zeros((chunk.max() + 1 if chunk.size else 0, p))
+    np.add.at(s_kin_all, chunk, per_sample)
     s_dyn = np.einsum("wc,wcp->wp", dyn * wd, jd)
     h = np.einsum("bjcp,bjc,bjcq->pq", jk, wk, jk) + np.einsum("wcp,wc,wcq->pq", jd, wd, jd)
     pr, pj = problem.prior_rows(theta)
     h_prior = pj.T @ pj if len(pr) else np.zeros((p, p))
-    keep_k = problem.data.arrays["kin_mask"].sum(axis=1) * problem.row_kin > 0
+    weight = (problem.data.arrays["kin_mask"] * problem.row_kin[:, None]).reshape(-1)
+    used = np.zeros(len(s_kin_all))
+    np.add.at(used, chunk, weight)
+    keep_k = used > 0
+    s_kin = s_kin_all
     keep_d = problem.data.arrays["dyn_mask"] * problem.row_dyn > 0
-    return [s_kin[keep_k], s_dyn[keep_d]], h, h_prior
+    if not with_blocks:
+        return [s_kin[keep_k], s_dyn[keep_d]], h, h_prior
+    a_all = np.einsum("bjcp,bjc,bjcq->bjpq", jk, wk, jk).reshape(-1, p, p)
+    a_kin = np.zeros((len(s_kin_all), p, p))
+    np.add.at(a_kin, chunk, a_all)
+    a_kin = a_kin[keep_k]
+    a_dyn = np.einsum("wcp,wc,wcq->wpq", jd[keep_d], wd[keep_d], jd[keep_d])
+    return [s_kin[keep_k], s_dyn[keep_d]], h, h_prior, [a_kin, a_dyn]
+
+
+def _chunk_index(problem: Problem) -> np.ndarray:
+    """(B·m,) the covariance chunk of every kinematic sample, in time order."""
+    times = problem.data.arrays["kin_time"].reshape(-1)
+    if not times.size:
+        return np.zeros(0, int)
+    length = problem.spec.method.covariance_block
+    block = np.repeat(np.arange(problem.data.arrays["kin_time"].shape[0]), problem.data.arrays["kin_time"].shape[1])
+    # A chunk never spans two nuisance blocks.
+    start = problem.data.arrays["kin_time"][:, 0][block]
+    within = np.floor((times - start) / length).astype(int)
+    key = block * (within.max() + 1) + within
+    _, index = np.unique(key, return_inverse=True)
+    return index
+
+
+def _leverage_adjusted(scores, blocks, h_inv):
+    """Scores (K, F) of each block as if it had been left out of the fit: (I − A_b H⁻¹)⁻¹ s_b.
+
+    At the optimum the scores sum to zero, so their spread understates the noise by the share
+    of the information each block carries (a few long kinematic blocks carry much of r's):
+    this is the cluster jackknife (CR3) correction of the sandwich's meat.
+    """
+    if not len(scores):
+        return scores
+    eye = np.eye(scores.shape[1])
+    return np.linalg.solve(eye[None] - blocks @ h_inv[None], scores[..., None])[..., 0]
 
 
 def _covariance(problem: Problem, theta, free):
     method = problem.spec.method
-    streams, h, h_prior = _scores(problem, theta)
+    streams, h, h_prior, blocks = _scores(problem, theta, with_blocks=True)
     idx = np.nonzero(free)[0]
     hf = (h + h_prior)[np.ix_(idx, idx)]
+    h_inv = np.linalg.pinv(hf)
     streams_f = [s[:, idx] for s in streams]
+    if method.covariance != "gauss_newton":
+        streams_f = [_leverage_adjusted(s, b[:, idx][:, :, idx], h_inv) for s, b in zip(streams_f, blocks)]
     if method.covariance == "gauss_newton":
         cov = np.linalg.pinv(hf)
         label = "Gauss–Newton (JᵀJ)⁻¹ with estimated noise"
@@ -318,10 +365,15 @@ def _covariance(problem: Problem, theta, free):
         cov = cov + np.linalg.pinv(hf) @ h_prior[np.ix_(idx, idx)] @ np.linalg.pinv(hf)
         label = f"moving-block bootstrap of the scores, block {2 * block + 1}, {method.bootstrap_samples} samples"
     else:
-        lags = [method.hac_lag if method.hac_lag is not None else auto_lag(len(s)) for s in streams_f]
+        # Kinematic chunks (covariance_block s each) are independent when the pose noise is
+        # white, and correlated only at their edges when it is filtered: lag 0. Adding lags to
+        # few chunks whose scores sum to ~0 biases the meat low (by ~2L/K; measured 10 % on
+        # 15 chunks). The dynamic windows overlap: Newey–West's automatic lag.
+        lags = [method.hac_lag if method.hac_lag is not None else 0,
+                method.hac_lag if method.hac_lag is not None else auto_lag(len(streams_f[1]))]
         cov = sandwich(hf, streams_f, lags, h_prior[np.ix_(idx, idx)])
         names = ("kinematic", "dynamic")
-        label = "sandwich, Newey–West lag " + ", ".join(
+        label = "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(
             f"{lag} ({name})" for lag, name, s in zip(lags, names, streams_f) if len(s))
     return cov, hf, label
 
@@ -682,34 +734,57 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
         method=method, validation=validation, timings=timings, series=series)
 
 
+def _set_kinematic_masks(problem: Problem, mask, out):
+    """Swap the kinematic masks (host and device): ``mask`` fits the nuisances, ``out`` counts."""
+    problem.data.arrays["kin_mask"], problem.data.arrays["kin_out"] = mask, out
+    problem.device["kin_mask"] = jnp.asarray(mask, jnp.float64)
+    problem.device["kin_out"] = jnp.asarray(out, jnp.float64)
+    problem._cache = None
+
+
 def _validate(problem: Problem, theta, free, fraction, names, progress):
+    """Fit the first (1 − fraction) of the log, predict the rest: RMS next to the noise floor.
+
+    Kinematic blocks that straddle the split keep their start pose fitted on the first part
+    only, so the held-out samples are dead-reckoned forward from it (a prediction, not a refit).
+    """
     data = problem.data
-    times = np.concatenate([data.kin_block_time, data.dyn_window_time])
+    kin_t = data.arrays["kin_time"]
+    times = np.concatenate([kin_t.reshape(-1), data.dyn_window_time])
     t_lo, t_hi = float(np.min(times)), float(np.max(times))
     split = t_lo + (1 - fraction) * (t_hi - t_lo)
-    saved = (problem.row_kin.copy(), problem.row_dyn.copy(), problem.sigma_xy, problem.sigma_phi, problem.dyn_cov.copy())
-    problem.row_kin = (data.kin_block_time < split).astype(float)
-    problem.row_dyn = (data.dyn_window_time < split).astype(float)
-    problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
-    sol = problem.solve(theta, free, "validation", progress)
-    problem.estimate_noise(sol.theta)
-    kin, dyn, _, _ = problem.raw(sol.theta)
-    streams = {}
-    if problem.has_pose:
-        hold = (data.kin_block_time >= split)[:, None] & (data.arrays["kin_mask"] > 0)
-        dof = math.sqrt(max(data.kin_dof, 1e-12))
-        if hold.any():
-            streams["pose_position"] = {"rms": float(np.sqrt(np.mean(kin[..., :2][hold] ** 2))),
-                                        "noise_floor": float(problem.sigma_xy * dof), "unit": "m"}
-            streams["pose_heading"] = {"rms": float(np.sqrt(np.mean(kin[..., 2][hold] ** 2))),
-                                       "noise_floor": float(problem.sigma_phi * dof), "unit": "rad"}
-    if problem.has_torque:
-        hold = (data.dyn_window_time >= split) & (data.arrays["dyn_mask"] > 0)
-        (fname, funit), (mname, munit) = names
-        if hold.any():
-            streams[fname] = {"rms": float(np.sqrt(np.mean(dyn[hold][:, :2] ** 2))),
-                              "noise_floor": float(np.sqrt(np.mean(np.diag(problem.dyn_cov)[:2]))), "unit": funit}
-            streams[mname] = {"rms": float(np.sqrt(np.mean(dyn[hold][:, 2] ** 2))),
-                              "noise_floor": float(np.sqrt(problem.dyn_cov[2, 2])), "unit": munit}
-    problem.row_kin, problem.row_dyn, problem.sigma_xy, problem.sigma_phi, problem.dyn_cov = saved
+    saved = (problem.row_kin.copy(), problem.row_dyn.copy(), problem.sigma_xy, problem.sigma_phi,
+             problem.dyn_cov.copy(), data.arrays["kin_mask"], data.arrays["kin_out"])
+    mask = data.arrays["kin_mask"]
+    early = mask * (kin_t < split)
+    late = mask * (kin_t >= split)
+    try:
+        _set_kinematic_masks(problem, early, early)
+        problem.row_dyn = (data.dyn_window_time < split).astype(float)
+        problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
+        sol = problem.solve(theta, free, "validation", progress)
+        problem.estimate_noise(sol.theta)
+        _set_kinematic_masks(problem, early, late)
+        kin, dyn, _, _ = problem.raw(sol.theta)
+        streams = {}
+        if problem.has_pose:
+            hold = late > 0
+            if hold.any():
+                # Predicted samples carry their own noise and that of the fitted start pose.
+                streams["pose_position"] = {"rms": float(np.sqrt(np.mean(kin[..., :2][hold] ** 2))),
+                                            "noise_floor": float(problem.sigma_xy), "unit": "m"}
+                streams["pose_heading"] = {"rms": float(np.sqrt(np.mean(kin[..., 2][hold] ** 2))),
+                                           "noise_floor": float(problem.sigma_phi), "unit": "rad"}
+        if problem.has_torque:
+            hold = (data.dyn_window_time >= split) & (data.arrays["dyn_mask"] > 0)
+            (fname, funit), (mname, munit) = names
+            if hold.any():
+                streams[fname] = {"rms": float(np.sqrt(np.mean(dyn[hold][:, :2] ** 2))),
+                                  "noise_floor": float(np.sqrt(np.mean(np.diag(problem.dyn_cov)[:2]))), "unit": funit}
+                streams[mname] = {"rms": float(np.sqrt(np.mean(dyn[hold][:, 2] ** 2))),
+                                  "noise_floor": float(np.sqrt(problem.dyn_cov[2, 2])), "unit": munit}
+    finally:
+        (problem.row_kin, problem.row_dyn, problem.sigma_xy, problem.sigma_phi, problem.dyn_cov,
+         mask_saved, out_saved) = saved
+        _set_kinematic_masks(problem, mask_saved, out_saved)
     return {"fit_span_s": [t_lo, split], "predict_span_s": [split, t_hi], "streams": streams}

@@ -2,7 +2,7 @@
 (wrench balance in weak/impulse form), prepared on the host once and evaluated in one jitted pass.
 
 **Kinematic stream (pins r_i and the clock offset).** The pose samples are cut into consecutive
-blocks of ``kinematic_window`` seconds. Inside a block the body path is dead-reckoned from the
+blocks of ``kinematic_window`` seconds (0, the default: one block, the whole log). Inside a block the body path is dead-reckoned from the
 wheel angles (resampled onto the pose clock with the time offset δ = joint clock minus pose
 clock, as ``omnijax.signals.resample`` and ``omnijax.synthetic`` define it; differentiable in δ): the
 body-frame increments ``K⁺(r) Δθ`` integrated along exact arcs give the path P_j in the frame of
@@ -176,7 +176,8 @@ def residuals(theta, data: dict, layout: Layout):
         cx = jnp.sum(w * ex, axis=1) / count
         cy = jnp.sum(w * ey, axis=1) / count
         kin = jnp.stack([ex - cx[:, None], ey - cy[:, None], q[..., 2] - path[..., 2] - phi0[:, None]], axis=-1)
-        kin = kin * w[..., None]
+        # kin_out: the samples whose residuals count (kin_mask, but for a validation's held-out part).
+        kin = kin * data["kin_out"][..., None]
     else:
         kin = jnp.zeros((0, m, 3), theta.dtype)
 
@@ -232,7 +233,8 @@ class Data:
 def _kinematic_blocks(pose_time, pose, wheel_time, window, offset_guess, max_gap):
     n = len(pose_time)
     dt = float(np.median(np.diff(pose_time)))
-    m = max(3, int(round(window / dt)))
+    # window 0: one block, the whole log (its start pose the only nuisance).
+    m = n if window <= 0 else max(3, int(round(window / dt)))
     m = min(m, n)
     n_blocks = n // m
     t = pose_time[: n_blocks * m].reshape(n_blocks, m)
@@ -373,7 +375,7 @@ def prepare(log, robot: Robot, method, torque_scale, offset_guess: float = 0.0) 
                    dyn_dspeed=np.zeros((0, n)), dyn_second=np.zeros((0, n, n)), dyn_mask=np.zeros(0))
         dyn_time, psi2 = np.zeros(0), np.zeros(0)
     arrays = dict(geometry=geometry, wheel_time=wheel_time, wheel_angle=wheel_angle,
-                  kin_time=kin_t, kin_pose=kin_q, kin_mask=kin_mask, **dyn)
+                  kin_time=kin_t, kin_pose=kin_q, kin_mask=kin_mask, kin_out=kin_mask.copy(), **dyn)
     counts = kin_mask.sum(axis=1)
     used = counts > 0
     kin_dof = float(np.sum(counts[used] - 1)) / max(float(np.sum(counts[used])), 1.0)

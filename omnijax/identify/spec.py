@@ -94,7 +94,8 @@ class MethodSpec:
     """Options of the estimator (see ``fitting/README.md`` for each one's effect)."""
 
     dynamic: str = "impulse"
-    kinematic_window: float = 2.0
+    kinematic_window: float = 0.0
+    covariance_block: float = 2.0
     dynamic_window: float = 0.3
     loss: str = "squared"
     huber_threshold: float = 3.0
@@ -364,7 +365,12 @@ def _method(where, table: dict) -> MethodSpec:
         kw["loss"] = _choice(where, t, "loss", table["loss"], LOSSES)
     if "covariance" in table:
         kw["covariance"] = _choice(where, t, "covariance", table["covariance"], COVARIANCE_METHODS)
-    for key, low, high in (("kinematic_window", 0.02, 600.0), ("dynamic_window", 0.02, 60.0),
+    if "kinematic_window" in table:
+        value = float(_number(where, t, "kinematic_window", table["kinematic_window"], nonnegative=True))
+        if 0 < value < 0.02:
+            raise where.error(t, "kinematic_window", "0 (the whole log) or a number >= 0.02", table["kinematic_window"])
+        kw["kinematic_window"] = value
+    for key, low, high in (("covariance_block", 0.05, 600.0), ("dynamic_window", 0.02, 60.0),
                            ("huber_threshold", 0.5, 100.0), ("offset_search", 0.0, 5.0),
                            ("identifiable_threshold", 1e-6, 10.0)):
         if key in table:
