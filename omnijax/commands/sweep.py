@@ -88,17 +88,19 @@ def plot(path: Path, layouts, result, metric: str, swept: list[str]) -> None:
         raw = [layout.get(key) for layout in layouts]
         categorical = any(isinstance(v, str) or v is None for v in raw)
         if categorical:
-            names = list(dict.fromkeys(str(v) for v in raw))
-            x = np.array([names.index(str(v)) for v in raw], dtype=float)
+            label = lambda v: "n/a" if v is None else str(v)  # None: the builder takes no such key
+            names = list(dict.fromkeys(label(v) for v in raw))
+            x = np.array([names.index(label(v)) for v in raw], dtype=float)
             axis.set_xticks(range(len(names)), names)
         else:
             x = np.asarray(raw, dtype=float)
         axis.scatter(x[ok], values[ok], s=12, label="meets limits", color="tab:blue")
         axis.scatter(x[~ok], values[~ok], s=12, marker="x", label="misses limits", color="tab:gray")
         levels = np.unique(x)
-        best = [np.min(values[x == level]) if METRICS[metric][1] == "min" else np.max(values[x == level])
-                for level in levels]
-        axis.plot(levels, best, color="tab:red", label="best at this value")
+        pick = np.min if METRICS[metric][1] == "min" else np.max
+        # The best layout within the limits at each value (none there: a gap in the line).
+        best = [pick(values[(x == level) & ok]) if np.any((x == level) & ok) else np.nan for level in levels]
+        axis.plot(levels, best, color="tab:red", marker=".", label="best within limits")
         axis.set_xlabel(key)
         axis.set_ylabel(f"{metric} [{METRICS[metric][0]}]")
         axis.grid(alpha=0.3)
