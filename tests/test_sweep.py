@@ -241,3 +241,14 @@ def test_from_poses_is_exact_on_quadratics():
     np.testing.assert_allclose(traj.accel[0], np.broadcast_to(2 * coeff[:, 2], (20, 3)), atol=1e-6)
     with pytest.raises(InputError, match="poses"):
         from_poses(np.zeros((3, 3)), DT)
+
+
+def test_cpu_compiler_options_do_not_change_results(trajectories, limits):
+    from omnijax.sweep import core, trajectory_features
+
+    padded, mask = pad_robots(_robots())
+    args = (padded, mask, trajectory_features(trajectories), limits.max_wheel_speed, limits.max_torque)
+    classic = core.chunk_kernel(platform="cpu")(*args)  # CPU_COMPILER_OPTIONS
+    default = core.chunk_kernel(platform="other")(*args)  # XLA's default emitters
+    for name in classic:
+        np.testing.assert_allclose(classic[name], default[name], rtol=RTOL, err_msg=name)
