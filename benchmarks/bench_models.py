@@ -8,6 +8,16 @@ Measures, in one run on this machine, for 4096 trajectories × 1000 samples in f
   * the time of ``jax.grad`` of Σ T² with respect to every robot parameter, over the forward pass.
 Targets (issue 2): ≥ 10× numpy, ≥ 40 % of the roofline, gradient ≤ 4× forward.
 
+Two settings change the figures on a CPU and are measured side by side:
+  * XLA:CPU's fusion emitters (``compiler_options={"xla_cpu_use_fusion_emitters": False}`` on
+    the one jitted call selects the classic emitters, which vectorise these loops better);
+  * glibc's allocator: outputs above 32 MB are mmap'ed and returned to the OS on free, so every
+    call page-faults its output afresh (measured here: a jitted ``x + 1`` on 192 MB ran at
+    4 GB/s against numpy's 25 GB/s ``copyto``). A long-running estimator reuses its buffers;
+    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=<large>`` makes a process do so. The script
+    runs itself again in a child process with that environment (``--allocator reuse``) and
+    reports both.
+
 Usage: python benchmarks/bench_models.py [--trajectories 4096] [--samples 1000] [--repeats 5]
 Writes benchmarks/results/bench_models.json and prints it.
 """
@@ -18,6 +28,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -28,6 +40,8 @@ import numpy as np
 import omnijax as oj
 
 GRAVITY = 9.80665
+REUSE_ENVIRONMENT = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 40)}
+COMPILER_OPTIONS = {"default": None, "classic_emitters": {"xla_cpu_use_fusion_emitters": False}}
 
 
 def best_time(function, repeats: int) -> float:
@@ -103,7 +117,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--wheels", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_models.json"))
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_models.json"),
+                        help="where to write the JSON ('-': print it only)")
+    parser.add_argument("--allocator", choices=["both", "default", "reuse"], default="both",
+                        help="both: this process, then a child with REUSE_ENVIRONMENT")
     args = parser.parse_args(argv)
 
     robot = oj.omni(args.wheels, 0.05, 0.2, 12.0, rolling_friction=1e-3, wheel_inertia=2e-4,
@@ -123,19 +140,21 @@ def main(argv=None) -> dict:
         "wheel_torques": (oj.wheel_torques, (pose, rate, accel), torques_np, (pose_np, rate_np, accel_np), 9 + n),
     }
     for name, (function, inputs, reference, reference_inputs, floats_per_sample) in cases.items():
-        start = time.perf_counter()
-        compiled = jax.jit(function).lower(robot, *inputs).compile()
-        compile_s = time.perf_counter() - start
-        run_s = best_time(lambda: compiled(robot, *inputs).block_until_ready(), args.repeats)
         numpy_s = best_time(lambda: reference(*reference_inputs), max(1, args.repeats // 2))
-        error = float(np.max(np.abs(np.asarray(compiled(robot, *inputs)) - reference(*reference_inputs))))
+        expected = reference(*reference_inputs)
         roofline = bandwidth["bytes_per_s"] / (4 * floats_per_sample)
-        results[name] = {
-            "compile_s": compile_s, "run_s": run_s, "samples_per_s": samples / run_s,
-            "numpy_samples_per_s": samples / numpy_s, "speedup_vs_numpy": numpy_s / run_s,
-            "bytes_per_sample": 4 * floats_per_sample, "roofline_samples_per_s": roofline,
-            "fraction_of_roofline": samples / run_s / roofline, "max_abs_difference_vs_numpy": error,
-        }
+        for option_name, options in COMPILER_OPTIONS.items():
+            start = time.perf_counter()
+            compiled = jax.jit(function).lower(robot, *inputs).compile(compiler_options=options)
+            compile_s = time.perf_counter() - start
+            run_s = best_time(lambda: compiled(robot, *inputs).block_until_ready(), args.repeats)
+            error = float(np.max(np.abs(np.asarray(compiled(robot, *inputs)) - expected)))
+            results[f"{name}/{option_name}"] = {
+                "compile_s": compile_s, "run_s": run_s, "samples_per_s": samples / run_s,
+                "numpy_samples_per_s": samples / numpy_s, "speedup_vs_numpy": numpy_s / run_s,
+                "bytes_per_sample": 4 * floats_per_sample, "roofline_samples_per_s": roofline,
+                "fraction_of_roofline": samples / run_s / roofline, "max_abs_difference_vs_numpy": error,
+            }
 
     def loss(robot_):
         return jnp.sum(oj.wheel_torques(robot_, pose, rate, accel) ** 2)
@@ -146,24 +165,35 @@ def main(argv=None) -> dict:
     gradient_s = best_time(lambda: jax.block_until_ready(gradient(robot)), args.repeats)
     results["grad_sum_of_squares"] = {"forward_s": forward_s, "gradient_s": gradient_s,
                                       "gradient_over_forward": gradient_s / forward_s}
-    speeds, torques = results["wheel_speeds_world"], results["wheel_torques"]
+    best = {name: max((results[f"{name}/{o}"] for o in COMPILER_OPTIONS), key=lambda r: r["samples_per_s"])
+            for name in cases}
     report = {
         "benchmark": "bench_models",
+        "allocator": args.allocator,
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__,
+                    "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "jax": jax.__version__,
                     "devices": [str(d) for d in jax.devices()]},
         "config": {"trajectories": args.trajectories, "samples": args.samples, "wheels": n,
                    "dtype": "float32", "repeats": args.repeats},
         "copy_bandwidth": bandwidth,
         "results": results,
-        "targets": {
-            "speedup_vs_numpy>=10": {"wheel_speeds_world": speeds["speedup_vs_numpy"] >= 10,
-                                     "wheel_torques": torques["speedup_vs_numpy"] >= 10},
-            "fraction_of_roofline>=0.4": {"wheel_speeds_world": speeds["fraction_of_roofline"] >= 0.4,
-                                          "wheel_torques": torques["fraction_of_roofline"] >= 0.4},
+        "targets (best compiler option)": {
+            "speedup_vs_numpy>=10": {name: best[name]["speedup_vs_numpy"] >= 10 for name in cases},
+            "fraction_of_roofline>=0.4": {name: best[name]["fraction_of_roofline"] >= 0.4 for name in cases},
             "gradient_over_forward<=4": results["grad_sum_of_squares"]["gradient_over_forward"] <= 4,
         },
     }
+    if args.allocator == "both":
+        child = subprocess.run(
+            [sys.executable, __file__, "--allocator", "reuse", "--out", "-", "--trajectories",
+             str(args.trajectories), "--samples", str(args.samples), "--wheels", str(n),
+             "--repeats", str(args.repeats)],
+            env={**os.environ, **REUSE_ENVIRONMENT}, capture_output=True, text=True, check=True)
+        report = {"default_allocator": report, "reusing_allocator": json.loads(child.stdout),
+                  "reusing_environment": REUSE_ENVIRONMENT}
+    if args.out == "-":
+        print(json.dumps(report))
+        return report
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2))
