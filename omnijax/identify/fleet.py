@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import math
 import time
 from typing import Callable, Sequence
@@ -58,8 +59,8 @@ from omnijax import sharding
 from omnijax.errors import InputError
 from omnijax.identify import fitting as _fitting
 from omnijax.identify import transforms
-from omnijax.identify.fitting import DYNAMIC, KINEMATIC, Problem
-from omnijax.identify.residuals import Layout, _with_jacobian, unpack, wheel_speed_signal
+from omnijax.identify.fitting import KINEMATIC, Problem
+from omnijax.identify.residuals import Layout, _with_jacobian, residuals, unpack, wheel_speed_signal
 from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate
 from omnijax.identify.solver import Solution, huber_weights, robust_cost
 from omnijax.identify.spec import PARAMETERS, FitSpec
@@ -92,47 +93,113 @@ class FleetInfo:
     devices: int = 1
 
 
-class _Fallback(Exception):
-    """This log leaves the batched path; ``fit`` fits it alone."""
+class _Need(Exception):
+    """Raised inside a replayed per-log function: it asked for something the batch has not served yet."""
+
+    def __init__(self, request):
+        super().__init__(request[0])
+        self.request = request
+
+
+# Data arrays the single fit's code swaps during a fit (the validation's masks): uploaded with
+# the weights of each solve rather than once with the data.
+_MUTABLE = ("kin_mask", "kin_out")
 
 
 # ----------------------------------------------------------------------------- per-log problem
 
 
+def _digest(*arrays) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
 class _FleetProblem(Problem):
-    """``Problem`` whose residual evaluations come from the batch (and pre-solved validation)."""
+    """``Problem`` whose residual evaluations and solves come from the batch.
+
+    Served residuals are keyed by θ and the data's mutable masks, presolved solutions by stage,
+    θ, free mask and the whole whitening state, so the single fit's code gets exactly what it
+    would have computed. With ``replaying`` set, a request the batch has not served raises
+    :class:`_Need` (to be batched and the function replayed); otherwise it is computed here,
+    for this log alone, and counted in ``unserved``.
+    """
 
     def __init__(self, log, spec, offset_guess):
         super().__init__(log, spec, offset_guess)
         self.served: dict = {}
         self.presolved: dict = {}
         self.unserved = 0
+        self.replaying = False
         self.has_prior = any(spec.parameters[o].prior_mean is not None and self.free[i]
                              for i, o in enumerate(self.owner))
 
+    # --- the state the residuals and the solves depend on
+
+    def masks(self) -> tuple:
+        return tuple(self.data.arrays[k] for k in _MUTABLE if k in self.data.arrays)
+
+    def state(self) -> dict:
+        """Copies of everything a solve depends on besides θ and the free mask."""
+        return dict(sigma_xy=self.sigma_xy, sigma_phi=self.sigma_phi, dyn_cov=self.dyn_cov.copy(),
+                    use=dict(self.use), row_kin=self.row_kin.copy(), row_dyn=self.row_dyn.copy(),
+                    masks={k: self.data.arrays[k].copy() for k in _MUTABLE if k in self.data.arrays})
+
+    def set_state(self, state: dict) -> None:
+        self.sigma_xy, self.sigma_phi = state["sigma_xy"], state["sigma_phi"]
+        self.dyn_cov, self.use = state["dyn_cov"].copy(), dict(state["use"])
+        self.row_kin, self.row_dyn = state["row_kin"].copy(), state["row_dyn"].copy()
+        for k, v in state["masks"].items():
+            self.data.arrays[k] = v.copy()
+
+    def _raw_key(self, theta) -> bytes:
+        return np.asarray(theta, float).tobytes() + _digest(*self.masks())
+
+    def _solve_key(self, stage, theta, free, max_iterations) -> tuple:
+        s = self.state()
+        return (stage, max_iterations, np.asarray(theta, float).tobytes(), np.asarray(free & self.free).tobytes(),
+                _digest(np.array([s["sigma_xy"], s["sigma_phi"]]), s["dyn_cov"], np.array([s["use"]["kin"], s["use"]["dyn"]]),
+                        s["row_kin"], s["row_dyn"], *self.masks()))
+
+    # --- served evaluations
+
     def serve(self, theta, parts):
-        # Only the current point is asked for again (noise, scores, statistics): keep just it.
-        self.served = {np.asarray(theta, float).tobytes(): parts}
+        # A handful of points are asked for again (noise, scores, statistics, validation).
+        self.served[self._raw_key(theta)] = parts
+        while len(self.served) > 4:
+            self.served.pop(next(iter(self.served)))
 
     def raw(self, theta):
-        key = np.asarray(theta, float).tobytes()
+        key = self._raw_key(theta)
         if key in self.served:
             return self.served[key]
+        if self.replaying:
+            raise _Need(("raw", np.array(theta, float), self.state()))
         self.unserved += 1
         return super().raw(theta)
 
     def solve(self, theta, free, stage, progress, max_iterations=None):
-        key = (stage, np.asarray(theta, float).tobytes(), np.asarray(free & self.free).tobytes())
+        key = self._solve_key(stage, theta, free, max_iterations)
         if key in self.presolved:
-            return dataclasses.replace(self.presolved.pop(key))
+            return dataclasses.replace(self.presolved[key])
+        if self.replaying:
+            raise _Need(("solve", np.array(theta, float), self.state(), np.array(free, bool), stage, max_iterations))
         return super().solve(theta, free, stage, progress, max_iterations)
 
     def weights(self):
-        """Whitening of ``Problem.whitened`` as arrays: s (3,), kin rows (B,), inv(chol) (3, 3), dyn rows (W,)."""
+        """Whitening of ``Problem.whitened`` as arrays: s (3,), kin rows (B,), inv(chol) (3, 3), dyn rows (W,),
+        and the mutable masks (B, m)."""
         s = np.array([self.sigma_xy, self.sigma_xy, self.sigma_phi], float)
         inv = np.linalg.inv(np.linalg.cholesky(self.dyn_cov))
-        return dict(s=s, kin_rows=(self.row_kin * self.use["kin"]).astype(float), inv=inv,
-                    dyn_rows=(self.row_dyn * self.use["dyn"]).astype(float))
+        out = dict(s=s, kin_rows=(self.row_kin * self.use["kin"]).astype(float), inv=inv,
+                   dyn_rows=(self.row_dyn * self.use["dyn"]).astype(float))
+        for k in _MUTABLE:
+            if k in self.data.arrays:
+                out[k] = np.asarray(self.data.arrays[k], float)
+        return out
 
     @property
     def huber(self) -> float:
@@ -162,16 +229,26 @@ def _offset_guess(log, robot, search: float) -> float:
     tc, body = tc[keep], body[keep]
     step = min(0.002, search / 50)
     deltas = np.arange(-search, search + step / 2, step)
-    query = tc[None, :] + deltas[:, None]  # (D, n): the same sums as tc[inside] + delta
+    query = tc[None, :] + deltas[:, None]  # (D, n): the same sums as the loop's tc[inside] + delta
     inside = (query > tw[0]) & (query < tw[-1])
     count = inside.sum(axis=1)
-    model = np.stack([np.interp(query.reshape(-1), tw, twist[:, i]).reshape(query.shape) for i in range(3)], axis=-1)
-    weight = inside[..., None].astype(float)
+    # tc increases, so each delta's inside samples are one run [lo, lo + count): prefix sums give
+    # the mean and variance of body over it
+    lo = np.argmax(inside, axis=1)
+    hi = lo + count
     n = np.maximum(count, 1)[:, None]
-    mean = np.einsum("dn,nc->dc", inside.astype(float), body) / n
-    var = np.sum(weight * (body[None] - mean[:, None]) ** 2, axis=1) / n
-    cost = np.sum(weight * (model - body[None]) ** 2 / (var[:, None, :] + 1e-12), axis=(1, 2)) / (3 * n[:, 0])
-    cost = np.where(count >= 10, cost, np.inf)
+    s1 = np.concatenate([np.zeros((1, 3)), np.cumsum(body, axis=0)])
+    s2 = np.concatenate([np.zeros((1, 3)), np.cumsum(body**2, axis=0)])
+    mean = (s1[hi] - s1[lo]) / n
+    var = np.maximum((s2[hi] - s2[lo]) / n - mean**2, 0.0)
+    total = np.zeros(len(deltas))
+    flat = query.reshape(-1)
+    for i in range(3):
+        model = np.interp(flat, tw, twist[:, i]).reshape(query.shape)
+        model -= body[None, :, i]
+        model *= model
+        total += np.einsum("dn,dn->d", model, inside) / (var[:, i] + 1e-12)
+    cost = np.where(count >= 10, total / (3 * n[:, 0]), np.inf)
     if not np.any(np.isfinite(cost)):
         return 0.0
     return float(deltas[int(np.argmin(cost))])
@@ -198,6 +275,12 @@ def _name(i: int, log) -> str:
 def _build_problem(i, log, spec: FitSpec) -> _FleetProblem:
     """The single fit's preparation of one log (offset guess, Problem), errors naming the log."""
     try:
+        if log.joints is None:
+            raise InputError(f"{log.source or 'log'}: no wheel joint states to fit")
+        wheels = np.shape(log.joints.position)[1]
+        if wheels != spec.robot.n_wheels:  # before the offset search, which would trip on it
+            raise InputError(f"{log.source or 'log'}: the joint states have {wheels} wheels, "
+                             f"the spec's robot has {spec.robot.n_wheels}")
         offset = spec.parameters["time_offset"]
         guess = offset.initial
         if offset.free and log.pose is not None and log.joints is not None and spec.method.offset_search > 0:
@@ -241,6 +324,7 @@ _PADDING = {
     "kin_time": {0: ("B", "edge"), 1: ("m", "edge")},
     "kin_pose": {0: ("B", "zero"), 1: ("m", "zero")},
     "kin_mask": {0: ("B", "zero"), 1: ("m", "zero")},
+    "kin_out": {0: ("B", "zero"), 1: ("m", "zero")},
     "dyn_torque": {0: ("W", "zero")},
     "dyn_friction": {0: ("W", "zero")},
     "dyn_speed": {0: ("W", "zero")},
@@ -265,11 +349,9 @@ def _stack_data(problems) -> tuple[dict, dict]:
 
     def padded(arrays):
         out = {"geometry": arrays["geometry"]}
-        for key, rules in _PADDING.items():
-            a = np.asarray(arrays[key], float)
-            for axis, (size, mode) in rules.items():
-                a = _pad_axis(a, axis, top[size], mode)
-            out[key] = a
+        for key in arrays:
+            if key != "geometry" and key not in _MUTABLE:  # the masks travel with the weights
+                out[key] = _pad(key, arrays[key], top)
         return out
 
     stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]),
@@ -277,61 +359,130 @@ def _stack_data(problems) -> tuple[dict, dict]:
     return stacked, top
 
 
+def _pad(key: str, a, top: dict) -> np.ndarray:
+    a = np.asarray(a, float)
+    for axis, (size, mode) in _PADDING[key].items():
+        a = _pad_axis(a, axis, top[size], mode)
+    return a
+
+
 def _stack_weights(problems, top) -> dict:
     ws = [p.weights() for p in problems]
-    return dict(
+    out = dict(
         s=np.stack([w["s"] for w in ws]),
         inv=np.stack([w["inv"] for w in ws]),
         kin_rows=np.stack([_pad_axis(w["kin_rows"], 0, top["B"], "zero") for w in ws]),
         dyn_rows=np.stack([_pad_axis(w["dyn_rows"], 0, top["W"], "zero") for w in ws]),
         huber=np.array([p.huber for p in problems], float),
     )
+    for key in _MUTABLE:
+        if key in ws[0]:
+            out[key] = np.stack([_pad(key, w[key], top) for w in ws])
+    return out
 
 
 # ------------------------------------------------------------------------ the batched evaluation
 
 
-def _evaluate_one(theta, data, weights, layout: Layout):
-    """One log: (cost, g (P,), H (P, P), raw parts) of the whitened residuals at θ (P,)."""
-    (kin, dyn), (jk, jd) = _with_jacobian(theta, data, layout)
-    s = weights["s"]
-    wk = weights["kin_rows"][:, None, None]
-    kin_w = kin / s * wk
-    jk_w = jk / s[:, None] * wk[..., None]
-    inv = weights["inv"]
-    wd = weights["dyn_rows"][:, None]
-    dyn_w = dyn @ inv.T * wd
-    jd_w = jnp.einsum("ij,wjp->wip", inv, jd) * wd[..., None]
-    p = theta.shape[0]
-    r = jnp.concatenate([kin_w.reshape(-1), dyn_w.reshape(-1)])
-    jac = jnp.concatenate([jk_w.reshape(-1, p), jd_w.reshape(-1, p)])
-    c = weights["huber"]
+_DYN_KEYS = ("dyn_torque", "dyn_friction", "dyn_speed", "dyn_dspeed", "dyn_second", "dyn_mask")
+_KIN_KEYS = ("kin_time", "kin_pose", "kin_mask", "kin_out")
+
+
+def _kinematic_columns(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of θ the kinematic stream depends on (``fitting.KINEMATIC``) and the others."""
+    owner = [name for name, size, _ in layout.entries for _ in range(size)]
+    cols = np.array([i for i, o in enumerate(owner) if o in KINEMATIC], int)
+    rest = np.array([i for i, o in enumerate(owner) if o not in KINEMATIC], int)
+    return cols, rest
+
+
+def _normal_terms(r, jac, c):
+    """Huber-weighted (cost, Jᵀwr, JᵀwJ) of whitened rows r (M,), J (M, P); c = inf: least squares."""
     a = jnp.abs(r)
     inside = a <= c
     # Huber's IRLS weights and cost (c = inf: least squares; the other branch is never chosen)
     w = jnp.where(inside, 1.0, c / jnp.maximum(a, 1e-300))
     cost = 0.5 * jnp.sum(jnp.where(inside, a * a, 2 * c * a - c * c))
     jw = jac * w[:, None]
-    return cost, jw.T @ r, jw.T @ jac, (kin, dyn, jk, jd)
+    return cost, jw.T @ r, jw.T @ jac
+
+
+def _evaluate_one(theta, data, weights, flags, layout: Layout):
+    """One log: (cost, g (P,), H (P, P), leak, raw parts) of the whitened residuals at θ (P,).
+
+    The streams are evaluated apart, each only where ``flags`` (need kinematic, need dynamic)
+    asks for it (a stage that weighs a stream by 0, or a log that stopped moving, skips it: its
+    rows are zeros either way). The kinematic Jacobian is taken along the parameters it depends
+    on (``fitting.KINEMATIC``) plus one probe direction along all the others, whose derivative
+    (``leak``) must be exactly 0: it checks that dependence on every evaluation.
+    """
+    p = theta.shape[0]
+    cols, rest = _kinematic_columns(layout)
+    data = dict(data, **{k: weights[k] for k in _MUTABLE if k in weights})
+    kin_data = {k: (v[:0] if k in _DYN_KEYS else v) for k, v in data.items()}
+    dyn_data = {k: (v[:0] if k in _KIN_KEYS else v) for k, v in data.items()}
+    b, m = data["kin_time"].shape
+    w_count = data["dyn_mask"].shape[0]
+    c = weights["huber"]
+
+    def kin_branch(theta):
+        def f(t):
+            return residuals(t, kin_data, layout)[0]
+
+        basis = np.zeros((len(cols) + 1, p))
+        basis[np.arange(len(cols)), cols] = 1.0
+        basis[-1, rest] = 1.0 + np.arange(len(rest)) / max(len(rest), 1)  # distinct weights
+        kin, tangents = jax.vmap(lambda v: jax.jvp(f, (theta,), (v,)), out_axes=(None, 0))(jnp.asarray(basis))
+        jk = jnp.zeros(kin.shape + (p,), kin.dtype).at[..., cols].set(jnp.moveaxis(tangents[:-1], 0, -1))
+        leak = jnp.max(jnp.abs(tangents[-1])) if len(rest) else jnp.zeros((), kin.dtype)
+        s = weights["s"]
+        wk = weights["kin_rows"][:, None, None]
+        r = (kin / s * wk).reshape(-1)
+        jac = (jk / s[:, None] * wk[..., None]).reshape(-1, p)
+        cost, g, h = _normal_terms(r, jac, c)
+        return cost, g, h, leak, kin, jk
+
+    def kin_skip(theta):
+        z = jnp.zeros((), theta.dtype)
+        return z, jnp.zeros(p), jnp.zeros((p, p)), z, jnp.zeros((b, m, 3)), jnp.zeros((b, m, 3, p))
+
+    def dyn_branch(theta):
+        (_, dyn), (_, jd) = _with_jacobian(theta, dyn_data, layout)
+        inv = weights["inv"]
+        wd = weights["dyn_rows"][:, None]
+        r = (dyn @ inv.T * wd).reshape(-1)
+        jac = (jnp.einsum("ij,wjp->wip", inv, jd) * wd[..., None]).reshape(-1, p)
+        cost, g, h = _normal_terms(r, jac, c)
+        return cost, g, h, dyn, jd
+
+    def dyn_skip(theta):
+        return jnp.zeros((), theta.dtype), jnp.zeros(p), jnp.zeros((p, p)), jnp.zeros((w_count, 3)), jnp.zeros((w_count, 3, p))
+
+    ck, gk, hk, leak, kin, jk = jax.lax.cond(flags[0] > 0, kin_branch, kin_skip, theta)
+    cd, gd, hd, dyn, jd = jax.lax.cond(flags[1] > 0, dyn_branch, dyn_skip, theta)
+    return ck + cd, gk + gd, hk + hd, leak, (kin, dyn, jk, jd)
 
 
 @functools.lru_cache(maxsize=16)
 def _evaluator(layout: Layout, devices: tuple, map_over_logs: bool):
-    """The jitted evaluation of every log: (θ (K, P), data, weights) -> (cost, g, H, raw), log axis sharded."""
+    """The jitted evaluation of every log: (θ (K, P), data, weights, flags (K, 2)) -> (cost, g, H, leak, raw),
+    the log axis sharded over ``devices``."""
     one = functools.partial(_evaluate_one, layout=layout)
 
-    def local(theta, data, weights):
+    def local(theta, data, weights, flags):
         if map_over_logs:
-            # CPU: a loop over the logs inside one XLA call keeps each log's kernels as fast as a
-            # single fit's (vmapped gathers and searches measured 1.6x slower per log).
-            return jax.lax.map(lambda x: one(*x), (theta, data, weights))
-        return jax.vmap(one)(theta, data, weights)
+            # CPU: a loop over the logs inside one XLA call runs each log's kernels as fast as a
+            # single fit's (vmapped gathers and searches measured 1.6x slower per log), and the
+            # conditionals really skip the logs and streams not needed this round.
+            return jax.lax.map(lambda x: one(*x), (theta, data, weights, flags))
+        return jax.vmap(one)(theta, data, weights, flags)
 
     if len(devices) == 1:
         return jax.jit(local)
     mesh = sharding.batch_mesh(list(devices))
     spec = PartitionSpec(mesh.axis_names[0])
-    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec))
+    # check_vma off: the skipped branches' constant zeros are per-device values like the others
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
 
 
 class _Batch:
@@ -351,6 +502,8 @@ class _Batch:
         platform = self.devices[0].platform
         self.fn = _evaluator(self.layout, self.devices, platform == "cpu")
         self.weights = None
+        # streams each log has (a stream it lacks is never evaluated)
+        self.need = np.array([[p.has_pose, p.has_torque] for p in problems], bool)
 
     def _put(self, tree):
         if len(self.devices) == 1:
@@ -362,17 +515,31 @@ class _Batch:
         w, _ = sharding.pad_to_multiple(_stack_weights(self.problems, self.top), len(self.devices))
         self.weights = self._put(w)
 
-    def evaluate(self, thetas: np.ndarray):
-        """(cost (K,), g (K, P), H (K, P, P)) at θ (K, P), priors added on the host; and the raw outputs."""
+    def evaluate(self, thetas: np.ndarray, streams=None, running=None):
+        """(cost (K,), g (K, P), H (K, P, P)) at θ (K, P), priors added on the host; and the raw outputs.
+
+        Arguments:
+            streams: (K, 2) bool, the streams (kinematic, dynamic) each log needs this round
+                (default both; the others come back 0).
+            running: (K,) bool, the logs to evaluate (default all; the others come back 0).
+        """
         thetas = np.asarray(thetas, float)
-        padded, _ = sharding.pad_to_multiple(thetas, len(self.devices))
-        cost, g, h, raw = self.fn(self._put(padded), self.data, self.weights)
+        running = np.ones(self.k, bool) if running is None else np.asarray(running, bool)
+        streams = np.ones((self.k, 2), bool) if streams is None else np.asarray(streams, bool)
+        flags = running[:, None] & self.need & streams
+        (padded, flags), _ = sharding.pad_to_multiple((thetas, flags.astype(float)), len(self.devices))
+        cost, g, h, leak, raw = self.fn(self._put(padded), self.data, self.weights, self._put(flags))
         self.info.rounds += 1
+        leak = np.asarray(sharding.gather(leak))[: self.k]
+        if np.any(leak > 0):
+            raise RuntimeError(
+                "fit_many: the kinematic residuals depend on a parameter outside fitting.KINEMATIC "
+                f"({self.layout.entries}); omnijax/identify/fleet.py's restricted Jacobian must follow the model")
         cost = np.array(sharding.gather(cost)[: self.k])
         g = np.array(sharding.gather(g)[: self.k])
         h = np.array(sharding.gather(h)[: self.k])
         for i, p in enumerate(self.problems):
-            if not p.has_prior:
+            if not p.has_prior or not running[i]:
                 continue
             pr, pj = p.prior_rows(thetas[i])
             if len(pr):
@@ -433,7 +600,9 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
     running = np.zeros(k, bool)
     running[list(active)] = True
     batch.set_weights()
-    cost, g, h, raw = batch.evaluate(theta)
+    # the streams each log's residuals use in this solve (a stream weighed by 0 is skipped)
+    streams = np.array([[p.use["kin"], p.use["dyn"]] for p in probs], bool)
+    cost, g, h, raw = batch.evaluate(theta, streams, running)
     held = {i: raw for i in range(k)}  # which round's outputs hold each log's current point
     out = {}
     messages = [""] * k
@@ -487,7 +656,7 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
     start_iteration(np.nonzero(running)[0])
     while running.any():
         points = np.where(running[:, None], trial, theta)
-        cost_new, g_new, h_new, raw_new = batch.evaluate(points)
+        cost_new, g_new, h_new, raw_new = batch.evaluate(points, streams, running)
         idx = np.nonzero(running)[0]
         accepted = idx[np.isfinite(cost_new[idx]) & (cost_new[idx] <= cost[idx])]
         rejected = np.setdiff1d(idx, accepted)
@@ -537,140 +706,101 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
 
 def _take(raw, members):
     """Host copies of the rows ``members`` of a round's raw outputs (one gather per array)."""
+    # Whole arrays to the host, then numpy indexing: indexing on the device would compile a
+    # gather for every distinct number of members.
     index = np.asarray(members, int)
-    if jax.process_count() > 1:  # pragma: no cover - several processes
-        return jax.tree.map(lambda a: a[index], sharding.gather(raw))
-    return jax.tree.map(lambda a: np.asarray(a[index]), raw)
+    return jax.tree.map(lambda a: a[index], sharding.gather(raw))
 
 
 def _serve_at(batch: _Batch, thetas, idx):
-    """Evaluate logs ``idx`` at their θ and serve the residuals to their problems (current weights)."""
+    """Evaluate logs ``idx`` at their θ (K, P) and serve the residuals to their problems.
+
+    Each log's streams are evaluated where its ``use`` weighs them; the others are served as
+    zeros (the single fit's code reads a stream's residuals only where it weighs it).
+    """
+    probs = batch.problems
     batch.set_weights()
-    _, _, _, raw = batch.evaluate(thetas)
+    running = np.zeros(batch.k, bool)
+    running[list(idx)] = True
+    streams = np.array([[p.use["kin"], p.use["dyn"]] for p in probs], bool)
+    _, _, _, raw = batch.evaluate(thetas, streams, running)
     idx = list(idx)
     picked = _take(raw, idx)
     for j, i in enumerate(idx):
-        batch.problems[i].serve(thetas[i], batch.unpack_raw(picked, i, j))
+        probs[i].serve(thetas[i], batch.unpack_raw(picked, i, j))
 
 
-# ---------------------------------------------------------------------------- the stages, batched
+# ------------------------------------------------------- the single fit's code, replayed in batch
 
 
-def _set_use(problems, idx, kin, dyn):
-    for i in idx:
-        p = problems[i]
-        p.use = {"kin": kin if isinstance(kin, bool) else p.has_pose,
-                 "dyn": dyn if isinstance(dyn, bool) else p.has_torque}
+def _replay(batch: _Batch, idx, fn, progress, limit: int = 50) -> dict:
+    """{i: fn(i)} for logs ``idx``, each run of the single fit's code with its requests batched.
 
-
-def _warm_start_batched(batch: _Batch, thetas, dyn_free, idx, timings):
-    """``fitting._warm_start_dynamic`` for logs ``idx`` together (4 Gauss–Newton steps each)."""
-    probs = batch.problems
-    masks = {i: dyn_free[i] & (probs[i].kinds == transforms.LOG) for i in idx}
-    todo = [i for i in idx if masks[i].any() and probs[i].has_torque]
-    if not todo:
-        return thetas
-    _set_use(probs, todo, False, True)
-    for _ in range(4):
-        _serve_at(batch, thetas, todo)
-        for i in todo:
-            p, mask = probs[i], masks[i]
-            r, j = p.evaluate(thetas[i])
-            value = np.exp(thetas[i][mask])
-            jn = j[:, mask] / value
-            step = np.linalg.lstsq(jn, -r, rcond=None)[0]
-            new = np.maximum(value + step, 1e-3 * value)
-            thetas[i][mask] = np.clip(np.log(new), p.lower[mask], p.upper[mask])
-    return thetas
-
-
-def _stages_batched(batch: _Batch, idx, progress, timings):
-    """``fitting._stages`` (no held parameters) for logs ``idx``: (θ (K, P), joint free (K, P))."""
-    probs = batch.problems
-    k = batch.k
-    thetas = np.stack([p.theta0.copy() for p in probs])
-    kin_free = np.zeros((k, thetas.shape[1]), bool)
-    dyn_free = np.zeros_like(kin_free)
-    for i in idx:
-        p = probs[i]
-        kin_free[i] = np.array([o in KINEMATIC for o in p.owner]) & p.free & p.has_pose
-        dyn_free[i] = np.array([o in DYNAMIC for o in p.owner]) & p.free & p.has_torque
-    t0 = time.perf_counter()
-    kin_idx = [i for i in idx if kin_free[i].any()]
-    if kin_idx:
-        _set_use(probs, kin_idx, True, False)
-        sols = _lm_batched(batch, kin_idx, thetas, kin_free, "kinematic", progress)
-        for i in kin_idx:
-            probs[i].estimate_noise(sols[i].theta, ("kin",))
-            thetas[i] = sols[i].theta
-    timings["kinematic"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    dyn_idx = [i for i in idx if dyn_free[i].any()]
-    if dyn_idx:
-        thetas = _warm_start_batched(batch, thetas, dyn_free, dyn_idx, timings)
-        _set_use(probs, dyn_idx, False, True)
-        sols = _lm_batched(batch, dyn_idx, thetas, dyn_free, "dynamic", progress)
-        for i in dyn_idx:
-            probs[i].estimate_noise(sols[i].theta, ("dyn",))
-            thetas[i] = sols[i].theta
-    timings["dynamic"] = time.perf_counter() - t0
-    _set_use(probs, idx, None, None)
-    return thetas, kin_free | dyn_free
-
-
-def _joint_batched(batch: _Batch, idx, thetas, free, progress, timings):
-    """``fitting._joint`` for logs ``idx``: two solves, the noise re-estimated after each."""
-    probs = batch.problems
-    t0 = time.perf_counter()
-    _set_use(probs, idx, None, None)
-    first = _lm_batched(batch, idx, thetas, free, "joint", progress)
-    for i in idx:
-        probs[i].estimate_noise(first[i].theta)
-    start = thetas.copy()
-    for i in idx:
-        start[i] = first[i].theta
-    second = _lm_batched(batch, idx, start, free, "joint", progress)
-    for i in idx:
-        probs[i].estimate_noise(second[i].theta)
-        second[i].iterations += first[i].iterations
-    timings["joint"] = time.perf_counter() - t0
-    return second
-
-
-def _presolve_validation(batch: _Batch, idx, thetas, frees, progress, timings):
-    """The solve of ``fitting._validate`` (fit on the first part) for logs ``idx`` together.
-
-    Each problem gets the row weights ``_validate`` sets; the solutions are handed to
-    ``_validate`` through ``_FleetProblem.solve``, the weights restored.
+    ``fn(i)`` runs with log i's problem in replay mode: the first residual evaluation or solve
+    the batch has not served raises :class:`_Need`; the state is put back, the requests of all
+    logs are served together, and the logs that asked are run again from the start (their code
+    then gets further, up to its next request).
     """
     probs = batch.problems
-    todo = [i for i in idx if probs[i].spec.method.validation_fraction > 0 and frees[i].any()]
-    if not todo:
-        return
-    saved = {}
-    for i in todo:
-        p = probs[i]
-        data = p.data
-        times = np.concatenate([data.kin_block_time, data.dyn_window_time])
-        t_lo, t_hi = float(np.min(times)), float(np.max(times))
-        split = t_lo + (1 - p.spec.method.validation_fraction) * (t_hi - t_lo)
-        saved[i] = (p.row_kin, p.row_dyn, p.use)
-        p.row_kin = (data.kin_block_time < split).astype(float)
-        p.row_dyn = (data.dyn_window_time < split).astype(float)
-    _set_use(probs, todo, None, None)
-    sols = _lm_batched(batch, todo, thetas, frees, "validation", progress)
-    for i in todo:
-        p = probs[i]
-        key = ("validation", np.asarray(thetas[i], float).tobytes(), np.asarray(frees[i] & p.free).tobytes())
-        p.presolved[key] = sols[i]
-        p.row_kin, p.row_dyn, p.use = saved[i]
+    pending, out = list(idx), {}
+    for _ in range(limit):
+        needs = {}
+        for i in pending:
+            p = probs[i]
+            saved = p.state()
+            p.replaying = True
+            try:
+                out[i] = fn(i)
+            except _Need as need:
+                needs[i] = need.request
+                p.set_state(saved)
+            finally:
+                p.replaying = False
+        if not needs:
+            return out
+        _serve_requests(batch, needs, progress)
+        pending = list(needs)
+    raise RuntimeError(f"fit_many: the per-log code asked for more than {limit} batched evaluations")
+
+
+def _serve_requests(batch: _Batch, needs: dict, progress) -> None:
+    """Serve every log's request (a residual evaluation or a solve) in batched calls."""
+    probs = batch.problems
+    saved = {i: probs[i].state() for i in needs}
+    try:
+        raws = [i for i, r in needs.items() if r[0] == "raw"]
+        if raws:
+            thetas = np.stack([p.theta0 for p in probs])
+            for i in raws:
+                thetas[i] = needs[i][1]
+                probs[i].set_state(needs[i][2])
+            _serve_at(batch, thetas, raws)
+        solves: dict = {}
+        for i, r in needs.items():
+            if r[0] == "solve":
+                solves.setdefault((r[4], r[5]), []).append(i)
+        for (stage, max_iterations), members in solves.items():
+            thetas = np.stack([p.theta0 for p in probs])
+            frees = np.zeros(thetas.shape, bool)
+            keys = {}
+            for i in members:
+                _, theta, state, free, _, _ = needs[i]
+                probs[i].set_state(state)
+                thetas[i], frees[i] = theta, free
+                keys[i] = probs[i]._solve_key(stage, theta, free, max_iterations)
+            sols = _lm_batched(batch, members, thetas, frees, stage, progress, max_iterations)
+            for i in members:
+                probs[i].presolved[keys[i]] = sols[i]
+    finally:
+        for i, state in saved.items():
+            probs[i].set_state(state)
 
 
 # ------------------------------------------------------------------------------- the result
 
 
 def _result(problem: _FleetProblem, theta, sol, joint_free, identifiable, unidentified_info, warnings,
-            robot_unpacked, timings, progress, validate: bool) -> FitResult:
+            robot_unpacked, timings, validation) -> FitResult:
     """The tail of ``fitting._fit`` (covariance, estimates, statistics, validation, FitResult) for one log."""
     spec = problem.spec
     t0 = time.perf_counter()
@@ -712,11 +842,6 @@ def _result(problem: _FleetProblem, theta, sol, joint_free, identifiable, uniden
     robot, offset = robot_unpacked
     names = _fitting._stream_names(spec.method.dynamic)
     stream_stats, series = _fitting._stream_stats(problem, theta, names)
-    t0 = time.perf_counter()
-    validation = None
-    if validate and spec.method.validation_fraction > 0 and len(idx):
-        validation = _fitting._validate(problem, theta, free_final, spec.method.validation_fraction, names, None)
-    timings["validation"] = timings.get("validation", 0.0) + time.perf_counter() - t0
     series.update(_fitting._plot_series(problem, robot, offset))
     method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
               f"odometry blocks ({spec.method.kinematic_window} s), Levenberg–Marquardt, "
@@ -746,49 +871,77 @@ def _robots(batch: _Batch, thetas, idx):
     return {i: (jax.tree.map(lambda a: np.asarray(a[j]), robots), float(offsets[j])) for j, i in enumerate(idx)}
 
 
+def _phase(batch: _Batch, idx, fn, progress, timings, name) -> dict:
+    """One step of the single fit, replayed for logs ``idx`` with fresh served evaluations."""
+    t0 = time.perf_counter()
+    for i in idx:
+        # each phase's code asks again for what it reads: keep memory to one phase's points
+        batch.problems[i].served.clear()
+        batch.problems[i].presolved.clear()
+    out = _replay(batch, idx, fn, progress)
+    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+    return out
+
+
 def _fit_group(batch: _Batch, idx, progress, timings, info) -> dict:
-    """The batched common path of ``fitting._fit`` for logs ``idx`` of one batch: {i: FitResult}; the
-    logs that leave it are not in the result."""
+    """``fitting._fit`` for logs ``idx`` of one batch, on its common path: {i: FitResult}.
+
+    The steps are the single fit's own functions (``_stages``, ``_unidentified``, ``_joint``,
+    ``_validate``, ``_covariance``, ``_stream_stats``, ``_plot_series``), replayed with their
+    solves and evaluations batched; the orchestration between them and the result's assembly
+    mirror ``_fit``. A log whose identifiability check holds a parameter leaves (``fit`` then
+    refits it alone), as does one with no pose track (the scale-ambiguity branch).
+    """
     probs = batch.problems
-    thetas, joint_free = _stages_batched(batch, idx, progress, timings)
+    p_size = len(probs[0].theta0)
+    staged = _phase(batch, idx, lambda i: _fitting._stages(probs[i], probs[i].theta0.copy(), None, {}),
+                    progress, timings, "stages")
+    thetas = np.stack([p.theta0.copy() for p in probs])
+    joint_free = np.zeros((batch.k, p_size), bool)
+    for i in idx:
+        thetas[i], joint_free[i] = staged[i]
     stage_robots = _robots(batch, thetas, idx)
     yaw = {i: _yaw_rate(probs[i], stage_robots[i][0]) for i in idx}
-    identifiable = {i: np.ones(thetas.shape[1], bool) for i in idx}
-    alive = []
-    for i in idx:
-        bad, _, _ = _fitting._unidentified(probs[i], thetas[i], joint_free[i], probs[i].spec.method.identifiable_threshold, yaw[i])
-        if bad.any():
-            info.reasons[i] = "a parameter the data do not identify (held and refitted)"
-        else:
-            alive.append(i)
-    if not alive:
-        return {}
-    sols = _joint_batched(batch, alive, thetas, joint_free, progress, timings)
+    identifiable = {i: np.ones(p_size, bool) for i in idx}
+
+    def check(i):
+        return _fitting._unidentified(probs[i], thetas[i], joint_free[i] & identifiable[i],
+                                      probs[i].spec.method.identifiable_threshold, yaw[i])
+
+    def survivors(members, checked, why):
+        keep = []
+        for i in members:
+            if checked[i][0].any():
+                info.reasons[i] = why
+            else:
+                keep.append(i)
+        return keep
+
+    alive = survivors(idx, _phase(batch, idx, check, progress, timings, "identifiability"),
+                      "a parameter the data do not identify (held and refitted)")
+    sols = _phase(batch, alive, lambda i: _fitting._joint(probs[i], thetas[i], joint_free[i] & identifiable[i], None, {}),
+                  progress, timings, "joint")
     for i in alive:
         thetas[i] = sols[i].theta
-    done = []
-    for i in alive:
-        bad, _, _ = _fitting._unidentified(probs[i], thetas[i], joint_free[i], probs[i].spec.method.identifiable_threshold, yaw[i])
-        if bad.any():
-            info.reasons[i] = "a parameter the data do not identify after the joint fit (held and refitted)"
-        else:
-            done.append(i)
-    if progress is not None:
+    done = survivors(alive, _phase(batch, alive, check, progress, timings, "identifiability"),
+                     "a parameter the data do not identify after the joint fit (held and refitted)")
+    if progress is not None and done:
         progress("covariance", 0, None, float(sum(sols[i].cost for i in done)))
-    t0 = time.perf_counter()
-    # _covariance and _stream_stats read the residuals at the joint optimum (served by the joint
-    # solve); _validate those at its own optimum: the validation solve serves them, kept beside.
-    joint_served = {i: probs[i].served for i in done}
-    _presolve_validation(batch, done, thetas, joint_free, progress, timings)
-    for i in done:
-        probs[i].served = {**joint_served[i], **probs[i].served}
-    timings["validation"] = time.perf_counter() - t0
+
+    def validate(i):
+        fraction = probs[i].spec.method.validation_fraction
+        free_final = joint_free[i] & identifiable[i]
+        if fraction > 0 and free_final.any():
+            names = _fitting._stream_names(probs[i].spec.method.dynamic)
+            return _fitting._validate(probs[i], thetas[i], free_final, fraction, names, None)
+        return None
+
+    # _validate restores every state it changes, so it may run before the covariance
+    validations = _phase(batch, done, validate, progress, timings, "validation")
     final_robots = _robots(batch, thetas, done) if done else {}
-    results = {}
-    for i in done:
-        results[i] = _result(probs[i], thetas[i], sols[i], joint_free[i], identifiable[i], [], [], final_robots[i],
-                             timings, progress, validate=True)
-    return results
+    return _phase(batch, done, lambda i: _result(probs[i], thetas[i], sols[i], joint_free[i], identifiable[i], [], [],
+                                                 final_robots[i], timings, validations[i]),
+                  progress, timings, "covariance")
 
 
 # ------------------------------------------------------------------------------- entry point

@@ -1,0 +1,211 @@
+"""fit_many: each log's result equals the single fit's (equal and unequal lengths), a bad log is
+named before anything is fitted, and the log axis sharded over 4 CPU devices gives the
+single-device result (in a subprocess: the device count is fixed when JAX starts).
+
+The oracle is ``fit(log, spec)``, run log by log: fit_many must reproduce its estimates,
+standard errors, covariance, diagnostics and validation. Logs: short simulated ones from
+``omnijax.synthetic`` sharing one drive (one rollout), 8 s and 6 s at 100 Hz. The batch of three
+is compiled once for both batched tests (the unequal batch pads to the 8 s shape).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from omnijax import synthetic
+from omnijax.errors import InputError
+from omnijax.identify import fit, load_spec
+from omnijax.identify.fleet import FleetInfo, fit_many
+
+# The batch and the single fit run the same arithmetic but for the order of a few sums (the
+# normal equations are summed on the device, the costs compared there): iterates agree to
+# ~1e-13 relative; near the optimum the solver's stopping tests (relative cost change 1e-10, step
+# 1e-6) can end a log's last iteration a hair apart, which moves an estimate by < 1e-9 of itself
+# and a standard error (a derivative of it) by < 1e-7.
+VALUE_RTOL = 1e-8
+SE_RTOL = 1e-6
+# The sharded batch runs each log's kernels unchanged on its own device: the same bits, up to
+# reassociated sums.
+SHARDED_RTOL = 1e-10
+SECONDS, SHORT_SECONDS = 8.0, 6.0
+SEEDS = (1, 2, 3)
+SIM_ROBOT = {"builder": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
+             "mass": 12.0, "inertia": 0.215, "rolling_friction": 1e-3, "wheel_inertia": 2e-4}
+ROBOT_GUESS = {"layout": "omni", "wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
+               "inertia": 0.25, "rolling_friction": 0.002, "wheel_inertia": 1e-4}
+
+
+def sim_spec(seconds: float, **robot) -> dict:
+    # one drive for every seed: make_logs rolls it out once
+    return {"duration_s": seconds, "robot": dict(SIM_ROBOT, **robot), "clock": {"offset_s": 0.004},
+            "drive": {"seed": 11, "spin_rate_rad_s": 1.0}}
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return load_spec({"robot": ROBOT_GUESS})
+
+
+@pytest.fixture(scope="module")
+def logs():
+    return [log for log, _ in synthetic.make_logs(sim_spec(SECONDS), SEEDS)]
+
+
+@pytest.fixture(scope="module")
+def short_log():
+    """The first SHORT_SECONDS of another seed's log (one rollout for every log of the module)."""
+    log = synthetic.make_logs(sim_spec(SECONDS), [4])[0][0]
+    j, p = log.joints, log.pose
+    nj, npose = np.searchsorted(j.time, SHORT_SECONDS), np.searchsorted(p.time, SHORT_SECONDS)
+    return dataclasses.replace(
+        log, joints=dataclasses.replace(j, time=j.time[:nj], position=j.position[:nj], velocity=j.velocity[:nj],
+                                        effort=j.effort[:nj]),
+        pose=dataclasses.replace(p, time=p.time[:npose], pose=p.pose[:npose]))
+
+
+@pytest.fixture(scope="module")
+def singles(logs, short_log, spec):
+    """The oracle: fit() of every log, one by one."""
+    return [fit(log, spec) for log in logs], fit(short_log, spec)
+
+
+@pytest.fixture(scope="module")
+def fleet(logs, spec):
+    info = FleetInfo()
+    return fit_many(logs, spec, info=info), info
+
+
+def assert_same(batched, single, value_rtol=VALUE_RTOL, se_rtol=SE_RTOL):
+    """Every number of a FitResult the fleet must reproduce, at the given tolerances."""
+    assert [p.name for p in batched.parameters] == [p.name for p in single.parameters]
+    for b, s in zip(batched.parameters, single.parameters):
+        assert (b.free, b.identifiable, b.unit, b.initial) == (s.free, s.identifiable, s.unit, s.initial), b.name
+        assert b.value == pytest.approx(s.value, rel=value_rtol, abs=1e-15), b.name
+        if s.standard_error is None:
+            assert b.standard_error is None, b.name
+        else:
+            assert b.standard_error == pytest.approx(s.standard_error, rel=se_rtol), b.name
+    assert batched.free_names == single.free_names
+    scale = np.max(np.abs(single.covariance))
+    np.testing.assert_allclose(batched.covariance, single.covariance, rtol=0, atol=se_rtol * scale)
+    np.testing.assert_allclose(batched.correlation, single.correlation, rtol=0, atol=se_rtol)
+    assert batched.covariance_method == single.covariance_method
+    assert batched.converged == single.converged
+    if batched.message != single.message:
+        # At the optimum a last step changes the cost by ~1e-13 of itself: whether it counts as
+        # a decrease can go either way between the two summation orders (the estimates differ
+        # far below VALUE_RTOL); both must then still say they converged.
+        assert batched.converged and single.converged, (batched.message, single.message)
+        assert abs(batched.iterations - single.iterations) <= 1
+    else:
+        assert batched.iterations == single.iterations
+    assert batched.cost == pytest.approx(single.cost, rel=value_rtol)
+    bi, si = batched.identifiability, single.identifiability
+    assert (bi.rank, bi.n_free, bi.warnings, bi.unidentified) == (si.rank, si.n_free, si.warnings, si.unidentified)
+    assert bi.condition_number == pytest.approx(si.condition_number, rel=se_rtol)
+    for b, s in zip(batched.residuals, single.residuals, strict=True):
+        assert (b.name, b.unit, b.count, b.noise_assumed) == (s.name, s.unit, s.count, s.noise_assumed)
+        for key in ("rms", "mean", "noise_estimate", "lag1_autocorrelation"):
+            assert getattr(b, key) == pytest.approx(getattr(s, key), rel=se_rtol, abs=1e-12), (b.name, key)
+    assert (batched.validation is None) == (single.validation is None)
+    if single.validation is not None:
+        np.testing.assert_allclose(batched.validation["fit_span_s"], single.validation["fit_span_s"], rtol=1e-12)
+        assert batched.validation["streams"].keys() == single.validation["streams"].keys()
+        for name, stream in single.validation["streams"].items():
+            for key in ("rms", "noise_floor"):
+                assert batched.validation["streams"][name][key] == pytest.approx(stream[key], rel=se_rtol), (name, key)
+    assert batched.series.keys() == single.series.keys()
+    for key, values in single.series.items():
+        np.testing.assert_allclose(batched.series[key], values, rtol=se_rtol, atol=1e-12, err_msg=key)
+    assert batched.to_dict().keys() == single.to_dict().keys()
+
+
+def test_fit_many_equals_the_single_fits(fleet, singles):
+    results, info = fleet
+    assert len(results) == len(SEEDS)
+    # every log went through the batch, and the batch served every residual evaluation
+    assert info.batched == [0, 1, 2] and info.single == [] and info.unserved == 0
+    for batched, single in zip(results, singles[0]):
+        assert single.converged
+        assert_same(batched, single)
+
+
+def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec):
+    # the short log in the middle: padded to the others' windows and blocks, masked
+    info = FleetInfo()
+    results = fit_many([logs[0], short_log, logs[2]], [spec, spec, spec], info=info)
+    assert info.batched == [0, 1, 2] and info.unserved == 0
+    for batched, single in zip(results, [singles[0][0], singles[1], singles[0][2]]):
+        assert_same(batched, single)
+    # the short log really is shorter (its statistics count fewer residuals than the others')
+    assert results[1].residuals[0].count < results[0].residuals[0].count
+
+
+def test_a_bad_log_is_named_before_anything_is_fitted(logs, spec):
+    # a log of another robot in the fleet: two wheels' joint states where the spec has three
+    j = logs[2].joints
+    two = dataclasses.replace(logs[2], source="robot7.mcap", joints=dataclasses.replace(
+        j, position=j.position[:, :2], velocity=j.velocity[:, :2], effort=j.effort[:, :2], names=j.names[:2]))
+    info = FleetInfo()
+    with pytest.raises(InputError, match=r"logs\[1\] \(robot7.mcap\).*2 wheels.*has 3") as error:
+        fit_many([logs[0], two, logs[1]], spec, info=info)
+    assert "\n" not in str(error.value)
+    assert info.rounds == 0  # raised while preparing: no evaluation ran
+    with pytest.raises(InputError, match=r"spec_or_specs: expected one FitSpec or 2 .* got 3"):
+        fit_many(logs[:2], [spec] * 3)
+    with pytest.raises(InputError, match=r"logs: expected at least one log"):
+        fit_many([], spec)
+
+
+SHARDED = textwrap.dedent("""
+    import json, sys
+    import jax
+    from omnijax import synthetic
+    from omnijax.identify import load_spec
+    from omnijax.identify.fleet import FleetInfo, fit_many
+    from tests.test_fleet import ROBOT_GUESS, SECONDS, SEEDS, sim_spec
+    assert len(jax.devices()) == 4, jax.devices()
+    logs = [log for log, _ in synthetic.make_logs(sim_spec(SECONDS), SEEDS)]
+    info = FleetInfo()
+    results = fit_many(logs, load_spec({"robot": ROBOT_GUESS}), info=info)
+    json.dump({"devices": info.devices, "batched": info.batched,
+               "results": [r.to_dict() for r in results]}, sys.stdout)
+""")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def sharded_run():
+    """The 4-device fit, started as the module starts so that it overlaps the in-process fits."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, "-c", SHARDED], env=env, cwd=root, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    yield proc
+    if proc.poll() is None:
+        proc.kill()
+    proc.communicate()
+
+
+def test_sharded_over_four_devices_equals_one_device(fleet, sharded_run):
+    stdout, stderr = sharded_run.communicate(timeout=300)
+    assert sharded_run.returncode == 0, stderr[-3000:]
+    out = json.loads(stdout)
+    assert out["devices"] == 4 and out["batched"] == [0, 1, 2]  # 3 logs padded to 4, one a device
+    for sharded, local in zip(out["results"], fleet[0], strict=True):
+        local = local.to_dict()
+        for a, b in zip(sharded["parameters"], local["parameters"], strict=True):
+            assert a["name"] == b["name"]
+            assert a["value"] == pytest.approx(b["value"], rel=SHARDED_RTOL), a["name"]
+            if b["standard_error"] is not None:
+                assert a["standard_error"] == pytest.approx(b["standard_error"], rel=SHARDED_RTOL), a["name"]
+        scale = np.max(np.abs(local["covariance"]))
+        np.testing.assert_allclose(sharded["covariance"], local["covariance"], rtol=0, atol=SHARDED_RTOL * scale)
+        assert (sharded["iterations"], sharded["converged"]) == (local["iterations"], local["converged"])
