@@ -371,10 +371,15 @@ def _covariance(problem: Problem, theta, free):
         # 15 chunks). The dynamic windows overlap: Newey–West's automatic lag.
         lags = [method.hac_lag if method.hac_lag is not None else 0,
                 method.hac_lag if method.hac_lag is not None else auto_lag(len(streams_f[1]))]
-        cov = sandwich(hf, streams_f, lags, h_prior[np.ix_(idx, idx)])
+        # Impulse windows overlap their neighbours up to 3 hops (a quarter window each): those
+        # lags' correlations count in full; SG samples overlap up to 1 hop.
+        overlap = 3 if method.dynamic == "impulse" else 1
+        flats = [0, overlap if method.hac_lag is None else 0]
+        cov = sandwich(hf, streams_f, lags, h_prior[np.ix_(idx, idx)], flats)
         names = ("kinematic", "dynamic")
         label = "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(
-            f"{lag} ({name})" for lag, name, s in zip(lags, names, streams_f) if len(s))
+            f"{lag}{f' (flat to {flat})' if flat else ''} ({name})"
+            for lag, flat, name, s in zip(lags, flats, names, streams_f) if len(s))
     return cov, hf, label
 
 

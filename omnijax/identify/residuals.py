@@ -77,6 +77,10 @@ class Layout:
             names.extend([name] if size == 1 else [f"{name}[{i}]" for i in range(size)])
         return names
 
+    def owners(self) -> list[str]:
+        """The parameter name owning each entry of θ."""
+        return [name for name, size, _ in self.entries for _ in range(size)]
+
     def kinds(self) -> np.ndarray:
         return np.array([kind for _, size, kind in self.entries for _ in range(size)])
 
@@ -204,9 +208,26 @@ def residuals(theta, data: dict, layout: Layout):
 
 
 def _with_jacobian(theta, data, layout):
-    res = residuals(theta, data, layout)
-    jac = jax.jacfwd(lambda th: residuals(th, data, layout))(theta)
-    return res, jac
+    """Residuals and their Jacobians, forward mode: one tangent per parameter, in one pass.
+
+    The kinematic residuals depend only on the radii and the clock offset, so their tangents
+    are pushed for those entries alone (the others' columns are zeros).
+    """
+    p = theta.shape[0]
+    kin_index = np.array([i for i, owner in enumerate(layout.owners()) if owner in ("wheel_radius", "time_offset")])
+
+    kin, dyn = residuals(theta, data, layout)
+
+    def tangent(part):
+        def push(direction):
+            return jax.jvp(lambda th: residuals(th, data, layout)[part], (theta,), (direction,))[1]
+        return push
+
+    eye = jnp.eye(p, dtype=theta.dtype)
+    jd = jax.vmap(tangent(1), out_axes=-1)(eye)
+    jk_sub = jax.vmap(tangent(0), out_axes=-1)(eye[kin_index])
+    jk = jnp.zeros(kin.shape + (p,), theta.dtype).at[..., kin_index].set(jk_sub)
+    return (kin, dyn), (jk, jd)
 
 
 # Compiled once per problem shape (array shapes and the static layout): a second fit of a log of

@@ -23,13 +23,25 @@ def auto_lag(n: int) -> int:
     return max(1, int(math.floor(4.0 * (max(n, 1) / 100.0) ** (2.0 / 9.0))))
 
 
-def newey_west(scores: np.ndarray, lag: int) -> np.ndarray:
-    """S (P, P) from time-ordered scores (K, P) with Bartlett weights up to ``lag``."""
+def newey_west(scores: np.ndarray, lag: int, flat: int = 0) -> np.ndarray:
+    """S (P, P) from time-ordered scores (K, P): Γ₀ + Σ_l w_l (Γ_l + Γ_lᵀ).
+
+    Weights w_l = 1 up to lag ``flat`` (the lags at which the residual windows are known to
+    overlap: their correlation, positive or negative, is all counted), then Bartlett's
+    1 − (l − flat)/(lag − flat + 1) up to ``lag``. A Bartlett taper over lags whose correlation
+    is negative (derivative filters of a noisy signal) overstates S. The result is projected
+    onto the positive semi-definite matrices.
+    """
     s = np.asarray(scores, float)
     out = s.T @ s
-    for l in range(1, min(lag, len(s) - 1) + 1):
+    top = max(lag, flat)
+    for l in range(1, min(top, len(s) - 1) + 1):
         gamma = s[l:].T @ s[:-l]
-        out += (1.0 - l / (lag + 1.0)) * (gamma + gamma.T)
+        weight = 1.0 if l <= flat else 1.0 - (l - flat) / (top - flat + 1.0)
+        out += weight * (gamma + gamma.T)
+    if flat:
+        values, vectors = np.linalg.eigh(0.5 * (out + out.T))
+        out = (vectors * np.maximum(values, 0.0)) @ vectors.T
     return out
 
 
@@ -38,9 +50,10 @@ def _inverse(h: np.ndarray) -> np.ndarray:
     return np.linalg.pinv(h / np.outer(scale, scale), rcond=1e-13) / np.outer(scale, scale)
 
 
-def sandwich(information: np.ndarray, score_streams, lags, extra_information=None) -> np.ndarray:
+def sandwich(information: np.ndarray, score_streams, lags, extra_information=None, flats=None) -> np.ndarray:
     """H⁻¹ S H⁻¹ (P, P), S the sum of the streams' Newey–West estimates (+ prior information)."""
-    meat = sum(newey_west(s, lag) for s, lag in zip(score_streams, lags) if len(s))
+    flats = flats or [0] * len(score_streams)
+    meat = sum(newey_west(s, lag, flat) for s, lag, flat in zip(score_streams, lags, flats) if len(s))
     if extra_information is not None:
         meat = meat + extra_information
     bread = _inverse(information)
