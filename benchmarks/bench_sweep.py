@@ -174,17 +174,13 @@ def shape_for(batch: int) -> tuple[int, int, int]:
     return batch // (samples * n_traj), n_traj, samples
 
 
-_ON_CPU = jax.default_backend() == "cpu"
-
-
 def _pairs_fn(robot, mask, features):
     coefficients = jax.vmap(core.wheel_coefficients)(robot, mask)
-    tanh = core.tanh_by_exp if _ON_CPU else jnp.tanh
-    return jax.vmap(lambda c: jax.vmap(lambda f: core.pair_metrics(c, f, tanh))(features))(coefficients)
+    return jax.vmap(lambda c: jax.vmap(lambda f: core.pair_metrics(c, f))(features))(coefficients)
 
 
-# Compiled as the timed kernel is (the same XLA:CPU options and tanh), so the check covers it.
-_pairs_jit = jax.jit(_pairs_fn, compiler_options=core.CPU_COMPILER_OPTIONS if _ON_CPU else None)
+# Compiled as the timed kernel is (the same XLA:CPU options), so the check covers its codegen.
+_pairs_jit = jax.jit(_pairs_fn, compiler_options=core.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
 
 
 def throughput(batch: int, dtype, numpy_limit: int) -> dict:
@@ -201,7 +197,7 @@ def throughput(batch: int, dtype, numpy_limit: int) -> dict:
            "samples": samples, "compile_s": compile_s, "jax_s": run_s,
            "jax_samples_per_s": n_robots * n_traj * samples / run_s}
     if jax.default_backend() == "cpu" and batch >= 10**5:
-        # The same kernel with XLA:CPU's default (MLIR) fusion emitters and jnp.tanh, for the record.
+        # The same kernel with XLA:CPU's default (MLIR) fusion emitters, for the record.
         plain = jax.jit(core._summary_only).lower(*device_args).compile()
         row["jax_default_emitters_samples_per_s"] = row["batch"] / best_time(
             lambda: jax.block_until_ready(plain(*device_args)))

@@ -43,7 +43,6 @@ kernel is compiled with :data:`CPU_COMPILER_OPTIONS` (see :func:`chunk_kernel`).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import sys
 import time
@@ -70,7 +69,6 @@ __all__ = [
     "masked_wheel_torques",
     "trajectory_features",
     "pair_metrics",
-    "tanh_by_exp",
     "evaluate",
     "chunk_size",
     "chunk_kernel",
@@ -296,23 +294,12 @@ def trajectory_features(trajectories: Trajectories) -> jax.Array:
 # ----------------------------------------------------------------------------- the kernel
 
 
-def tanh_by_exp(x) -> jax.Array:
-    """tanh x as 1 − 2/(1 + e^{2x}): on XLA:CPU cheaper than ``jnp.tanh`` in the sweep kernel.
-
-    Saturates exactly (e^{2x} → ∞ gives 1, → 0 gives −1); its error is a few ulps of 1 in
-    absolute terms (near 0 the subtraction loses the relative accuracy of ``jnp.tanh``, which
-    the rolling-friction torque (M g η/N) tanh(ω/ε) cannot show).
-    """
-    return 1.0 - 2.0 / (1.0 + jnp.exp(2.0 * x))
-
-
-def pair_metrics(coefficients: dict, features, tanh=jnp.tanh) -> jax.Array:
+def pair_metrics(coefficients: dict, features) -> jax.Array:
     """The 7 reductions (see ``_PAIR``) of one robot over one trajectory, fused over time.
 
     Args:
         coefficients: of one robot (:func:`wheel_coefficients`).
         features: (9, T) of one trajectory (:func:`trajectory_features`).
-        tanh: the smooth sign's tanh (``jnp.tanh``, or :func:`tanh_by_exp` on CPU).
 
     Returns:
         (7,): peak |ω|, Σ ω², peak |T|, Σ T², ∫ max(P, 0) dt, ∫ Σ|T ω| dt, max P.
@@ -327,7 +314,7 @@ def pair_metrics(coefficients: dict, features, tanh=jnp.tanh) -> jax.Array:
         omega = k[i, 0] * features[0] + k[i, 1] * features[1] + k[i, 2] * features[2]
         torque = (w[i, 0] * features[3] + w[i, 1] * features[4] + w[i, 2] * features[5]
                   + w[i, 3] * features[6] + w[i, 4] * features[7])
-        torque = torque + rolling[i] * tanh(omega * inverse_width) + viscous[i] * omega
+        torque = torque + rolling[i] * jnp.tanh(omega * inverse_width) + viscous[i] * omega
         speeds.append(omega)
         torques.append(torque)
     peak_speed, peak_torque = jnp.abs(speeds[0]), jnp.abs(torques[0])
@@ -355,10 +342,10 @@ def pair_metrics(coefficients: dict, features, tanh=jnp.tanh) -> jax.Array:
     return jnp.stack(jax.lax.reduce(operands, inits, combine, (0,)))
 
 
-def _chunk(robot: Robot, mask, features, max_speed, max_torque, tanh=jnp.tanh):
+def _chunk(robot: Robot, mask, features, max_speed, max_torque):
     """Per-(robot, trajectory) reductions (R, n, 7) and per-robot summaries of one robot chunk."""
     coefficients = jax.vmap(wheel_coefficients)(robot, mask)
-    pairs = jax.vmap(lambda c: jax.vmap(lambda f: pair_metrics(c, f, tanh))(features))(coefficients)
+    pairs = jax.vmap(lambda c: jax.vmap(lambda f: pair_metrics(c, f))(features))(coefficients)
     samples = features.shape[-1]
     n_traj = features.shape[0]
     active = coefficients["active"]
@@ -389,22 +376,20 @@ def _chunk(robot: Robot, mask, features, max_speed, max_torque, tanh=jnp.tanh):
 
 # XLA:CPU's newer (MLIR) fusion emitters compile the variadic time reduction of pair_metrics to
 # scalar code; its classic emitters vectorise it: 4–6× the throughput on this project's CPUs,
-# the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py). The option is
-# passed to these jitted functions only, and only when the sweep runs on CPU devices; nothing
-# global changes. On CPU the smooth sign also uses tanh_by_exp (about 1.3× the throughput there;
-# GPUs have a fast tanh of their own).
+# the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py). The option is passed to these two
+# jitted functions only, and only when the sweep runs on CPU devices; nothing global changes.
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
-def _summary_only(*args, tanh=jnp.tanh):
-    return _chunk(*args, tanh=tanh)[0]
+def _summary_only(*args):
+    return _chunk(*args)[0]
 
 
 _KERNELS = {
     (False, False): jax.jit(_summary_only),
     (True, False): jax.jit(_chunk),
-    (False, True): jax.jit(functools.partial(_summary_only, tanh=tanh_by_exp), compiler_options=CPU_COMPILER_OPTIONS),
-    (True, True): jax.jit(functools.partial(_chunk, tanh=tanh_by_exp), compiler_options=CPU_COMPILER_OPTIONS),
+    (False, True): jax.jit(_summary_only, compiler_options=CPU_COMPILER_OPTIONS),
+    (True, True): jax.jit(_chunk, compiler_options=CPU_COMPILER_OPTIONS),
 }
 
 
@@ -414,8 +399,7 @@ def chunk_kernel(per_trajectory: bool = False, platform: str | None = None):
     Args:
         per_trajectory: also return the per-(robot, trajectory) results.
         platform: the devices' platform ("cpu", "gpu", …; default: JAX's default backend);
-            on "cpu" the kernel is compiled with :data:`CPU_COMPILER_OPTIONS` and uses
-            :func:`tanh_by_exp`.
+            on "cpu" the kernel is compiled with :data:`CPU_COMPILER_OPTIONS`.
     """
     platform = jax.default_backend() if platform is None else platform
     return _KERNELS[(bool(per_trajectory), platform == "cpu")]
