@@ -384,13 +384,14 @@ def _covariance(problem: Problem, theta, free):
 
 
 def _excitation(problem: Problem, robot):
+    """(95th percentile of |yaw rate|, of |speed|) of the wheel-derived body twist (numpy)."""
     speed = wheel_speed_signal(problem.log.joints)
-    k = np.asarray(jax.jit(lambda r: jnp.linalg.pinv(
-        (jnp.stack([-jnp.sin(r.wheel_angle + r.roller_angle), jnp.cos(r.wheel_angle + r.roller_angle),
-                    r.wheel_position[:, 0] * jnp.cos(r.wheel_angle + r.roller_angle)
-                    + r.wheel_position[:, 1] * jnp.sin(r.wheel_angle + r.roller_angle)]).T
-         / (r.wheel_radius * jnp.cos(r.roller_angle))[:, None])))(robot))
-    twist = speed @ k.T
+    beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
+    rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
+    pos = np.asarray(robot.wheel_position)
+    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+    k = np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
+    twist = speed @ np.linalg.pinv(k).T
     return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
 
 
