@@ -26,12 +26,18 @@ from omnijax.identify import fit, load_spec
 from omnijax.identify.fleet import FleetInfo, fit_many
 
 # The batch and the single fit run the same arithmetic but for the order of a few sums (the
-# normal equations are summed on the device, the costs compared there): iterates agree to
-# ~1e-13 relative; near the optimum the solver's stopping tests (relative cost change 1e-10, step
-# 1e-6) can end a log's last iteration a hair apart, which moves an estimate by < 1e-9 of itself
-# and a standard error (a derivative of it) by < 1e-7.
+# normal equations and costs are summed on the device, in numpy by fit): on the same iteration
+# path the iterates agree to ~1e-13 relative, the estimates to < 1e-9 and a standard error (a
+# derivative of them) to < 1e-7.
 VALUE_RTOL = 1e-8
 SE_RTOL = 1e-6
+# At the optimum a last step changes the cost by ~1e-13 of itself: whether it counts as a
+# decrease can go either way between the two summation orders, and one fit then stops one
+# iteration apart. Both are converged within the solver's own step test (1e-6 in θ, i.e.
+# relative for the log-parametrised values), so the estimates agree to that, the standard
+# errors to ~1e-4.
+TIE_VALUE_RTOL = 2e-6
+TIE_SE_RTOL = 1e-4
 # The sharded batch runs each log's kernels unchanged on its own device: the same bits, up to
 # reassociated sums.
 SHARDED_RTOL = 1e-10
@@ -83,8 +89,16 @@ def fleet(logs, spec):
     return fit_many(logs, spec, info=info), info
 
 
-def assert_same(batched, single, value_rtol=VALUE_RTOL, se_rtol=SE_RTOL):
-    """Every number of a FitResult the fleet must reproduce, at the given tolerances."""
+def assert_same(batched, single):
+    """Every number of a FitResult the fleet must reproduce, at the tolerances above."""
+    assert batched.converged == single.converged
+    if batched.message == single.message and batched.iterations == single.iterations:
+        value_rtol, se_rtol = VALUE_RTOL, SE_RTOL
+    else:
+        # a tie in the last stopping test (see TIE_VALUE_RTOL): both must still have converged
+        assert batched.converged and single.converged, (batched.message, single.message)
+        assert abs(batched.iterations - single.iterations) <= 1
+        value_rtol, se_rtol = TIE_VALUE_RTOL, TIE_SE_RTOL
     assert [p.name for p in batched.parameters] == [p.name for p in single.parameters]
     for b, s in zip(batched.parameters, single.parameters):
         assert (b.free, b.identifiable, b.unit, b.initial) == (s.free, s.identifiable, s.unit, s.initial), b.name
@@ -98,15 +112,6 @@ def assert_same(batched, single, value_rtol=VALUE_RTOL, se_rtol=SE_RTOL):
     np.testing.assert_allclose(batched.covariance, single.covariance, rtol=0, atol=se_rtol * scale)
     np.testing.assert_allclose(batched.correlation, single.correlation, rtol=0, atol=se_rtol)
     assert batched.covariance_method == single.covariance_method
-    assert batched.converged == single.converged
-    if batched.message != single.message:
-        # At the optimum a last step changes the cost by ~1e-13 of itself: whether it counts as
-        # a decrease can go either way between the two summation orders (the estimates differ
-        # far below VALUE_RTOL); both must then still say they converged.
-        assert batched.converged and single.converged, (batched.message, single.message)
-        assert abs(batched.iterations - single.iterations) <= 1
-    else:
-        assert batched.iterations == single.iterations
     assert batched.cost == pytest.approx(single.cost, rel=value_rtol)
     bi, si = batched.identifiability, single.identifiability
     assert (bi.rank, bi.n_free, bi.warnings, bi.unidentified) == (si.rank, si.n_free, si.warnings, si.unidentified)

@@ -1,43 +1,57 @@
 """Fleet fits: many logs identified at once, with the single fit's method and results.
 
 ``fit_many(logs, spec)`` returns, for every log, the :class:`~omnijax.identify.FitResult` that
-``fit(log, spec)`` returns (to rounding: the test compares them), but runs the logs together:
+``fit(log, spec)`` returns (to rounding: the tests compare them field by field), but runs the
+logs together:
 
-1. *host preparation, per log*: the clock-offset search (vectorised over the candidate offsets)
-   and :class:`~omnijax.identify.fitting.Problem` (``residuals.prepare``: kinematic blocks and
-   dynamic-window moments), as the single fit does.
-2. *stacking*: each log's arrays are stacked along a new leading *log axis*. Logs of equal
-   shape stack as they are; unequal ones are padded to the longest (kinematic blocks and samples
-   per block, dynamic windows, wheel samples) with a mask of 0 on the padded rows, which the
-   residuals multiply by: a padded row's residual and Jacobian row are exact zeros, so padding
-   changes neither the estimate nor the covariance. Wheel series are padded by continuing
-   their last step linearly, which keeps the interpolation's end slope (and so every real
-   residual) unchanged.
-3. *one jitted evaluation for all logs*: residuals and Jacobian (``residuals._with_jacobian``,
-   the single fit's own function), the whitening of ``Problem.whitened`` and the normal
-   equations JᵀWJ, JᵀWr and the cost (W: Huber's IRLS weights or 1) per log, mapped over the
-   log axis. The log axis is sharded across ``devices`` (a 1-D ``jax.sharding.Mesh``, see
-   :mod:`omnijax.sharding`; ``shard_map`` keeps each log's work on the device holding it).
-4. *batched Levenberg–Marquardt*: the single fit's ``solver.levenberg_marquardt`` run as one
-   state machine over every log: each round evaluates every log's next point in one call;
-   a log that converged stops moving while the others go on; the damped normal equations of
-   all logs are solved as one stacked (K, F, F) ``numpy.linalg.solve``. Its rules (λ updates,
-   12 tries, the three stopping tests, bounds by projection) are the single solver's.
-5. *per log, on the host*: the noise re-estimates, identifiability, covariance, residual
-   statistics and validation of the single fit — D1's functions (``Problem.estimate_noise``,
-   ``_unidentified``, ``_covariance``, ``_stream_stats``, ``_validate``, ``_plot_series``)
-   served with the batch's residuals, so they compute exactly what they compute for ``fit``.
+1. *host preparation, per log*: the clock-offset search (the single fit's grid and cost, the
+   candidate offsets evaluated together) and :class:`~omnijax.identify.fitting.Problem`
+   (``residuals.prepare``), as ``fit`` does.
+2. *stacking*: each log's residual data are stacked along a new leading *log axis*. Logs of
+   equal shape stack as they are; unequal ones are padded to the largest (kinematic blocks
+   and samples per block, dynamic windows, wheel samples) with masks of 0 on the padded
+   rows, which the residuals multiply by: a padded row's residual and Jacobian row are exact
+   zeros, so padding changes neither the estimate nor the covariance. Wheel series are padded
+   by continuing their last step linearly, which keeps the cubic interpolation's end slope
+   (and so every real residual) unchanged. Logs with another parameter layout (wheel count,
+   per-wheel parameters) form their own batch.
+3. *one jitted evaluation for all logs*: the single fit's residuals (``residuals.residuals``),
+   their Jacobian, the whitening of ``Problem.whitened`` and the normal equations JᵀWJ, JᵀWr
+   and the cost (W: Huber's IRLS weights, or 1) of every log, mapped over the log axis
+   (``lax.map`` on CPU, where it runs each log's kernels as fast as a single fit's; ``vmap``
+   on accelerators). The streams a stage weighs by 0, and logs that stopped moving, are
+   skipped under ``lax.cond``. The log axis is sharded across ``devices`` (a 1-D
+   ``jax.sharding.Mesh`` from :mod:`omnijax.sharding`, with ``shard_map`` so each log's work
+   stays on the device that holds it).
+4. *batched Levenberg–Marquardt*: ``solver.levenberg_marquardt`` as one state machine over
+   the logs: each round evaluates every moving log's next point in one call; a log that
+   converged stops moving while the others go on; the damped normal equations of all logs
+   are solved as one stacked (K, F, F) ``numpy.linalg.solve``. λ updates, the 12 tries, the
+   three stopping tests and the bounds are the single solver's.
+5. *the single fit's own code, replayed*: the stages (``fitting._stages``, ``_joint``,
+   ``_unidentified``, ``_validate``, ``_covariance``, ``_stream_stats``, ``_plot_series``) run
+   per log unchanged, on a ``Problem`` whose solves and residual evaluations come from the
+   batch. A step runs for every log until each asks for something not yet computed (a solve,
+   or residuals at a new point and state); those requests are computed for all logs in
+   batched calls; the logs run again and get further. Only ``_fit``'s orchestration between
+   these steps and its assembly of the result are mirrored here (:func:`_result`).
 
-Logs that leave the common path — no usable pose track or no torques, or a parameter the data
-do not identify (the single fit then holds it and refits the rest) — are fitted by ``fit``
-itself, one by one, after the batch; their results are the single fit's by construction.
+Logs that leave the common path — no usable pose track or no torques (the single fit's
+scale-ambiguity branch), or a parameter the data do not identify (the single fit then holds
+it and refits the rest) — are fitted by ``fit`` itself, one by one, after the batch; their
+results are the single fit's by construction (``FleetInfo.reasons`` says which and why).
 
-Bad input: every log is checked (and prepared) before any fitting starts; the first log that
-cannot be fitted raises :class:`~omnijax.errors.InputError` naming its index and source, and
-no result is returned (a fleet run that silently drops a robot would be worse). A fit that runs
-but does not converge is reported in its result (``converged=False``), as for ``fit``.
+Bad input: every log is checked and prepared before any fitting; the first log that cannot be
+fitted raises :class:`~omnijax.errors.InputError` naming its index and source, and no result
+is returned (a fleet run that silently drops a robot is worse than one that stops). A fit that
+runs but does not converge is reported in its result (``converged=False``), as for ``fit``.
 
->>> from omnijax.identify import fit_many, load_spec           # doctest: +SKIP
+Agreement with ``fit``: the batch sums the normal equations on the device where ``fit`` sums
+them in numpy, so iterates agree to ~1e-13 relative; at the optimum, a last step that changes
+the cost by ~1e-13 of itself may count as a decrease in one and not the other (the stopping
+message then differs, the estimates by < 1e-9 relative).
+
+>>> from omnijax.identify.fleet import fit_many              # doctest: +SKIP
 >>> results = fit_many([log_a, log_b], load_spec("fitting/omni3.toml"))   # doctest: +SKIP
 """
 
@@ -60,7 +74,7 @@ from omnijax.errors import InputError
 from omnijax.identify import fitting as _fitting
 from omnijax.identify import transforms
 from omnijax.identify.fitting import KINEMATIC, Problem
-from omnijax.identify.residuals import Layout, _with_jacobian, residuals, unpack, wheel_speed_signal
+from omnijax.identify.residuals import Layout, _with_jacobian, unpack, wheel_speed_signal
 from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate
 from omnijax.identify.solver import Solution, huber_weights, robust_cost
 from omnijax.identify.spec import PARAMETERS, FitSpec
@@ -77,7 +91,9 @@ class FleetInfo:
     Attributes:
         batched: indices of the logs fitted in the batch.
         single: indices fitted one by one by ``fit`` (and why, in ``reasons``).
-        rounds: batched evaluations (each evaluates every log of its group once).
+        rounds: batched evaluations (each a call of the jitted evaluation over its group).
+        evaluations: log evaluations those rounds computed (logs still moving, summed over rounds).
+        evaluation_s: s spent in the batched evaluations (device time and transfers).
         unserved: residual evaluations the batch did not provide (each one a single-log call;
             0 when the batch served every evaluation the per-log code asked for).
         timings: s per stage of the whole fleet fit.
@@ -88,13 +104,18 @@ class FleetInfo:
     single: list = dataclasses.field(default_factory=list)
     reasons: dict = dataclasses.field(default_factory=dict)
     rounds: int = 0
+    evaluations: int = 0
+    evaluation_s: float = 0.0
     unserved: int = 0
     timings: dict = dataclasses.field(default_factory=dict)
     devices: int = 1
 
 
-class _Need(Exception):
-    """Raised inside a replayed per-log function: it asked for something the batch has not served yet."""
+class _Need(BaseException):
+    """Raised inside a replayed per-log function: it asked for something the batch has not served yet.
+
+    A BaseException, so that no ``except Exception`` in the code it passes through swallows it.
+    """
 
     def __init__(self, request):
         super().__init__(request[0])
@@ -388,14 +409,6 @@ _DYN_KEYS = ("dyn_torque", "dyn_friction", "dyn_speed", "dyn_dspeed", "dyn_secon
 _KIN_KEYS = ("kin_time", "kin_pose", "kin_mask", "kin_out")
 
 
-def _kinematic_columns(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of θ the kinematic stream depends on (``fitting.KINEMATIC``) and the others."""
-    owner = [name for name, size, _ in layout.entries for _ in range(size)]
-    cols = np.array([i for i, o in enumerate(owner) if o in KINEMATIC], int)
-    rest = np.array([i for i, o in enumerate(owner) if o not in KINEMATIC], int)
-    return cols, rest
-
-
 def _normal_terms(r, jac, c):
     """Huber-weighted (cost, Jᵀwr, JᵀwJ) of whitened rows r (M,), J (M, P); c = inf: least squares."""
     a = jnp.abs(r)
@@ -408,16 +421,14 @@ def _normal_terms(r, jac, c):
 
 
 def _evaluate_one(theta, data, weights, flags, layout: Layout):
-    """One log: (cost, g (P,), H (P, P), leak, raw parts) of the whitened residuals at θ (P,).
+    """One log: (cost, g (P,), H (P, P), raw parts) of the whitened residuals at θ (P,).
 
-    The streams are evaluated apart, each only where ``flags`` (need kinematic, need dynamic)
-    asks for it (a stage that weighs a stream by 0, or a log that stopped moving, skips it: its
-    rows are zeros either way). The kinematic Jacobian is taken along the parameters it depends
-    on (``fitting.KINEMATIC``) plus one probe direction along all the others, whose derivative
-    (``leak``) must be exactly 0: it checks that dependence on every evaluation.
+    The streams are evaluated apart (``residuals._with_jacobian`` on the log's data with the
+    other stream's arrays empty), each only where ``flags`` (need kinematic, need dynamic) asks
+    for it: a stage that weighs a stream by 0, or a log that stopped moving, skips it (its rows
+    are zeros either way).
     """
     p = theta.shape[0]
-    cols, rest = _kinematic_columns(layout)
     data = dict(data, **{k: weights[k] for k in _MUTABLE if k in weights})
     kin_data = {k: (v[:0] if k in _DYN_KEYS else v) for k, v in data.items()}
     dyn_data = {k: (v[:0] if k in _KIN_KEYS else v) for k, v in data.items()}
@@ -426,25 +437,16 @@ def _evaluate_one(theta, data, weights, flags, layout: Layout):
     c = weights["huber"]
 
     def kin_branch(theta):
-        def f(t):
-            return residuals(t, kin_data, layout)[0]
-
-        basis = np.zeros((len(cols) + 1, p))
-        basis[np.arange(len(cols)), cols] = 1.0
-        basis[-1, rest] = 1.0 + np.arange(len(rest)) / max(len(rest), 1)  # distinct weights
-        kin, tangents = jax.vmap(lambda v: jax.jvp(f, (theta,), (v,)), out_axes=(None, 0))(jnp.asarray(basis))
-        jk = jnp.zeros(kin.shape + (p,), kin.dtype).at[..., cols].set(jnp.moveaxis(tangents[:-1], 0, -1))
-        leak = jnp.max(jnp.abs(tangents[-1])) if len(rest) else jnp.zeros((), kin.dtype)
+        (kin, _), (jk, _) = _with_jacobian(theta, kin_data, layout)
         s = weights["s"]
         wk = weights["kin_rows"][:, None, None]
         r = (kin / s * wk).reshape(-1)
         jac = (jk / s[:, None] * wk[..., None]).reshape(-1, p)
         cost, g, h = _normal_terms(r, jac, c)
-        return cost, g, h, leak, kin, jk
+        return cost, g, h, kin, jk
 
     def kin_skip(theta):
-        z = jnp.zeros((), theta.dtype)
-        return z, jnp.zeros(p), jnp.zeros((p, p)), z, jnp.zeros((b, m, 3)), jnp.zeros((b, m, 3, p))
+        return jnp.zeros((), theta.dtype), jnp.zeros(p), jnp.zeros((p, p)), jnp.zeros((b, m, 3)), jnp.zeros((b, m, 3, p))
 
     def dyn_branch(theta):
         (_, dyn), (_, jd) = _with_jacobian(theta, dyn_data, layout)
@@ -458,14 +460,14 @@ def _evaluate_one(theta, data, weights, flags, layout: Layout):
     def dyn_skip(theta):
         return jnp.zeros((), theta.dtype), jnp.zeros(p), jnp.zeros((p, p)), jnp.zeros((w_count, 3)), jnp.zeros((w_count, 3, p))
 
-    ck, gk, hk, leak, kin, jk = jax.lax.cond(flags[0] > 0, kin_branch, kin_skip, theta)
+    ck, gk, hk, kin, jk = jax.lax.cond(flags[0] > 0, kin_branch, kin_skip, theta)
     cd, gd, hd, dyn, jd = jax.lax.cond(flags[1] > 0, dyn_branch, dyn_skip, theta)
-    return ck + cd, gk + gd, hk + hd, leak, (kin, dyn, jk, jd)
+    return ck + cd, gk + gd, hk + hd, (kin, dyn, jk, jd)
 
 
 @functools.lru_cache(maxsize=16)
 def _evaluator(layout: Layout, devices: tuple, map_over_logs: bool):
-    """The jitted evaluation of every log: (θ (K, P), data, weights, flags (K, 2)) -> (cost, g, H, leak, raw),
+    """The jitted evaluation of every log: (θ (K, P), data, weights, flags (K, 2)) -> (cost, g, H, raw),
     the log axis sharded over ``devices``."""
     one = functools.partial(_evaluate_one, layout=layout)
 
@@ -528,14 +530,12 @@ class _Batch:
         streams = np.ones((self.k, 2), bool) if streams is None else np.asarray(streams, bool)
         flags = running[:, None] & self.need & streams
         (padded, flags), _ = sharding.pad_to_multiple((thetas, flags.astype(float)), len(self.devices))
-        cost, g, h, leak, raw = self.fn(self._put(padded), self.data, self.weights, self._put(flags))
+        t0 = time.perf_counter()
+        cost, g, h, raw = self.fn(self._put(padded), self.data, self.weights, self._put(flags))
+        cost = np.array(sharding.gather(cost)[: self.k])  # waits for the round
+        self.info.evaluation_s += time.perf_counter() - t0
         self.info.rounds += 1
-        leak = np.asarray(sharding.gather(leak))[: self.k]
-        if np.any(leak > 0):
-            raise RuntimeError(
-                "fit_many: the kinematic residuals depend on a parameter outside fitting.KINEMATIC "
-                f"({self.layout.entries}); omnijax/identify/fleet.py's restricted Jacobian must follow the model")
-        cost = np.array(sharding.gather(cost)[: self.k])
+        self.info.evaluations += int(np.sum(np.any(flags[: self.k] > 0, axis=1)))
         g = np.array(sharding.gather(g)[: self.k])
         h = np.array(sharding.gather(h)[: self.k])
         for i, p in enumerate(self.problems):
