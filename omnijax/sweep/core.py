@@ -402,7 +402,23 @@ def chunk_kernel(per_trajectory: bool = False, platform: str | None = None):
             on "cpu" the kernel is compiled with :data:`CPU_COMPILER_OPTIONS`.
     """
     platform = jax.default_backend() if platform is None else platform
-    return _KERNELS[(bool(per_trajectory), platform == "cpu")]
+    cpu = platform == "cpu" and not _CPU_OPTIONS_REJECTED
+    return _KERNELS[(bool(per_trajectory), cpu)]
+
+
+_CPU_OPTIONS_REJECTED = False  # set if this jaxlib does not know CPU_COMPILER_OPTIONS
+
+
+def _run_kernel(kernel, per_trajectory, args):
+    """Call a chunk kernel; if XLA rejects the CPU options (another jaxlib), use the default one."""
+    global _CPU_OPTIONS_REJECTED
+    try:
+        return kernel(*args)
+    except jax.errors.JaxRuntimeError as error:
+        if "compile option" not in str(error) or kernel is not _KERNELS[(bool(per_trajectory), True)]:
+            raise
+        _CPU_OPTIONS_REJECTED = True
+        return _KERNELS[(bool(per_trajectory), False)](*args)
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -575,10 +591,10 @@ def evaluate(
         fields, chunk_mask = sharding.shard_batch(chunk, mesh)
         args = (Robot(**fields), chunk_mask, features, max_speed, max_torque)
         if per_trajectory:
-            summary, per_pair = kernel(*args)
+            summary, per_pair = _run_kernel(kernel, True, args)
             pairs.append(jax.tree.map(lambda x: x[:count], sharding.gather(per_pair)))
         else:
-            summary = kernel(*args)
+            summary = _run_kernel(kernel, False, args)
         summaries.append(jax.tree.map(lambda x: x[:count], sharding.gather(summary)))
         if report:
             report(piece.stop, n_robots)
