@@ -1,6 +1,6 @@
 """Calibration of identification: coverage, bias and efficiency over many simulated logs.
 
-For each robot (a 3-wheel omni and a 4-wheel mecanum with null-space torques, the sample specs
+For each robot (a 3-wheel omni, a 4-wheel omni and a 4-wheel mecanum, both with null-space torques, the sample specs
 of data/), ``omnijax.synthetic.make_logs`` simulates one trajectory (one drive seed) recorded
 with independent noise many times (one noise seed per log: the logs share one rollout, so the
 design is fixed and the spread of the estimates is the noise's alone). Each log is fitted with
@@ -23,7 +23,7 @@ the matching spec of fitting/, and for every free parameter the benchmark report
 Alternatives are measured on the same logs (``--alternatives``): the "savgol" dynamic residuals
 and plain Gauss–Newton covariance. Results go to benchmarks/results/bench_identification.json.
 
-    python benchmarks/bench_identification.py            # 60 logs per robot (>= 100 in all)
+    python benchmarks/bench_identification.py            # 100 logs per robot
     python benchmarks/bench_identification.py --quick    # 12 per robot, a smoke run
 """
 
@@ -52,7 +52,7 @@ from omnijax.identify.fitting import Problem
 from omnijax.robot import wrench_matrix
 
 ROOT = Path(__file__).resolve().parent.parent
-ROBOTS = ("omni3", "mecanum4")
+ROBOTS = ("omni3", "omni4", "mecanum4")
 TARGET_COVERAGE = (0.90, 0.99)
 TARGET_BIAS = 1.0 / 3.0
 TARGET_EFFICIENCY = 1.2
@@ -184,12 +184,12 @@ def verdict(entry: dict, name: str) -> list[str]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="12 logs per robot (smoke run)")
-    parser.add_argument("--logs", type=int, default=None, help="logs per robot (default 60)")
+    parser.add_argument("--logs", type=int, default=None, help="logs per robot (default 100)")
     parser.add_argument("--duration", type=float, default=30.0, help="s per simulated log")
     parser.add_argument("--alternatives", action="store_true", help="also the savgol residuals and Gauss–Newton covariance")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_identification.json"))
     args = parser.parse_args(argv)
-    n_logs = args.logs or (12 if args.quick else 60)
+    n_logs = args.logs or (12 if args.quick else 100)
     started = time.perf_counter()
     results = {
         "benchmark": "bench_identification",
