@@ -86,7 +86,9 @@ def singles(logs, short_log, spec):
 @pytest.fixture(scope="module")
 def fleet(logs, spec):
     info = FleetInfo()
-    return fit_many(logs, spec, info=info), info
+    calls = []
+    results = fit_many(logs, spec, info=info, progress=lambda *args: calls.append(args))
+    return results, info, calls
 
 
 def assert_same(batched, single):
@@ -134,13 +136,30 @@ def assert_same(batched, single):
 
 
 def test_fit_many_equals_the_single_fits(fleet, singles):
-    results, info = fleet
+    results, info, calls = fleet
     assert len(results) == len(SEEDS)
     # every log went through the batch, and the batch served every residual evaluation
     assert info.batched == [0, 1, 2] and info.single == [] and info.unserved == 0
     for batched, single in zip(results, singles[0]):
         assert single.converged
         assert_same(batched, single)
+    # progress as fit reports it: (stage, step, total, cost) from the host, every solver stage
+    stages = {c[0].split(" (")[0] for c in calls}
+    assert {"kinematic", "dynamic", "joint", "validation", "covariance"} <= stages, stages
+    assert all(isinstance(c[1], int) and (c[3] is None or np.isfinite(c[3])) for c in calls)
+
+
+def test_a_log_without_pose_is_fitted_alone_in_order(logs, spec, fleet):
+    # No pose track: the single fit's scale-ambiguity branch, which the batch leaves to fit().
+    no_pose = dataclasses.replace(logs[0], pose=None)
+    info = FleetInfo()
+    results = fit_many([logs[0], no_pose, logs[1], logs[2]], spec, info=info)
+    assert info.batched == [0, 2, 3] and info.single == [1] and "pose" in info.reasons[1]
+    alone = results[1]
+    assert not alone.parameter("mass").identifiable
+    assert any("r–M–J" in w for w in alone.identifiability.warnings)
+    for batched, previous in zip([results[0], results[2], results[3]], fleet[0]):
+        assert_same(batched, previous)  # the same batch of three as the fixture's, in order
 
 
 def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec):
