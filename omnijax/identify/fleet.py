@@ -583,7 +583,8 @@ def _solve_steps(h, g, lam, free_idx):
 
 
 def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_iterations=None):
-    """``solver.levenberg_marquardt`` for the active logs together: {i: (Solution, raw parts at θ)}.
+    """``solver.levenberg_marquardt`` for the active logs together: {i: Solution}; each log's residuals
+    at its solution are served to its problem.
 
     Arguments:
         active: indices of the logs to solve (the others are evaluated but do not move).
