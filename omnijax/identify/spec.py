@@ -245,49 +245,49 @@ def _robot(where, table: dict) -> Robot:
 
 
 def _build(where, table, layout, n, kw) -> Robot:
-    if True:
-        if layout == "omni":
-            return omni(
-                n, wheel_distance=_number(where, "robot", "wheel_distance", table["wheel_distance"], positive=True),
-                angle_offset=_number(where, "robot", "angle_offset", table.get("angle_offset", 0.0)), **kw,
-            )
-        if layout == "mecanum":
-            for key in ("half_length", "half_width"):
-                if key not in table:
-                    raise where.error("robot", key, "a value (required for layout 'mecanum')", None)
-            return mecanum(
-                _number(where, "robot", "half_length", table["half_length"], positive=True),
-                _number(where, "robot", "half_width", table["half_width"], positive=True), **kw,
-            )
-        position = table.get("wheel_position")
-        if (not isinstance(position, list) or len(position) != n
-                or not all(isinstance(p, list) and len(p) == 2 for p in position)):
-            raise where.error("robot", "wheel_position", f"a list of {n} [x, y] pairs in m", position)
-        for i, p in enumerate(position):
-            _numbers(where, "robot", f"wheel_position[{i}]", p, 2)
-        angles = [_number(where, "robot", f"wheel_angle[{i}]", a) for i, a in enumerate(table["wheel_angle"])]
-        roller = _numbers(where, "robot", "roller_angle", table.get("roller_angle", 0.0), n)
-        inertia = kw.get("inertia")
-        if inertia is None:  # eq 2.2 with R = the farthest wheel
-            inertia = 0.5 * kw["mass"] * float(np.max(np.hypot(*np.asarray(position, float).T))) ** 2
-
-        def wheel(value):
-            return jnp.broadcast_to(jnp.asarray(value, jnp.float64), (n,))
-
-        return Robot(
-            wheel_position=jnp.asarray(position, jnp.float64),
-            wheel_angle=jnp.asarray(angles, jnp.float64),
-            wheel_radius=wheel(kw["wheel_radius"]),
-            roller_angle=wheel(roller),
-            mass=jnp.asarray(kw["mass"], jnp.float64),
-            inertia=jnp.asarray(inertia, jnp.float64),
-            rolling_friction=wheel(kw["rolling_friction"]) if isinstance(kw["rolling_friction"], list)
-            else jnp.asarray(kw["rolling_friction"], jnp.float64),
-            wheel_inertia=wheel(kw["wheel_inertia"]),
-            viscous_friction=wheel(kw["viscous_friction"]) if isinstance(kw["viscous_friction"], list)
-            else jnp.asarray(kw["viscous_friction"], jnp.float64),
-            friction_width=jnp.asarray(kw["friction_width"], jnp.float64),
+    """The initial robot of a [robot] table (float64 leaves; host-checked by omnijax.robot)."""
+    if layout == "omni":
+        return omni(
+            n, wheel_distance=_number(where, "robot", "wheel_distance", table["wheel_distance"], positive=True),
+            angle_offset=_number(where, "robot", "angle_offset", table.get("angle_offset", 0.0)), **kw,
         )
+    if layout == "mecanum":
+        for key in ("half_length", "half_width"):
+            if key not in table:
+                raise where.error("robot", key, "a value (required for layout 'mecanum')", None)
+        return mecanum(
+            _number(where, "robot", "half_length", table["half_length"], positive=True),
+            _number(where, "robot", "half_width", table["half_width"], positive=True), **kw,
+        )
+    position = table.get("wheel_position")
+    if (not isinstance(position, list) or len(position) != n
+            or not all(isinstance(p, list) and len(p) == 2 for p in position)):
+        raise where.error("robot", "wheel_position", f"a list of {n} [x, y] pairs in m", position)
+    for i, p in enumerate(position):
+        _numbers(where, "robot", f"wheel_position[{i}]", p, 2)
+    angles = [_number(where, "robot", f"wheel_angle[{i}]", a) for i, a in enumerate(table["wheel_angle"])]
+    roller = _numbers(where, "robot", "roller_angle", table.get("roller_angle", 0.0), n)
+    inertia = kw.get("inertia")
+    if inertia is None:  # eq 2.2 with R = the farthest wheel
+        inertia = 0.5 * kw["mass"] * float(np.max(np.hypot(*np.asarray(position, float).T))) ** 2
+
+    def wheel(value):
+        return jnp.broadcast_to(jnp.asarray(value, jnp.float64), (n,))
+
+    return Robot(
+        wheel_position=jnp.asarray(position, jnp.float64),
+        wheel_angle=jnp.asarray(angles, jnp.float64),
+        wheel_radius=wheel(kw["wheel_radius"]),
+        roller_angle=wheel(roller),
+        mass=jnp.asarray(kw["mass"], jnp.float64),
+        inertia=jnp.asarray(inertia, jnp.float64),
+        rolling_friction=wheel(kw["rolling_friction"]) if isinstance(kw["rolling_friction"], list)
+        else jnp.asarray(kw["rolling_friction"], jnp.float64),
+        wheel_inertia=wheel(kw["wheel_inertia"]),
+        viscous_friction=wheel(kw["viscous_friction"]) if isinstance(kw["viscous_friction"], list)
+        else jnp.asarray(kw["viscous_friction"], jnp.float64),
+        friction_width=jnp.asarray(kw["friction_width"], jnp.float64),
+    )
 
 
 _PARAMETER_KEYS = {"free", "per_wheel", "lower", "upper", "prior_mean", "prior_sd", "initial"}
