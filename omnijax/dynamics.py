@@ -154,8 +154,8 @@ def wheel_torques(robot: Robot, pose, pose_rate, pose_accel) -> jax.Array:
     >>> import jax.numpy as jnp
     >>> from omnijax import omni
     >>> robot = omni(3, 0.05, 0.2, 10.0)  # J = 0.2: spin-up needs 3 forces of J φ̈ / (3 R)
-    >>> wheel_torques(robot, jnp.zeros(3), jnp.zeros(3), jnp.array([0.0, 0.0, 3.0])).round(6)
-    Array([0.05, 0.05, 0.05], dtype=float32)
+    >>> print(wheel_torques(robot, jnp.zeros(3), jnp.zeros(3), jnp.array([0.0, 0.0, 3.0])).round(6))
+    [0.05 0.05 0.05]
     """
     heading = -pose[..., 2]
     vx, vy = rotate_components(heading, pose_rate[..., 0], pose_rate[..., 1])

@@ -45,8 +45,8 @@ def body_to_world(pose, twist) -> jax.Array:
     Also maps any body-frame planar vector (force and torque, ...) into the world frame.
 
     >>> import jax.numpy as jnp
-    >>> body_to_world(jnp.array([0.0, 0.0, jnp.pi / 2]), jnp.array([1.0, 0.0, 0.5])).round(6)
-    Array([0. , 1. , 0.5], dtype=float32)
+    >>> print(body_to_world(jnp.array([0.0, 0.0, jnp.pi / 2]), jnp.array([1.0, 0.0, 0.5])).round(6) + 0.0)
+    [0.  1.  0.5]
     """
     return rotate(pose[..., 2], twist)
 

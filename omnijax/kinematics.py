@@ -44,8 +44,8 @@ def wheel_speeds(robot: Robot, twist) -> jax.Array:
 
     >>> import jax.numpy as jnp
     >>> from omnijax import omni
-    >>> wheel_speeds(omni(3, 0.05, 0.2, 10.0), jnp.array([0.0, 0.0, 1.0]))  # pure spin: R ω / r
-    Array([4., 4., 4.], dtype=float32)
+    >>> print(wheel_speeds(omni(3, 0.05, 0.2, 10.0), jnp.array([0.0, 0.0, 1.0])))  # pure spin: R ω / r
+    [4. 4. 4.]
     """
     (jacobian,) = per_robot(wheel_jacobian(robot))
     return rows_times(jacobian, twist)
@@ -108,8 +108,8 @@ def odometry(robot: Robot, wheel_angles, pose0=None) -> jax.Array:
     >>> from omnijax import omni
     >>> robot = omni(3, 0.05, 0.2, 10.0)
     >>> angles = jnp.outer(jnp.linspace(0.0, 1.0, 5), wheel_speeds(robot, jnp.array([0.0, 0.0, jnp.pi])))
-    >>> odometry(robot, angles)[-1].round(5)  # half a turn on the spot
-    Array([0.     , 0.     , 3.14159], dtype=float32)
+    >>> print(odometry(robot, angles)[-1].round(5) + 0.0)  # half a turn on the spot
+    [0.      0.      3.14159]
     """
     wheel_angles = jnp.asarray(wheel_angles)
     if pose0 is None:
