@@ -85,7 +85,8 @@ def singles(logs, short_log, spec):
 
 @pytest.fixture(scope="module")
 def fleet(logs, spec):
-    info = FleetInfo()
+    # every residual evaluation the batch serves is checked against the single fit's own
+    info = FleetInfo(check_served=True)
     calls = []
     results = fit_many(logs, spec, info=info, progress=lambda *args: calls.append(args))
     return results, info, calls
@@ -140,6 +141,7 @@ def test_fit_many_equals_the_single_fits(fleet, singles):
     assert len(results) == len(SEEDS)
     # every log went through the batch, and the batch served every residual evaluation
     assert info.batched == [0, 1, 2] and info.single == [] and info.unserved == 0
+    assert info.checked >= 10 * len(SEEDS)  # it ran: noise estimates, warm starts, scores, statistics
     for batched, single in zip(results, singles[0]):
         assert single.converged
         assert_same(batched, single)
@@ -171,6 +173,19 @@ def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec)
         assert_same(batched, single)
     # the short log really is shorter (its statistics count fewer residuals than the others')
     assert results[1].residuals[0].count < results[0].residuals[0].count
+
+
+def test_huber_loss_priors_and_bounds_follow_the_single_fit(logs):
+    # Huber's IRLS weights and cost on the device, a prior's rows and a bound on the host: the
+    # same parameter layout and shapes as the fixture's, so nothing compiles again.
+    spec = load_spec({"robot": ROBOT_GUESS, "method": {"loss": "huber", "huber_threshold": 1.5},
+                      "parameters": {"mass": {"prior_mean": 12.0, "prior_sd": 0.5},
+                                     "inertia": {"lower": 0.1, "upper": 0.3}}})
+    info = FleetInfo()
+    results = fit_many(logs, spec, info=info)
+    assert info.batched == [0, 1, 2] and info.unserved == 0
+    for batched, log in zip(results, logs):
+        assert_same(batched, fit(log, spec))
 
 
 def test_a_bad_log_is_named_before_anything_is_fitted(logs, spec):

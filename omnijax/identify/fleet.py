@@ -98,6 +98,9 @@ class FleetInfo:
             0 when the batch served every evaluation the per-log code asked for).
         timings: s per stage of the whole fleet fit.
         devices: the number of devices the log axis was sharded over.
+        check_served: set it (before the fit) to compare every residual evaluation the batch
+            serves with the single fit's own (``Problem.raw``) for the streams in use: slow,
+            for tests. ``checked`` counts the comparisons.
     """
 
     batched: list = dataclasses.field(default_factory=list)
@@ -109,6 +112,8 @@ class FleetInfo:
     unserved: int = 0
     timings: dict = dataclasses.field(default_factory=dict)
     devices: int = 1
+    check_served: bool = False
+    checked: int = 0
 
 
 class _Need(BaseException):
@@ -155,6 +160,7 @@ class _FleetProblem(Problem):
         self.presolved: dict = {}
         self.unserved = 0
         self.replaying = False
+        self.info = None  # the FleetInfo, for check_served
         self.has_prior = any(spec.parameters[o].prior_mean is not None and self.free[i]
                              for i, o in enumerate(self.owner))
 
@@ -177,7 +183,10 @@ class _FleetProblem(Problem):
             self.data.arrays[k] = v.copy()
 
     def _raw_key(self, theta) -> bytes:
-        return np.asarray(theta, float).tobytes() + _digest(*self.masks())
+        # The streams in use are part of the key: the batch evaluates only those (the others
+        # are served as zeros), so residuals served for one use never answer another.
+        use = np.array([self.use["kin"], self.use["dyn"]], bool)
+        return np.asarray(theta, float).tobytes() + _digest(use, *self.masks())
 
     def _solve_key(self, stage, theta, free, max_iterations) -> tuple:
         s = self.state()
@@ -187,15 +196,30 @@ class _FleetProblem(Problem):
 
     # --- served evaluations
 
+    def _check(self, theta, parts):
+        """Served residuals against the single fit's evaluation (the streams in use; the others are 0)."""
+        self.device = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), self.data.arrays)
+        self._cache = None
+        reference = super().raw(np.asarray(theta, float))
+        for j, name in enumerate(("kin", "dyn", "J_kin", "J_dyn")):
+            stream = "kin" if j in (0, 2) else "dyn"
+            expected = reference[j] if self.use[stream] else np.zeros_like(reference[j])
+            scale = max(float(np.max(np.abs(reference[j]))) if reference[j].size else 0.0, 1e-300)
+            err = float(np.max(np.abs(parts[j] - expected))) if expected.size else 0.0
+            if parts[j].shape != expected.shape or err > 1e-9 * scale:
+                raise AssertionError(f"fit_many: served {name} differs from the single fit's by {err:.3g} "
+                                     f"(scale {scale:.3g}, shapes {parts[j].shape} vs {expected.shape})")
+        self.info.checked += 1
+
     def serve(self, theta, parts):
-        # A handful of points are asked for again (noise, scores, statistics, validation).
+        # kept for the whole phase (a replay asks again for every point it read before)
         self.served[self._raw_key(theta)] = parts
-        while len(self.served) > 4:
-            self.served.pop(next(iter(self.served)))
 
     def raw(self, theta):
         key = self._raw_key(theta)
         if key in self.served:
+            if self.info is not None and self.info.check_served:
+                self._check(theta, self.served[key])
             return self.served[key]
         if self.replaying:
             raise _Need(("raw", np.array(theta, float), self.state()))
@@ -997,6 +1021,8 @@ def _fit_many(logs, specs, progress, devices, info: FleetInfo):
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     problems = [_build_problem(i, log, spec) for i, (log, spec) in enumerate(zip(logs, specs))]
+    for p in problems:
+        p.info = info
     timings["prepare"] = time.perf_counter() - t0
     groups: dict = {}
     single = []
