@@ -158,6 +158,7 @@ class _FleetProblem(Problem):
         super().__init__(log, spec, offset_guess)
         self.served: dict = {}
         self.presolved: dict = {}
+        self.evaluated: dict = {}
         self.unserved = 0
         self.replaying = False
         self.info = None  # the FleetInfo, for check_served
@@ -225,6 +226,14 @@ class _FleetProblem(Problem):
             raise _Need(("raw", np.array(theta, float), self.state()))
         self.unserved += 1
         return super().raw(theta)
+
+    def evaluate(self, theta):
+        # Memoised for the phase: a replay runs the single fit's code again from the start (the
+        # warm start's Gauss–Newton steps evaluate the same points each time).
+        key = self._solve_key("evaluate", theta, self.free, None)
+        if key not in self.evaluated:
+            self.evaluated[key] = super().evaluate(theta)
+        return self.evaluated[key]
 
     def solve(self, theta, free, stage, progress, max_iterations=None):
         key = self._solve_key(stage, theta, free, max_iterations)
@@ -903,6 +912,7 @@ def _phase(batch: _Batch, idx, fn, progress, timings, name) -> dict:
         # each phase's code asks again for what it reads: keep memory to one phase's points
         batch.problems[i].served.clear()
         batch.problems[i].presolved.clear()
+        batch.problems[i].evaluated.clear()
     out = _replay(batch, idx, fn, progress)
     timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
     return out
