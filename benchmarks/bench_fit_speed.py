@@ -50,24 +50,24 @@ SEED = 20240611
 # ---------------------------------------------------------------------------------------------
 
 def make_bench_log(work: Path, minutes: float, rate: float) -> tuple[Path, Path]:
-    """Write (once) a simulated log of ``minutes`` at ``rate`` Hz and a spec for it; (log, spec)."""
-    from omnijax import synthetic
-    from omnijax.logs import write_log
-
+    """The simulated log of ``minutes`` at ``rate`` Hz (made once, then reused) and a fresh spec for it; (log, spec)."""
     tag = f"omni3_{minutes:g}min_{rate:g}hz_seed{SEED}"
     log_path, spec_path, truth_path = work / f"{tag}.mcap", work / f"{tag}.toml", work / f"{tag}.truth.json"
-    if log_path.is_file() and spec_path.is_file() and truth_path.is_file():
-        return log_path, spec_path
     work.mkdir(parents=True, exist_ok=True)
-    # The sample's own simulation spec (kept in its truth.json), longer and at ``rate``.
-    spec = dict(json.loads(SAMPLE_TRUTH.read_text())["spec"])
-    spec["duration_s"] = 60.0 * minutes
-    spec["rates"] = {"joint_hz": rate, "pose_hz": rate}
-    spec.pop("seed", None)
-    log, truth = synthetic.make_log(spec, SEED)
-    write_log(log_path, log)
-    truth_path.write_text(json.dumps(truth, indent=1) + "\n")
-    # The sample's fit spec, pointed at this log's truth (same robot, so the same parameters).
+    if not (log_path.is_file() and truth_path.is_file()):
+        from omnijax import synthetic
+        from omnijax.logs import write_log
+
+        # The sample's own simulation spec (kept in its truth.json), longer and at ``rate``.
+        spec = dict(json.loads(SAMPLE_TRUTH.read_text())["spec"])
+        spec["duration_s"] = 60.0 * minutes
+        spec["rates"] = {"joint_hz": rate, "pose_hz": rate}
+        spec.pop("seed", None)
+        log, truth = synthetic.make_log(spec, SEED)
+        write_log(log_path, log)
+        truth_path.write_text(json.dumps(truth, indent=1) + "\n")
+    # The sample's fit spec as it is now (rewritten every run, so the benchmark follows it),
+    # pointed at this log's truth (same robot, so the same parameters).
     text = SAMPLE_SPEC.read_text()
     lines = [f'truth = "{truth_path.name}"' if line.strip().startswith("truth") else line for line in text.splitlines()]
     if not any(line.startswith("truth") for line in lines):
