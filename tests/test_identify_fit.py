@@ -207,3 +207,14 @@ def test_jacobian_matches_finite_differences():
         problem.fixed_theta = theta.copy()
         np.testing.assert_array_equal(problem.residuals_numpy(theta[problem.free]), r)
         np.testing.assert_array_equal(problem.jacobian_numpy(theta[problem.free]), j[:, problem.free])
+
+
+def test_a_log_with_another_wheel_count_is_an_input_error(short):
+    from omnijax.errors import InputError
+
+    log, spec, _, _ = short
+    four = dataclasses.replace(log.joints, **{name: np.concatenate([getattr(log.joints, name)] * 2, axis=1)[:, :4]
+                                              for name in ("position", "velocity", "effort")},
+                               names=log.joints.names + ("extra",))
+    with pytest.raises(InputError, match="the joint states have 4 wheels, the spec's robot has 3"):
+        fit(dataclasses.replace(log, joints=four), spec)

@@ -54,6 +54,17 @@ def _stream_names(method: str):
     return ("wrench_force", "N"), ("wrench_moment", "N·m")
 
 
+def check_log_matches_spec(log, spec: FitSpec) -> None:
+    """Raise InputError unless the log has wheel joint states with the spec robot's wheel count."""
+    if log.joints is None:
+        raise InputError(f"{log.source or 'log'}: no wheel joint states to fit")
+    n = spec.robot.n_wheels
+    if np.shape(log.joints.position)[1] != n:
+        raise InputError(
+            f"{log.source or 'log'}: the joint states have {np.shape(log.joints.position)[1]} wheels, "
+            f"the spec's robot has {n}")
+
+
 class Problem:
     """A log and a spec turned into whitened residuals of θ, and the bookkeeping around them.
 
@@ -64,13 +75,7 @@ class Problem:
     """
 
     def __init__(self, log, spec: FitSpec, offset_guess: float = 0.0):
-        if log.joints is None:
-            raise InputError(f"{log.source or 'log'}: no wheel joint states to fit")
-        n = spec.robot.n_wheels
-        if np.shape(log.joints.position)[1] != n:
-            raise InputError(
-                f"{log.source or 'log'}: the joint states have {np.shape(log.joints.position)[1]} wheels, "
-                f"the spec's robot has {n}")
+        check_log_matches_spec(log, spec)
         self.spec = spec
         self.log = log
         robot = spec.robot
@@ -622,6 +627,7 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     t0 = time.perf_counter()
+    check_log_matches_spec(log, spec)  # before the offset search, which indexes wheels
     offset_spec = spec.parameters["time_offset"]
     guess = offset_spec.initial
     if offset_spec.free and log.pose is not None and log.joints is not None:
