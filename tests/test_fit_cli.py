@@ -298,6 +298,29 @@ def test_several_logs_one_report_each_and_the_worst_status(tmp_path):
     assert len(errors) == 1 and str(bad) in errors[0]
 
 
+def test_several_logs_are_fitted_together_as_they_are_one_by_one(tmp_path):
+    """The batched path (omnijax.identify.fit_many) reports what the sequential path reports."""
+    other = tmp_path / "copy" / SHORT_LOG.name
+    other.parent.mkdir()
+    other.write_bytes(SHORT_LOG.read_bytes())
+    reports = {}
+    for mode in ("batched", "sequential"):
+        extra = ["--sequential"] if mode == "sequential" else []
+        code, stdout, _ = run_cli("fit", str(SHORT_LOG), str(other), "--spec", str(SHORT_SPEC),
+                                  "--out", str(tmp_path / mode), "--json", "--quiet", "--no-plots", *extra)
+        assert code == 0
+        reports[mode] = [json.loads(line) for line in stdout.splitlines()]
+    assert len(reports["batched"]) == 2
+    for batched, sequential in zip(reports["batched"], reports["sequential"]):
+        assert batched["log"]["path"] == sequential["log"]["path"]
+        for a, b in zip(batched["parameters"], sequential["parameters"]):
+            assert a["name"] == b["name"]
+            if a["value"] is not None:
+                # fit_many's documented agreement with fit: 1e-5 standard errors (tests/test_fleet.py)
+                np.testing.assert_allclose(a["value"], b["value"], rtol=1e-6, err_msg=a["name"])
+    assert reports["batched"][0]["timings"]["batch_size"] == 2
+
+
 def test_report_json_is_strict_json(short_fit):
     _, _, _, out = short_fit
 

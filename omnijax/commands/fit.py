@@ -5,7 +5,11 @@ Usage::
     omnijax fit                                  # the sample: data/omni3.mcap with fitting/omni3.toml
     omnijax fit run.mcap --spec robot.toml       # your log and spec
     omnijax fit run.mcap                         # spec found beside the log or in fitting/ (see below)
-    omnijax fit a.mcap b.mcap --out results/     # one fit per log, into results/a/ and results/b/
+    omnijax fit a.mcap b.mcap --out results/     # fitted together, reports in results/a/ and results/b/
+
+Several logs are fitted together by ``omnijax.identify.fit_many`` (one batched evaluation per
+solver round, the log axis sharded over the devices), with the same results as one fit each
+(``--sequential``); a log that cannot be read gets its error line and the others go on.
 
 Where things are found:
 
@@ -51,7 +55,8 @@ TICK_S = 0.5  # on a TTY, the line is redrawn at least this often even when the 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare ``omnijax fit``'s arguments on ``parser``."""
     parser.add_argument("logs", nargs="*", metavar="LOG.mcap",
-                        help="MCAP log(s) to fit, one fit each (default: the sample data/omni3.mcap)")
+                        help="MCAP log(s) to fit (default: the sample data/omni3.mcap); several logs are "
+                             "fitted together, one report each")
     parser.add_argument("--spec", metavar="SPEC.toml",
                         help="fit spec (default: fitting/<stem>.toml, else <stem>.fit.toml or <stem>.toml beside the log)")
     parser.add_argument("--out", metavar="DIR",
@@ -62,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", "-q", action="store_true",
                         help="no progress and no reader notes on stderr (warnings and errors still show)")
     parser.add_argument("--no-plots", action="store_true", help="write report.json only, no PNG plots")
+    parser.add_argument("--sequential", action="store_true",
+                        help="with several logs, fit them one after another instead of together "
+                             "(omnijax.identify.fit_many); the results are the same")
     parser.add_argument("--no-compile-cache", action="store_true",
                         help="do not keep compiled code between runs (default: in $OMNIJAX_CACHE_DIR or "
                              "~/.cache/omnijax/jax, unless JAX_COMPILATION_CACHE_DIR is set)")
@@ -398,6 +406,21 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool, quiet: bool,
              plots: bool, startup_s: float | None, compile_cache: str | None,
              jax_import_s: float | None) -> tuple[int, dict]:
+    job = _read_job(progress, log_path, spec_path, quiet=quiet, startup_s=startup_s, jax_import_s=jax_import_s)
+    from omnijax.identify import fit
+
+    preload = _preload_matplotlib() if plots else None
+    t = time.perf_counter()
+    progress.stage("preparing the data and compiling the model")
+    result = fit(job["log"], job["spec"], progress=progress)
+    job["timings"]["fit_total_s"] = time.perf_counter() - t
+    return _write_job(progress, job, result, out_dir, as_json=as_json, plots=plots, preload=preload,
+                      compile_cache=compile_cache, startup_s=startup_s)
+
+
+def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: bool,
+              startup_s: float | None = None, jax_import_s: float | None = None) -> dict:
+    """Read a spec, its log and its truth file: the inputs of one fit, with their timings."""
     timings: dict[str, float] = {}
     if startup_s is not None:
         timings["startup_s"] = startup_s
@@ -405,7 +428,7 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
         timings["import_jax_s"] = jax_import_s
     t = time.perf_counter()
     progress.stage("importing")
-    from omnijax.identify import fit, load_spec
+    from omnijax.identify import load_spec
     from omnijax.identify import report as reporting
     from omnijax.logs import read_log
 
@@ -423,13 +446,17 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     _check_wheel_count(log, spec, log_path, spec_path)
     truth_path = _resolve_truth(getattr(spec, "truth", None), spec_path)
     truth = reporting.load_truth(truth_path) if truth_path is not None else None
+    return {"log_path": log_path, "spec_path": spec_path, "spec": spec, "log": log, "truth": truth,
+            "timings": timings}
 
-    preload = _preload_matplotlib() if plots else None
-    t = time.perf_counter()
-    progress.stage("preparing the data and compiling the model")
-    result = fit(log, spec, progress=progress)
-    timings["fit_total_s"] = time.perf_counter() - t
 
+def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json: bool, plots: bool,
+               preload=None, compile_cache: str | None = None, startup_s: float | None = None) -> tuple[int, dict]:
+    """Plots, report.json and the printed table of one fit; (exit status, report)."""
+    from omnijax.identify import report as reporting
+
+    log_path, spec_path, spec, log, truth = (job[k] for k in ("log_path", "spec_path", "spec", "log", "truth"))
+    timings = job["timings"]
     t = time.perf_counter()
     written = []
     if plots:
@@ -503,6 +530,7 @@ def run(args: argparse.Namespace) -> int:
     several = len(jobs) > 1
     status = 0
     used: set[str] = set()
+    planned = []  # (log, spec, out) with the spec found and one folder per log
     for log, spec in jobs:
         # One folder per log, by stem; logs that share a stem (run1/log.mcap, run2/log.mcap) get -2, -3, ...
         stem, k = _stem(log), 1
@@ -514,10 +542,21 @@ def run(args: argparse.Namespace) -> int:
                 spec = find_spec(log)
                 if not args.quiet:
                     _say(f"omnijax fit: using the fit spec {spec} for {log}")
-            if args.out is None:
-                out = DEFAULT_OUT / name
-            else:
-                out = Path(args.out) / name if several else Path(args.out)
+        except InputError as error:
+            if not several:
+                raise
+            _say(f"omnijax fit: error: {' '.join(str(error).split())}")
+            status = 2
+            continue
+        if args.out is None:
+            out = DEFAULT_OUT / name
+        else:
+            out = Path(args.out) / name if several else Path(args.out)
+        planned.append((log, spec, out))
+    if several and not args.sequential:
+        return max(status, _run_batched(args, planned, cache, startup_s, jax_import_s))
+    for log, spec, out in planned:
+        try:
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
                               startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s)
         except InputError as error:
@@ -528,4 +567,48 @@ def run(args: argparse.Namespace) -> int:
             code = 2
         status = max(status, code)
         startup_s = jax_import_s = None  # the process start cost belongs to the first fit only
+    return status
+
+
+def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import_s) -> int:
+    """Several logs: read each, fit them together with ``fit_many``, then report each robot.
+
+    A log that cannot be read (or does not match its spec) is reported on its own line with
+    status 2 and left out; the others are still fitted.
+    """
+    status = 0
+    progress = Progress(enabled=not args.quiet)
+    ready = []
+    try:
+        for log_path, spec_path, out in planned:
+            try:
+                job = _read_job(progress, log_path, spec_path, quiet=args.quiet,
+                                startup_s=startup_s, jax_import_s=jax_import_s)
+            except InputError as error:
+                progress.abort()
+                _say(f"omnijax fit: error: {' '.join(str(error).split())}")
+                status = 2
+                progress = Progress(enabled=not args.quiet)
+                continue
+            startup_s = jax_import_s = None
+            ready.append((job, out))
+        if not ready:
+            return status
+        from omnijax.identify import fit_many
+
+        t = time.perf_counter()
+        progress.stage(f"fitting {len(ready)} logs together")
+        results = fit_many([job["log"] for job, _ in ready], [job["spec"] for job, _ in ready],
+                           progress=progress)
+        elapsed = time.perf_counter() - t
+        progress.finish(f"fitted {len(ready)} logs in {elapsed:.1f} s")
+    except BaseException:
+        progress.abort()
+        raise
+    for (job, out), result in zip(ready, results):
+        job["timings"]["fit_total_s"] = elapsed  # the batch's, shared by its logs
+        job["timings"]["batch_size"] = len(ready)
+        code, _ = _write_job(Progress(enabled=not args.quiet), job, result, out, as_json=args.json,
+                             plots=not args.no_plots, compile_cache=cache)
+        status = max(status, code)
     return status
