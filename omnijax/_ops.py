@@ -86,3 +86,24 @@ def rows_times(matrix, vector):
 def columns_times(matrix, vector):
     """``vector @ matrix.T`` for a small (3, N) matrix and vectors (..., N) → (..., 3)."""
     return jnp.stack([jnp.sum(vector * matrix[row], axis=-1) for row in range(3)], axis=-1)
+
+
+def inverse_3x3(m) -> jax.Array:
+    """Inverse of a 3×3 matrix by cofactors: a few dozen flops, no LU custom call per robot.
+
+    For the Gram matrices of valid wheel layouts (A Aᵀ, KᵀK: symmetric positive definite and well
+    conditioned, since robots of rank < 3 are rejected), cofactors are as accurate as a pivoted
+    solve. ``m`` is one (3, 3) matrix (vmap for batches).
+    """
+    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
+    c01 = m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]
+    c02 = m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]
+    c10 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
+    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
+    c12 = m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]
+    c20 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
+    c21 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
+    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    determinant = m[0, 0] * c00 + m[0, 1] * c10 + m[0, 2] * c20
+    adjugate = jnp.stack([jnp.stack([c00, c01, c02]), jnp.stack([c10, c11, c12]), jnp.stack([c20, c21, c22])])
+    return adjugate / determinant

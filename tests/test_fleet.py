@@ -132,7 +132,11 @@ def assert_same(batched, single):
                 assert batched.validation["streams"][name][key] == pytest.approx(stream[key], rel=se_rtol), (name, key)
     assert batched.series.keys() == single.series.keys()
     for key, values in single.series.items():
-        np.testing.assert_allclose(batched.series[key], values, rtol=se_rtol, atol=1e-12, err_msg=key)
+        # A residual moves with the estimates (by their ~1e-9 relative difference times its
+        # sensitivity), not in proportion to itself: near-zero elements get the series' scale.
+        scale = float(np.nanmax(np.abs(values))) if np.size(values) and np.any(np.isfinite(values)) else 0.0
+        np.testing.assert_allclose(batched.series[key], values, rtol=se_rtol, atol=se_rtol * scale + 1e-12,
+                                   err_msg=key)
     assert batched.to_dict().keys() == single.to_dict().keys()
 
 

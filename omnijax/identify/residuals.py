@@ -44,9 +44,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omnijax._ops import inverse_3x3
 from omnijax.dynamics import STANDARD_GRAVITY
 from omnijax.kinematics import integrate_twist
-from omnijax.robot import Robot
+from omnijax.robot import Robot, effective_geometry, wrench_matrix
 from omnijax.signals import resample, savgol_coeffs
 from omnijax.identify import transforms
 
@@ -127,30 +128,11 @@ def unpack(theta, layout: Layout, geometry: dict):
 
 
 def _wrench_geometry(robot: Robot):
-    beta = robot.wheel_angle + robot.roller_angle
-    rho = robot.wheel_radius * jnp.cos(robot.roller_angle)
-    position = robot.wheel_position
-    lever = position[:, 0] * jnp.cos(beta) + position[:, 1] * jnp.sin(beta)
-    a = jnp.stack([-jnp.sin(beta), jnp.cos(beta), lever])  # (3, N)
+    _, rho, _ = effective_geometry(robot)
+    a = wrench_matrix(robot)  # (3, N)
     k = a.T / rho[:, None]  # (N, 3) wheel Jacobian
-    k_pinv = _inverse3(k.T @ k) @ k.T  # (3, N)
+    k_pinv = inverse_3x3(k.T @ k) @ k.T  # (3, N)
     return a, rho, k_pinv
-
-
-def _inverse3(m):
-    """Inverse of a 3×3 matrix by its adjugate (compiles to a few multiplies, unlike an LU call)."""
-    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
-    c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
-    c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
-    c10 = m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]
-    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
-    c12 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
-    c20 = m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]
-    c21 = m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]
-    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
-    adj = jnp.array([[c00, c10, c20], [c01, c11, c21], [c02, c12, c22]])
-    return adj / det
 
 
 def residuals(theta, data: dict, layout: Layout):

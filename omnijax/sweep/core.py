@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omnijax._ops import inverse_3x3
 from omnijax import sharding
 from omnijax.errors import InputError
 from omnijax.frames import world_to_body
@@ -189,26 +190,6 @@ def _full_mask(robot: Robot) -> np.ndarray:
 # ----------------------------------------------------------------------------- the model, masked
 
 
-def _inverse_3x3(m) -> jax.Array:
-    """Inverse of a 3×3 matrix by cofactors: a few dozen flops, no LU custom call per robot.
-
-    The Gram matrix A Aᵀ of a valid layout is symmetric positive definite and well conditioned
-    (the builders reject rank < 3), where cofactors are as accurate as a pivoted solve.
-    """
-    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
-    c01 = m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]
-    c02 = m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]
-    c10 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
-    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
-    c12 = m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]
-    c20 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
-    c21 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
-    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    determinant = m[0, 0] * c00 + m[0, 1] * c10 + m[0, 2] * c20
-    adjugate = jnp.stack([jnp.stack([c00, c01, c02]), jnp.stack([c10, c11, c12]), jnp.stack([c20, c21, c22])])
-    return adjugate / determinant
-
-
 def wheel_coefficients(robot: Robot, mask=None) -> dict[str, jax.Array]:
     """Per-robot constants of the sweep kernel, with masked wheels zeroed (one robot, unbatched).
 
@@ -225,7 +206,7 @@ def wheel_coefficients(robot: Robot, mask=None) -> dict[str, jax.Array]:
     dtype = effective_radius.dtype
     active = jnp.ones_like(effective_radius) if mask is None else jnp.asarray(mask).astype(dtype)
     matrix = jnp.stack([-jnp.sin(beta), jnp.cos(beta), lever], axis=-2) * active  # A (3, N)
-    forces = (_inverse_3x3(matrix @ matrix.T) @ matrix).T  # A⁺ (N, 3), zero rows where masked
+    forces = (inverse_3x3(matrix @ matrix.T) @ matrix).T  # A⁺ (N, 3), zero rows where masked
     speed = matrix.T / effective_radius[:, None]  # K (N, 3)
     inertia = jnp.stack([robot.mass, robot.mass, robot.inertia])
     wheel_inertia = jnp.asarray(robot.wheel_inertia, dtype)
