@@ -683,15 +683,39 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
     if not joint_done:
         sol = _joint(problem, theta, joint_free & identifiable, progress, timings)
         theta = sol.theta
-    t0 = time.perf_counter()
     if progress is not None:
         progress("covariance", 0, None, sol.cost)
+    # --- validation: fit the first part, predict the rest (_validate restores every state it
+    # changes, so it may run before the covariance)
+    t0 = time.perf_counter()
+    validation = None
+    fraction = spec.method.validation_fraction
+    free_final = joint_free & identifiable
+    if fraction > 0 and free_final.any():
+        validation = _validate(problem, theta, free_final, fraction, _stream_names(spec.method.dynamic), progress)
+    timings["validation"] = time.perf_counter() - t0
+    result = result_of(problem, theta, sol, joint_free, identifiable, unidentified_info, warnings,
+                       problem.robot(theta), timings, validation)
+    result.timings["total"] = time.perf_counter() - t_start
+    return result
+
+
+def result_of(problem: Problem, theta, sol, joint_free, identifiable, unidentified_info, warnings,
+              robot_unpacked, timings, validation) -> FitResult:
+    """The FitResult of a finished fit: covariance, estimates, stream statistics and plot series.
+
+    Shared by ``fit`` and ``fleet.fit_many`` (which hands in its batched robots and validations).
+    ``robot_unpacked`` is ``problem.robot(theta)``; ``validation`` is ``_validate``'s or None.
+    """
+    spec = problem.spec
+    t0 = time.perf_counter()
     free_final = joint_free & identifiable
     idx = np.nonzero(free_final)[0]
     if len(idx):
         cov_theta, hf, label = _covariance(problem, theta, free_final)
         scale = np.where(problem.kinds[idx] == transforms.IDENTITY, OFFSET_SCALE, 1.0)
-        values, vectors, unexcited, condition, _ = unexcited_directions(hf, scale, spec.method.identifiable_threshold)
+        values, vectors, unexcited, condition, _ = unexcited_directions(
+            hf, scale, spec.method.identifiable_threshold)
         rank = int(np.sum(values > 1e-12 * max(float(values.max()), 1e-300)))
     else:
         cov_theta, label, condition, rank = np.zeros((0, 0)), "none (nothing identifiable)", math.inf, 0
@@ -706,9 +730,9 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
     corr = cov / np.outer(sd, sd) if len(idx) else cov
     initial = problem.initial_values
-    # Held parameters keep their spec value exactly (not exp(log(value))).
     phys = np.where(theta == problem.theta0, initial, phys)
     units = {name: PARAMETERS[name][0] for name in PARAMETERS}
+    warnings = list(warnings)
     params = []
     for i, name in enumerate(problem.names):
         free_i = bool(problem.free[i])
@@ -720,19 +744,10 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
             name=name, value=float(phys[i]), standard_error=float(se_full[i]) if free_final[i] else None,
             initial=float(initial[i]), free=free_i, identifiable=ident, unit=units[problem.owner[i]]))
 
-    robot, offset = problem.robot(theta)
+    robot, offset = robot_unpacked
     names = _stream_names(spec.method.dynamic)
     stream_stats, series = _stream_stats(problem, theta, names)
-
-    # --- validation: fit the first part, predict the rest
-    t0 = time.perf_counter()
-    validation = None
-    fraction = spec.method.validation_fraction
-    if fraction > 0 and len(idx):
-        validation = _validate(problem, theta, free_final, fraction, names, progress)
-    timings["validation"] = time.perf_counter() - t0
     series.update(_plot_series(problem, robot, offset))
-    timings["total"] = time.perf_counter() - t_start
     method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
               f"odometry blocks ({spec.method.kinematic_window} s), Levenberg–Marquardt, "
               f"{'Huber' if spec.method.loss == 'huber' else 'least squares'}")
@@ -743,7 +758,8 @@ def _fit(log, spec: FitSpec, progress) -> FitResult:
         identifiability=Identifiability(rank=rank, n_free=int(joint_free.sum()), condition_number=float(condition),
                                         unidentified=tuple(unidentified_info), warnings=tuple(warnings)),
         converged=bool(sol.converged), iterations=int(sol.iterations), cost=float(sol.cost), message=message,
-        method=method, validation=validation, timings=timings, series=series)
+        method=method, validation=validation, timings=dict(timings), series=series)
+
 
 
 def _set_kinematic_masks(problem: Problem, mask, out):

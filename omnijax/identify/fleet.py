@@ -833,63 +833,6 @@ def _serve_requests(batch: _Batch, needs: dict, progress) -> None:
 # ------------------------------------------------------------------------------- the result
 
 
-def _result(problem: _FleetProblem, theta, sol, joint_free, identifiable, unidentified_info, warnings,
-            robot_unpacked, timings, validation) -> FitResult:
-    """The tail of ``fitting._fit`` (covariance, estimates, statistics, validation, FitResult) for one log."""
-    spec = problem.spec
-    t0 = time.perf_counter()
-    free_final = joint_free & identifiable
-    idx = np.nonzero(free_final)[0]
-    if len(idx):
-        cov_theta, hf, label = _fitting._covariance(problem, theta, free_final)
-        scale = np.where(problem.kinds[idx] == transforms.IDENTITY, _fitting.OFFSET_SCALE, 1.0)
-        values, vectors, unexcited, condition, _ = _fitting.unexcited_directions(
-            hf, scale, spec.method.identifiable_threshold)
-        rank = int(np.sum(values > 1e-12 * max(float(values.max()), 1e-300)))
-    else:
-        cov_theta, label, condition, rank = np.zeros((0, 0)), "none (nothing identifiable)", math.inf, 0
-    timings["covariance"] = time.perf_counter() - t0
-
-    phys = problem.physical(theta)
-    deriv = np.array([float(transforms.physical_derivative(k, t)) for k, t in zip(problem.kinds, theta)])
-    cov = cov_theta * np.outer(deriv[idx], deriv[idx]) if len(idx) else cov_theta
-    se_full = np.full(len(theta), np.nan)
-    if len(idx):
-        se_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
-    corr = cov / np.outer(sd, sd) if len(idx) else cov
-    initial = problem.initial_values
-    phys = np.where(theta == problem.theta0, initial, phys)
-    units = {name: PARAMETERS[name][0] for name in PARAMETERS}
-    warnings = list(warnings)
-    params = []
-    for i, name in enumerate(problem.names):
-        free_i = bool(problem.free[i])
-        ident = bool(identifiable[i]) and (free_i is False or bool(joint_free[i]))
-        if free_i and not joint_free[i]:
-            what = "tracked pose" if problem.owner[i] in KINEMATIC else "wheel torques"
-            warnings.append(f"{name}: the log has no {what} to fit it; held at its initial value")
-        params.append(ParameterEstimate(
-            name=name, value=float(phys[i]), standard_error=float(se_full[i]) if free_final[i] else None,
-            initial=float(initial[i]), free=free_i, identifiable=ident, unit=units[problem.owner[i]]))
-
-    robot, offset = robot_unpacked
-    names = _fitting._stream_names(spec.method.dynamic)
-    stream_stats, series = _fitting._stream_stats(problem, theta, names)
-    series.update(_fitting._plot_series(problem, robot, offset))
-    method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
-              f"odometry blocks ({spec.method.kinematic_window} s), Levenberg–Marquardt, "
-              f"{'Huber' if spec.method.loss == 'huber' else 'least squares'}")
-    message = sol.message + "".join(f"; {note}" for note in problem.data.notes)
-    return FitResult(
-        parameters=tuple(params), robot=robot, free_names=tuple(problem.names[i] for i in idx),
-        covariance=cov, correlation=corr, covariance_method=label, residuals=stream_stats,
-        identifiability=Identifiability(rank=rank, n_free=int(joint_free.sum()), condition_number=float(condition),
-                                        unidentified=tuple(unidentified_info), warnings=tuple(warnings)),
-        converged=bool(sol.converged), iterations=int(sol.iterations), cost=float(sol.cost), message=message,
-        method=method, validation=validation, timings=dict(timings), series=series)
-
-
 @functools.lru_cache(maxsize=16)
 def _robots_fn(layout: Layout):
     return jax.jit(jax.vmap(lambda theta, geometry: unpack(theta, layout, geometry)))
@@ -974,7 +917,7 @@ def _fit_group(batch: _Batch, idx, progress, timings, info) -> dict:
     # _validate restores every state it changes, so it may run before the covariance
     validations = _phase(batch, done, validate, progress, timings, "validation")
     final_robots = _robots(batch, thetas, done) if done else {}
-    return _phase(batch, done, lambda i: _result(probs[i], thetas[i], sols[i], joint_free[i], identifiable[i], [], [],
+    return _phase(batch, done, lambda i: _fitting.result_of(probs[i], thetas[i], sols[i], joint_free[i], identifiable[i], [], [],
                                                  final_robots[i], timings, validations[i]),
                   progress, timings, "covariance")
 
