@@ -239,20 +239,19 @@ class Problem:
 
 
 def _offset_guess(log, robot, search: float) -> float:
-    """s, joint clock minus pose clock, maximising the match of wheel and pose world velocities."""
+    """s, joint clock minus pose clock, maximising the match of wheel and pose world velocities.
+
+    Every candidate offset on the grid is scored at once (a prefix-sum mean and variance per
+    candidate, one interpolation per twist component), not in a Python loop.
+    """
     if search <= 0 or log.pose is None or len(log.pose.time) < 10:
         return 0.0
     tw = np.asarray(log.joints.time, float)
     tp = np.asarray(log.pose.time, float)
     pose = np.asarray(log.pose.pose, float)
     speed = wheel_speed_signal(log.joints)
-    beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
-    rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
-    pos = np.asarray(robot.wheel_position)
-    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-    k = np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
-    twist = speed @ np.linalg.pinv(k).T  # (Tw, 3)
-    # Pose rate by differences over ~0.05 s, which averages the pose noise.
+    k = wheel_matrix(robot)
+    twist = speed @ np.linalg.pinv(k).T
     dt = float(np.median(np.diff(tp)))
     h = max(1, int(round(0.025 / dt)))
     rate = (pose[2 * h:] - pose[:-2 * h]) / (tp[2 * h:] - tp[:-2 * h])[:, None]
@@ -262,16 +261,39 @@ def _offset_guess(log, robot, search: float) -> float:
     keep = slice(None, None, max(1, len(tc) // 4000))
     tc, body = tc[keep], body[keep]
     step = min(0.002, search / 50)
-    best, best_cost = 0.0, np.inf
-    for delta in np.arange(-search, search + step / 2, step):
-        inside = (tc + delta > tw[0]) & (tc + delta < tw[-1])
-        if inside.sum() < 10:
-            continue
-        model = np.stack([np.interp(tc[inside] + delta, tw, twist[:, i]) for i in range(3)], axis=-1)
-        cost = float(np.mean((model - body[inside]) ** 2 / (np.var(body[inside], axis=0) + 1e-12)))
-        if cost < best_cost:
-            best, best_cost = float(delta), cost
-    return best
+    deltas = np.arange(-search, search + step / 2, step)
+    query = tc[None, :] + deltas[:, None]  # (D, n): the same sums as the loop's tc[inside] + delta
+    inside = (query > tw[0]) & (query < tw[-1])
+    count = inside.sum(axis=1)
+    # tc increases, so each delta's inside samples are one run [lo, lo + count): prefix sums give
+    # the mean and variance of body over it
+    lo = np.argmax(inside, axis=1)
+    hi = lo + count
+    n = np.maximum(count, 1)[:, None]
+    s1 = np.concatenate([np.zeros((1, 3)), np.cumsum(body, axis=0)])
+    s2 = np.concatenate([np.zeros((1, 3)), np.cumsum(body**2, axis=0)])
+    mean = (s1[hi] - s1[lo]) / n
+    var = np.maximum((s2[hi] - s2[lo]) / n - mean**2, 0.0)
+    total = np.zeros(len(deltas))
+    flat = query.reshape(-1)
+    for i in range(3):
+        model = np.interp(flat, tw, twist[:, i]).reshape(query.shape)
+        model -= body[None, :, i]
+        model *= model
+        total += np.einsum("dn,dn->d", model, inside) / (var[:, i] + 1e-12)
+    cost = np.where(count >= 10, total / (3 * n[:, 0]), np.inf)
+    if not np.any(np.isfinite(cost)):
+        return 0.0
+    return float(deltas[int(np.argmin(cost))])
+
+
+def wheel_matrix(robot) -> np.ndarray:
+    """The wheel Jacobian K (N, 3) of eq 1.9 in numpy float64, for host-side preparation."""
+    beta = np.asarray(robot.wheel_angle, float) + np.asarray(robot.roller_angle, float)
+    rho = np.asarray(robot.wheel_radius, float) * np.cos(np.asarray(robot.roller_angle, float))
+    pos = np.asarray(robot.wheel_position, float)
+    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
+    return np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
 
 
 def _warm_start_dynamic(problem: Problem, theta, free):

@@ -263,62 +263,9 @@ class _FleetProblem(Problem):
 # ------------------------------------------------------------------------- host preparation
 
 
-def _offset_guess(log, robot, search: float) -> float:
-    """``fitting._offset_guess`` with the candidate offsets evaluated together (same grid, same cost)."""
-    if search <= 0 or log.pose is None or len(log.pose.time) < 10:
-        return 0.0
-    tw = np.asarray(log.joints.time, float)
-    tp = np.asarray(log.pose.time, float)
-    pose = np.asarray(log.pose.pose, float)
-    speed = wheel_speed_signal(log.joints)
-    k = _wheel_matrix(robot)
-    twist = speed @ np.linalg.pinv(k).T
-    dt = float(np.median(np.diff(tp)))
-    h = max(1, int(round(0.025 / dt)))
-    rate = (pose[2 * h:] - pose[:-2 * h]) / (tp[2 * h:] - tp[:-2 * h])[:, None]
-    tc, phi = tp[h:-h], pose[h:-h, 2]
-    c, s = np.cos(phi), np.sin(phi)
-    body = np.stack([c * rate[:, 0] + s * rate[:, 1], -s * rate[:, 0] + c * rate[:, 1], rate[:, 2]], axis=-1)
-    keep = slice(None, None, max(1, len(tc) // 4000))
-    tc, body = tc[keep], body[keep]
-    step = min(0.002, search / 50)
-    deltas = np.arange(-search, search + step / 2, step)
-    query = tc[None, :] + deltas[:, None]  # (D, n): the same sums as the loop's tc[inside] + delta
-    inside = (query > tw[0]) & (query < tw[-1])
-    count = inside.sum(axis=1)
-    # tc increases, so each delta's inside samples are one run [lo, lo + count): prefix sums give
-    # the mean and variance of body over it
-    lo = np.argmax(inside, axis=1)
-    hi = lo + count
-    n = np.maximum(count, 1)[:, None]
-    s1 = np.concatenate([np.zeros((1, 3)), np.cumsum(body, axis=0)])
-    s2 = np.concatenate([np.zeros((1, 3)), np.cumsum(body**2, axis=0)])
-    mean = (s1[hi] - s1[lo]) / n
-    var = np.maximum((s2[hi] - s2[lo]) / n - mean**2, 0.0)
-    total = np.zeros(len(deltas))
-    flat = query.reshape(-1)
-    for i in range(3):
-        model = np.interp(flat, tw, twist[:, i]).reshape(query.shape)
-        model -= body[None, :, i]
-        model *= model
-        total += np.einsum("dn,dn->d", model, inside) / (var[:, i] + 1e-12)
-    cost = np.where(count >= 10, total / (3 * n[:, 0]), np.inf)
-    if not np.any(np.isfinite(cost)):
-        return 0.0
-    return float(deltas[int(np.argmin(cost))])
-
-
-def _wheel_matrix(robot) -> np.ndarray:
-    beta = np.asarray(robot.wheel_angle, float) + np.asarray(robot.roller_angle, float)
-    rho = np.asarray(robot.wheel_radius, float) * np.cos(np.asarray(robot.roller_angle, float))
-    pos = np.asarray(robot.wheel_position, float)
-    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-    return np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
-
-
 def _yaw_rate(problem: Problem, robot) -> float:
     """``fitting._excitation``'s yaw rate (95th percentile of |ω|), in numpy (no compilation per call)."""
-    twist = wheel_speed_signal(problem.log.joints) @ np.linalg.pinv(_wheel_matrix(robot)).T
+    twist = wheel_speed_signal(problem.log.joints) @ np.linalg.pinv(_fitting.wheel_matrix(robot)).T
     return float(np.percentile(np.abs(twist[:, 2]), 95))
 
 
@@ -338,7 +285,7 @@ def _build_problem(i, log, spec: FitSpec) -> _FleetProblem:
         offset = spec.parameters["time_offset"]
         guess = offset.initial
         if offset.free and log.pose is not None and log.joints is not None and spec.method.offset_search > 0:
-            guess = _offset_guess(log, spec.robot, spec.method.offset_search)
+            guess = _fitting._offset_guess(log, spec.robot, spec.method.offset_search)
         problem = _FleetProblem(log, spec, guess)
     except InputError as error:
         raise InputError(f"{_name(i, log)}: {error}") from None
