@@ -23,8 +23,8 @@ One CPU, several GPUs, many hosts: the same code.
 >>> import numpy as np
 >>> mesh = batch_mesh()
 >>> padded, n = pad_to_multiple({"x": np.arange(5.0)}, len(mesh.devices.flat))
->>> gather(shard_batch(padded, mesh))["x"][:n]
-array([0., 1., 2., 3., 4.])
+>>> print(gather(shard_batch(padded, mesh))["x"][:n])
+[0. 1. 2. 3. 4.]
 """
 
 from __future__ import annotations
