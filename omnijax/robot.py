@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Robot", "omni", "mecanum", "from_seed", "effective_geometry", "wrench_matrix"]
+__all__ = ["Robot", "omni", "mecanum", "from_seed", "effective_geometry", "wrench_matrix", "geometry_numpy"]
 
 STANDARD_GRAVITY = 9.80665  # m/s², the normal force of each wheel is M g / N
 DEFAULT_FRICTION_WIDTH = 0.05  # rad/s: tanh(ω/ε) is within 1e-8 of sgn(ω) above |ω| ≈ 0.5 rad/s
@@ -178,7 +178,7 @@ def validate(robot: Robot) -> None:
         if not np.all(np.isfinite(np.asarray(getattr(robot, name), dtype=float))):
             raise ValueError(f"Robot.{name}: expected finite values")
 
-    matrix = np.asarray(_wrench_matrix_np(robot))  # (..., 3, N)
+    matrix, _ = geometry_numpy(robot)  # (..., 3, N)
     singular = np.linalg.svd(matrix.reshape((-1, 3, n)), compute_uv=False)
     deficient = singular[:, -1] <= RANK_TOLERANCE * singular[:, 0]
     if np.any(deficient):
@@ -192,12 +192,18 @@ def validate(robot: Robot) -> None:
         )
 
 
-def _wrench_matrix_np(robot: Robot) -> np.ndarray:
-    beta = np.asarray(robot.wheel_angle, float) + np.asarray(robot.roller_angle, float)
+def geometry_numpy(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(A_b (..., 3, N), ρ (..., N) m) in numpy float64: the wrench matrix and effective radii.
+
+    The host-side twin of :func:`wrench_matrix` and :func:`effective_geometry`, for validation and
+    for preparing data, where no tracing is wanted.
+    """
+    roller = np.asarray(robot.roller_angle, float)
+    beta = np.asarray(robot.wheel_angle, float) + roller
     position = np.asarray(robot.wheel_position, float)
     lx, ly = -np.sin(beta), np.cos(beta)
     lever = position[..., 0] * ly - position[..., 1] * lx
-    return np.stack([lx, ly, lever], axis=-2)
+    return np.stack([lx, ly, lever], axis=-2), np.asarray(robot.wheel_radius, float) * np.cos(roller)
 
 
 def effective_geometry(robot: Robot):

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax.errors import InputError
+from omnijax.robot import geometry_numpy
 from omnijax.identify import transforms
 from omnijax.identify.residuals import (
     Data, Layout, build_layout, prepare, residuals_and_jacobian, unpack, wheel_speed_signal,
@@ -136,12 +137,7 @@ class Problem:
         return out
 
     def _assumed_dyn_cov(self) -> np.ndarray:
-        robot = self.robot0
-        beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
-        rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
-        pos = np.asarray(robot.wheel_position)
-        lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-        a = np.stack([-np.sin(beta), np.cos(beta), lever])
+        a, rho = geometry_numpy(self.robot0)
         psi2 = float(np.mean(self.data.dyn_psi2)) if len(self.data.dyn_psi2) else 1.0
         return psi2 * (a / rho**2) @ a.T * self.spec.noise.torque**2
 
@@ -289,11 +285,8 @@ def _offset_guess(log, robot, search: float) -> float:
 
 def wheel_matrix(robot) -> np.ndarray:
     """The wheel Jacobian K (N, 3) of eq 1.9 in numpy float64, for host-side preparation."""
-    beta = np.asarray(robot.wheel_angle, float) + np.asarray(robot.roller_angle, float)
-    rho = np.asarray(robot.wheel_radius, float) * np.cos(np.asarray(robot.roller_angle, float))
-    pos = np.asarray(robot.wheel_position, float)
-    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-    return np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
+    a, rho = geometry_numpy(robot)
+    return a.T / rho[:, None]
 
 
 def _warm_start_dynamic(problem: Problem, theta, free):
@@ -413,12 +406,7 @@ def _covariance(problem: Problem, theta, free):
 def _excitation(problem: Problem, robot):
     """(95th percentile of |yaw rate|, of |speed|) of the wheel-derived body twist (numpy)."""
     speed = wheel_speed_signal(problem.log.joints)
-    beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
-    rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
-    pos = np.asarray(robot.wheel_position)
-    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-    k = np.stack([-np.sin(beta), np.cos(beta), lever]).T / rho[:, None]
-    twist = speed @ np.linalg.pinv(k).T
+    twist = speed @ np.linalg.pinv(wheel_matrix(robot)).T
     return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
 
 
@@ -490,11 +478,7 @@ def _plot_series(problem: Problem, robot, offset):
     speed = wheel_speed_signal(joints)
     n = speed.shape[1]
     out = {"time": t, "wheel_speed_measured": speed}
-    beta = np.asarray(robot.wheel_angle) + np.asarray(robot.roller_angle)
-    rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
-    pos = np.asarray(robot.wheel_position)
-    lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-    a = np.stack([-np.sin(beta), np.cos(beta), lever])
+    a, rho = geometry_numpy(robot)
     k = a.T / rho[:, None]
     model = np.full_like(speed, np.nan)
     log = problem.log
