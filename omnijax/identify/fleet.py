@@ -601,6 +601,15 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
     def finish(i, message, ok):
         messages[i], converged[i], running[i] = message, ok, False
 
+    def damp(i, factor, queue):
+        """Raise log i's damping after a failed try; it stops once _MAX_TRIES have failed."""
+        lam[i] *= factor
+        tries[i] += 1
+        if tries[i] >= _MAX_TRIES:
+            finish(i, "no step decreases the cost (at a minimum to working precision)", True)
+        else:
+            queue.append(i)
+
     def propose(idx):
         """Steps for logs ``idx`` from (h, g, λ); singular systems raise λ tenfold (one try each)."""
         idx = np.asarray(idx, int)
@@ -615,12 +624,7 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
                 steps, singular = _solve_steps(h[members], g[members], lam[members], fi)
                 for j, i in enumerate(members):
                     if singular[j]:
-                        lam[i] *= 10
-                        tries[i] += 1
-                        if tries[i] >= _MAX_TRIES:
-                            finish(i, "no step decreases the cost (at a minimum to working precision)", True)
-                        else:
-                            retry.append(i)
+                        damp(i, 10.0, retry)
                         continue
                     t = theta[i].copy()
                     t[fi] = np.clip(theta[i, fi] + steps[j], lower[i, fi], upper[i, fi])
@@ -659,12 +663,7 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
                 restart.append(i)
         again = []
         for i in rejected:
-            lam[i] *= 6.0
-            tries[i] += 1
-            if tries[i] >= _MAX_TRIES:
-                finish(i, "no step decreases the cost (at a minimum to working precision)", True)
-            else:
-                again.append(i)
+            damp(i, 6.0, again)
         start_iteration(np.array(restart, int))
         propose(np.array(again, int))
         if progress is not None and len(accepted):
