@@ -1,8 +1,9 @@
 """Small elementwise kernels that XLA fuses well on every backend.
 
 XLA's CPU backend lowers ``sin``/``cos`` to scalar library calls (≈ 0.1 G/s on this machine's
-cores, 14× slower than its fused polynomial code), and a ``dot`` with a contraction of 3 is a
-separate, unfused library call. The model's per-sample work is a rotation by φ and products
+cores, 14× slower than its fused polynomial code), its float32 ``tanh`` costs about twice the
+same rational function written as multiply–adds (``benchmarks/bench_sweep.py``), and a ``dot``
+with a contraction of 3 is a separate, unfused library call. The model's per-sample work is a rotation by φ and products
 with (N, 3) matrices, so these helpers write both as plain multiply–adds: one fused loop per
 model call, reading each input once.
 """
@@ -56,6 +57,50 @@ def sincos(x):
     if x.dtype == jnp.float32:
         return _fast_sincos(x)
     return jnp.sin(x), jnp.cos(x)
+
+
+# tanh(x) ≈ x P(x²) / Q(x²) on |x| ≤ 7.905 (Eigen's ``generic_fast_tanh_float``, the rational
+# function XLA itself uses for float32): within 4.4 ulp of the exact value, as XLA's own tanh.
+# Beyond the clamp tanh rounds to ±1 in float32 (to within 4 ulp), returned exactly.
+_TANH_NUMERATOR = tuple(np.float32(c) for c in (
+    4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
+    -8.60467152213735e-11, 2.00018790482477e-13, -2.76076847742355e-16))
+_TANH_DENOMINATOR = tuple(np.float32(c) for c in (
+    4.89352518554385e-03, 2.26843463243900e-03, 1.18534705686654e-04, 1.19825839466702e-06))
+_TANH_CLAMP = np.float32(7.90531110763549805)
+
+
+def _tanh_float32(x):
+    clamped = jnp.clip(x, -_TANH_CLAMP, _TANH_CLAMP)
+    x2 = clamped * clamped
+    numerator = _TANH_NUMERATOR[-1]
+    for coefficient in _TANH_NUMERATOR[-2::-1]:
+        numerator = numerator * x2 + coefficient
+    denominator = _TANH_DENOMINATOR[-1]
+    for coefficient in _TANH_DENOMINATOR[-2::-1]:
+        denominator = denominator * x2 + coefficient
+    return jnp.where(jnp.abs(x) < _TANH_CLAMP, clamped * numerator / denominator, jnp.sign(x))
+
+
+@jax.custom_jvp
+def _fast_tanh(x):
+    return _tanh_float32(x)
+
+
+@_fast_tanh.defjvp
+def _fast_tanh_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = _fast_tanh(x)
+    return y, (1 - y * y) * dx
+
+
+def tanh(x):
+    """tanh x of an array: a fused rational function in float32 (within 4.4 ulp, as XLA's own),
+    ``jnp.tanh`` in other dtypes (float64 stays exact to the last digit)."""
+    x = jnp.asarray(x)
+    if x.dtype == jnp.float32:
+        return _fast_tanh(x)
+    return jnp.tanh(x)
 
 
 def per_robot(*arrays):

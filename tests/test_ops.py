@@ -1,10 +1,11 @@
 """The fused float32 kernels against numpy."""
 
 import jax
+import jax.test_util
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax._ops import columns_times, rows_times, sincos
+from omnijax._ops import columns_times, rows_times, sincos, tanh
 
 # float32 has a spacing of 6e-8 near 1; the polynomial and the three-part reduction add about
 # one more unit: 1.5e-7 absolute over |x| < 6000 rad.
@@ -29,6 +30,36 @@ def test_sincos_derivatives_and_float64_passthrough():
     sin, cos = sincos(x64)
     np.testing.assert_array_equal(sin, jnp.sin(x64))
     np.testing.assert_array_equal(cos, jnp.cos(x64))
+
+
+# XLA's own float32 tanh is the same rational function; both measured at 4.37 ulp at worst over
+# |x| ≤ 12 (numpy's float32 tanh: 1.37), so 5 ulp bounds it with a little room.
+TANH_FLOAT32_ULP = 5.0
+
+
+def test_float32_tanh_within_a_few_ulp_and_saturates_exactly():
+    x = np.concatenate([np.linspace(-12, 12, 400_001), np.geomspace(1e-30, 7.9, 20_001),
+                        -np.geomspace(1e-30, 7.9, 2_001), [0.0, 7.9053111, 7.905312, 9.0, 1e30]]).astype(np.float32)
+    y = jax.jit(tanh)(jnp.asarray(x))
+    assert y.dtype == jnp.float32
+    exact = np.tanh(x.astype(np.float64))
+    ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
+    assert np.max(np.abs(np.asarray(y, np.float64) - exact) / ulp) <= TANH_FLOAT32_ULP
+    assert np.all(np.abs(np.asarray(y)) <= 1.0)
+    saturated = np.abs(x) >= 7.9053111
+    np.testing.assert_array_equal(np.asarray(y)[saturated], np.sign(x[saturated]))
+    assert np.isnan(tanh(jnp.float32(np.nan)))
+    assert tanh(jnp.float32(-np.inf)) == -1.0
+
+
+def test_tanh_derivative_and_float64_passthrough():
+    x = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float32)
+    derivative = jax.vmap(jax.grad(tanh))(x)
+    # 1 − y² with y within 4.4 ulp (2.6e-7 near 1) of tanh x: 2 × 2.6e-7, as jnp.tanh's own.
+    np.testing.assert_allclose(derivative, 1 - np.tanh(np.asarray(x, np.float64)) ** 2, atol=5.5e-7)
+    x64 = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float64)
+    np.testing.assert_array_equal(tanh(x64), jnp.tanh(x64))
+    jax.test_util.check_grads(tanh, (x64,), order=2, modes=("fwd", "rev"))
 
 
 def test_small_matrix_products_match_matmul():

@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax._ops import inverse_3x3
+from omnijax._ops import inverse_3x3, tanh
 from omnijax import sharding
 from omnijax.errors import InputError
 from omnijax.frames import world_to_body
@@ -254,7 +254,7 @@ def masked_wheel_torques(robot: Robot, mask, pose, pose_rate, pose_accel) -> jax
     twist, inertial, coriolis = _body_features(pose, pose_rate, pose_accel)
     speeds = jnp.einsum("...j,nj->...n", twist, c["speed"])
     linear = jnp.einsum("...j,nj->...n", jnp.concatenate([inertial, coriolis], axis=-1), c["torque"])
-    friction = c["rolling"] * jnp.tanh(speeds * c["inverse_width"]) + c["viscous"] * speeds
+    friction = c["rolling"] * tanh(speeds * c["inverse_width"]) + c["viscous"] * speeds
     return linear + friction
 
 
@@ -295,7 +295,7 @@ def pair_metrics(coefficients: dict, features) -> jax.Array:
         omega = k[i, 0] * features[0] + k[i, 1] * features[1] + k[i, 2] * features[2]
         torque = (w[i, 0] * features[3] + w[i, 1] * features[4] + w[i, 2] * features[5]
                   + w[i, 3] * features[6] + w[i, 4] * features[7])
-        torque = torque + rolling[i] * jnp.tanh(omega * inverse_width) + viscous[i] * omega
+        torque = torque + rolling[i] * tanh(omega * inverse_width) + viscous[i] * omega
         speeds.append(omega)
         torques.append(torque)
     peak_speed, peak_torque = jnp.abs(speeds[0]), jnp.abs(torques[0])
@@ -357,9 +357,12 @@ def _chunk(robot: Robot, mask, features, max_speed, max_torque):
 
 # XLA:CPU's newer (MLIR) fusion emitters compile the variadic time reduction of pair_metrics to
 # scalar code; its classic emitters vectorise it: 4–6× the throughput on this project's CPUs,
-# the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py). The option is passed to these two
-# jitted functions only, and only when the sweep runs on CPU devices; nothing global changes.
-CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+# the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py). XLA:CPU also
+# prefers 256-bit vectors by default; where the CPU has 512-bit ones (AVX-512) the arithmetic-
+# bound kernel runs 1.2–1.3× faster with them (a preference: narrower CPUs keep their width).
+# The options are passed to these jitted functions only, and only when the sweep runs on CPU
+# devices; nothing global changes.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 
 
 def _summary_only(*args):
