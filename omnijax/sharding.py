@@ -12,6 +12,11 @@ One CPU, several GPUs, many hosts: the same code.
 - One process, several devices (GPUs, or a CPU split with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` set *before* JAX is imported): the mesh
   spans ``jax.devices()``.
+- One CPU, all its cores: XLA:CPU runs one device's fused loops on one core, so a batch gains
+  the other cores only as several host devices. :func:`split_cpu` (called by ``omnijax sweep``
+  and ``omnijax fit LOG1 LOG2 …``, before any JAX work) sets ``jax_num_cpu_devices`` to the
+  number of usable cores; measured on this project's 2-core machine, a sweep runs 1.7× faster
+  on 2 host devices (``benchmarks/bench_sweep.py``).
 - Many hosts: call ``jax.distributed.initialize()`` (coordinator address, process count and id;
   on SLURM/TPU pods it reads them from the environment) in every process *before* any other JAX
   call, then run the same program in every process. ``jax.devices()`` then lists every device
@@ -29,6 +34,7 @@ One CPU, several GPUs, many hosts: the same code.
 
 from __future__ import annotations
 
+import os
 from typing import Any, Iterator, Sequence
 
 import jax
@@ -37,6 +43,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 __all__ = [
     "BATCH_AXIS",
+    "split_cpu",
+    "usable_cores",
     "batch_mesh",
     "batch_sharding",
     "replicated_sharding",
@@ -45,10 +53,47 @@ __all__ = [
     "shard_batch",
     "replicate",
     "gather",
+    "take_rows",
     "chunk_slices",
 ]
 
 BATCH_AXIS = "batch"  # the name of the one mesh axis the batch is laid along
+
+
+def usable_cores() -> int:
+    """The number of CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def split_cpu(count: int | None = None) -> int:
+    """Split the CPU into ``count`` JAX host devices (default: :func:`usable_cores`); returns the CPU
+    device count in effect.
+
+    An application's choice, made once, before any JAX computation (JAX fixes the device count
+    when its backends start); a library never calls it at import. Without ``count`` it leaves
+    the count alone where the user already chose one (``--xla_force_host_platform_device_count``
+    in ``XLA_FLAGS``, or ``jax_num_cpu_devices`` already set); where JAX has already started, the
+    count is what JAX has. It changes only the CPU platform: on a machine with GPUs the default
+    devices stay the GPUs.
+
+    Args:
+        count: ≥ 1 host devices (default: one per usable core, unless the user chose).
+    """
+    if count is not None and (not isinstance(count, int) or isinstance(count, bool) or count < 1):
+        raise ValueError(f"count: expected an integer >= 1, got {count!r}")
+    # The user's own choice stands unless a count is asked for here.
+    chosen = ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+              or jax.config.jax_num_cpu_devices not in (-1, None))
+    if count is not None or not chosen:
+        count = usable_cores() if count is None else count
+        try:
+            jax.config.update("jax_num_cpu_devices", count)
+        except RuntimeError:  # backends already started: keep their devices
+            pass
+    return len(jax.devices("cpu"))
 
 
 def batch_mesh(devices: Sequence[jax.Device] | None = None, axis_name: str = BATCH_AXIS) -> Mesh:
@@ -162,6 +207,45 @@ def gather(tree: Any) -> Any:
 
         return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
     return jax.tree.map(np.asarray, tree)
+
+
+def take_rows(tree: Any, index) -> Any:
+    """Numpy copies of the rows ``index`` (along axis 0) of (possibly sharded) arrays.
+
+    Only the shards that hold those rows are read, and only those rows copied: a few rows of a
+    large batched output cost what they weigh, where :func:`gather` would first assemble the
+    whole array on the host (measured: 15–100 ms for a 54 MB array split over 2 CPU devices,
+    0.2 ms for its shards). With several processes it gathers (every process gets the rows).
+
+    Args:
+        tree: pytree of arrays sharing their axis-0 size.
+        index: (k,) int row indices.
+    """
+    index = np.asarray(index, dtype=int)
+    if jax.process_count() > 1:  # pragma: no cover - needs several processes
+        return jax.tree.map(lambda a: np.asarray(a)[index], gather(tree))
+
+    def take(a):
+        if not isinstance(a, jax.Array):
+            return np.asarray(a)[index]
+        out, filled = None, np.zeros(len(index), bool)
+        for shard in a.addressable_shards:
+            start, stop, _ = (shard.index[0] if shard.index else slice(None)).indices(a.shape[0])
+            inside = (index >= start) & (index < stop) & ~filled  # replicas: each row read once
+            if not inside.any():
+                continue
+            # A CPU shard converts without a copy; indexing on the device would compile a
+            # gather for every distinct number of rows.
+            rows = np.asarray(shard.data)[index[inside] - start]
+            if out is None:
+                out = np.empty((len(index),) + rows.shape[1:], rows.dtype)
+            out[inside] = rows
+            filled |= inside
+        if out is None:  # no rows asked for
+            return np.asarray(a[:0])
+        return out
+
+    return jax.tree.map(take, tree)
 
 
 def chunk_slices(n: int, size: int) -> Iterator[slice]:

@@ -74,6 +74,36 @@ def test_sweep_json_flag_prints_json(tmp_path, capsys):
     assert not (tmp_path / "o" / "sweep.png").exists()
 
 
+def test_cpu_devices_shard_the_command_and_keep_its_results(tmp_path, capsys):
+    import os
+    import subprocess
+    import sys
+
+    spec = _write(tmp_path, SPEC)
+    assert main(["sweep", spec, "--out", str(tmp_path / "one"), "--json", "--no-plot"]) == 0
+    here = json.loads(capsys.readouterr().out)
+    # A fresh process: the split must come before JAX starts (this test process has started it).
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
+    done = subprocess.run([sys.executable, "-m", "omnijax.cli", "sweep", spec, "--out", str(tmp_path / "two"),
+                           "--json", "--no-plot", "--cpu-devices", "3"], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "on 3 device(s)" in done.stderr
+    split = json.loads(done.stdout)
+    assert split["devices"] == 3 and here["devices"] == 1
+    assert split["best"] == here["best"]
+    for name in split["units"]:
+        np.testing.assert_allclose([layout[name] for layout in split["layouts"]],
+                                   [layout[name] for layout in here["layouts"]], rtol=1e-5, err_msg=name)
+
+
+def test_cpu_devices_must_be_a_positive_integer(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["sweep", _write(tmp_path, SPEC), "--cpu-devices", "0"])
+    assert exit_info.value.code == 2
+    assert "argument --cpu-devices: expected an integer >= 1, got '0'" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "change, key",
     [

@@ -54,3 +54,71 @@ def test_sharded_sweep_equals_single_device():
     assert out["shards"] == 4
     for name, (split, single) in {**out["metrics"], **out["per_trajectory"]}.items():
         np.testing.assert_allclose(np.asarray(split, float), np.asarray(single, float), rtol=RTOL, err_msg=name)
+
+
+SPLIT_SCRIPT = textwrap.dedent(
+    """
+    import json, os, sys
+    import jax
+    from omnijax import sharding
+    asked = None if sys.argv[1] == "default" else int(sys.argv[1])
+    count = sharding.split_cpu(asked)
+    later = sharding.split_cpu(5)  # JAX has started: the count stays
+    print(json.dumps({"count": count, "later": later, "devices": len(jax.devices("cpu")),
+                      "cores": sharding.usable_cores()}))
+    """
+)
+
+
+def _split(argument: str, xla_flags: str = "") -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags)
+    done = subprocess.run([sys.executable, "-c", SPLIT_SCRIPT, argument], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_split_cpu_gives_one_device_per_core_unless_the_user_chose():
+    default = _split("default")
+    assert default["count"] == default["devices"] == default["later"] == default["cores"]
+    three = _split("3")
+    assert (three["count"], three["later"], three["devices"]) == (3, 3, 3)
+    # A host device count in XLA_FLAGS is the user's choice: the default keeps it, an explicit count wins.
+    assert _split("default", "--xla_force_host_platform_device_count=2")["count"] == 2
+    assert _split("3", "--xla_force_host_platform_device_count=2")["count"] == 3
+
+
+def test_split_cpu_rejects_a_bad_count():
+    import pytest
+
+    from omnijax import sharding
+
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="count: expected an integer >= 1"):
+            sharding.split_cpu(bad)
+
+
+TAKE_SCRIPT = textwrap.dedent(
+    """
+    import json
+    import jax
+    import numpy as np
+    from omnijax import sharding
+    mesh = sharding.batch_mesh()
+    host = {"a": np.arange(8 * 3.0).reshape(8, 3), "b": np.arange(8)}
+    placed = sharding.shard_batch(host, mesh)
+    index = [7, 0, 3, 3, 4]
+    rows = sharding.take_rows(placed, index)
+    whole = sharding.take_rows(sharding.replicate(host, mesh), index)
+    ok = all(np.array_equal(rows[k], host[k][index]) and np.array_equal(whole[k], host[k][index]) for k in host)
+    empty = sharding.take_rows(placed, [])
+    print(json.dumps({"devices": len(jax.devices()), "ok": bool(ok), "empty": list(empty["a"].shape)}))
+    """
+)
+
+
+def test_take_rows_reads_the_rows_from_their_shards():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", TAKE_SCRIPT], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == {"devices": 4, "ok": True, "empty": [0, 3]}

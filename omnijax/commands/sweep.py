@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from omnijax.commands import add_cpu_devices
 from omnijax.errors import InputError
 
 TABLE_COLUMNS = ("peak_wheel_speed", "peak_torque", "rms_torque", "energy", "feasible_fraction")
@@ -30,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--metric", help="rank by this metric instead of the spec's [sweep] metric")
     parser.add_argument("--top", type=int, help="rows of the table (default: the spec's [sweep] top)")
     parser.add_argument("--no-plot", action="store_true", help="skip sweep.png")
+    add_cpu_devices(parser, "the layouts are")
 
 
 def _swept(layouts: list[dict]) -> list[str]:
@@ -115,6 +117,11 @@ def run(args: argparse.Namespace) -> int:
     """Run ``omnijax sweep``; returns the exit status."""
     import jax
 
+    from omnijax import sharding
+
+    # Before any JAX work: XLA:CPU runs a device's loop on one core, so the other cores serve
+    # only as further host devices (1.7x on 2 cores, benchmarks/bench_sweep.py).
+    sharding.split_cpu(args.cpu_devices)
     from omnijax.sweep import METRICS, evaluate
     from omnijax.sweep.spec import build_robots, build_trajectories, load_spec
 
