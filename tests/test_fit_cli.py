@@ -11,7 +11,10 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import re
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -319,6 +322,20 @@ def test_several_logs_are_fitted_together_as_they_are_one_by_one(tmp_path):
                 # fit_many's documented agreement with fit: 1e-5 standard errors (tests/test_fleet.py)
                 np.testing.assert_allclose(a["value"], b["value"], rtol=1e-6, err_msg=a["name"])
     assert reports["batched"][0]["timings"]["batch_size"] == 2
+    # A fresh process splits the CPU (this one has started JAX): the logs go to two devices,
+    # with the same estimates.
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
+    done = subprocess.run([sys.executable, "-m", "omnijax.cli", "fit", str(SHORT_LOG), str(other), "--spec",
+                           str(SHORT_SPEC), "--out", str(tmp_path / "split"), "--json", "--no-plots",
+                           "--no-compile-cache", "--cpu-devices", "2"],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "fitting 2 logs together on 2 device(s)" in done.stderr
+    split = [json.loads(line) for line in done.stdout.splitlines()]
+    for one, two in zip(reports["batched"], split):
+        for a, b in zip(one["parameters"], two["parameters"]):
+            if a["value"] is not None:
+                np.testing.assert_allclose(a["value"], b["value"], rtol=1e-6, err_msg=a["name"])
 
 
 def test_report_json_is_strict_json(short_fit):

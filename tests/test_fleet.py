@@ -88,7 +88,7 @@ def fleet(logs, spec):
     # every residual evaluation the batch serves is checked against the single fit's own
     info = FleetInfo(check_served=True)
     calls = []
-    results = fit_many(logs, spec, info=info, progress=lambda *args: calls.append(args))
+    results = fit_many(logs, spec, info=info, progress=lambda *args: calls.append(args), batched=True)
     return results, info, calls
 
 
@@ -159,7 +159,7 @@ def test_a_log_without_pose_is_fitted_alone_in_order(logs, spec, fleet):
     # No pose track: the single fit's scale-ambiguity branch, which the batch leaves to fit().
     no_pose = dataclasses.replace(logs[0], pose=None)
     info = FleetInfo()
-    results = fit_many([logs[0], no_pose, logs[1], logs[2]], spec, info=info)
+    results = fit_many([logs[0], no_pose, logs[1], logs[2]], spec, info=info, batched=True)
     assert info.batched == [0, 2, 3] and info.single == [1] and "pose" in info.reasons[1]
     alone = results[1]
     assert not alone.parameter("mass").identifiable
@@ -171,7 +171,7 @@ def test_a_log_without_pose_is_fitted_alone_in_order(logs, spec, fleet):
 def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec):
     # the short log in the middle: padded to the others' windows and blocks, masked
     info = FleetInfo()
-    results = fit_many([logs[0], short_log, logs[2]], [spec, spec, spec], info=info)
+    results = fit_many([logs[0], short_log, logs[2]], [spec, spec, spec], info=info, batched=True)
     assert info.batched == [0, 1, 2] and info.unserved == 0
     for batched, single in zip(results, [singles[0][0], singles[1], singles[0][2]]):
         assert_same(batched, single)
@@ -186,7 +186,7 @@ def test_huber_loss_priors_and_bounds_follow_the_single_fit(logs):
                       "parameters": {"mass": {"prior_mean": 12.0, "prior_sd": 0.5},
                                      "inertia": {"lower": 0.1, "upper": 0.3}}})
     info = FleetInfo()
-    results = fit_many(logs, spec, info=info)
+    results = fit_many(logs, spec, info=info, batched=True)
     assert info.batched == [0, 1, 2] and info.unserved == 0
     for batched, log in zip(results, logs):
         assert_same(batched, fit(log, spec))
@@ -199,13 +199,37 @@ def test_a_bad_log_is_named_before_anything_is_fitted(logs, spec):
         j, position=j.position[:, :2], velocity=j.velocity[:, :2], effort=j.effort[:, :2], names=j.names[:2]))
     info = FleetInfo()
     with pytest.raises(InputError, match=r"logs\[1\] \(robot7.mcap\).*2 wheels.*has 3") as error:
-        fit_many([logs[0], two, logs[1]], spec, info=info)
+        fit_many([logs[0], two, logs[1]], spec, info=info, batched=True)
     assert "\n" not in str(error.value)
     assert info.rounds == 0  # raised while preparing: no evaluation ran
     with pytest.raises(InputError, match=r"spec_or_specs: expected one FitSpec or 2 .* got 3"):
         fit_many(logs[:2], [spec] * 3)
     with pytest.raises(InputError, match=r"logs: expected at least one log"):
         fit_many([], spec)
+
+
+def test_one_cpu_device_fits_one_by_one_by_default(logs, singles, spec):
+    # A batch on one CPU device is slower than the loop (benchmarks/bench_fleet.py): the default
+    # there is fit()'s own code per log, after every log has been checked.
+    import jax
+
+    assert len(jax.devices()) == 1 and jax.devices()[0].platform == "cpu"
+    info = FleetInfo()
+    results = fit_many(logs, spec, info=info)
+    assert info.single == [0, 1, 2] and info.batched == [] and info.rounds == 0
+    assert all("one by one" in info.reasons[i] for i in range(3))
+    for mine, single in zip(results, singles[0]):
+        np.testing.assert_array_equal([p.value for p in mine.parameters], [p.value for p in single.parameters])
+        np.testing.assert_array_equal(mine.covariance, single.covariance)
+    j = logs[2].joints
+    two = dataclasses.replace(logs[2], source="robot7.mcap", joints=dataclasses.replace(
+        j, position=j.position[:, :2], velocity=j.velocity[:, :2], effort=j.effort[:, :2], names=j.names[:2]))
+    info = FleetInfo()
+    with pytest.raises(InputError, match=r"logs\[1\] \(robot7.mcap\).*2 wheels"):
+        fit_many([logs[0], two], spec, info=info, batched=False)
+    assert info.single == []  # refused before the first log was fitted
+    with pytest.raises(InputError, match=r"batched: expected True, False or None, got 'yes'"):
+        fit_many(logs, spec, batched="yes")
 
 
 SHARDED = textwrap.dedent("""
@@ -218,7 +242,7 @@ SHARDED = textwrap.dedent("""
     assert len(jax.devices()) == 4, jax.devices()
     logs = [log for log, _ in synthetic.make_logs(sim_spec(SECONDS), SEEDS)]
     info = FleetInfo()
-    results = fit_many(logs, load_spec({"robot": ROBOT_GUESS}), info=info)
+    results = fit_many(logs, load_spec({"robot": ROBOT_GUESS}), info=info, batched=True)
     json.dump({"devices": info.devices, "batched": info.batched,
                "results": [r.to_dict() for r in results]}, sys.stdout)
 """)

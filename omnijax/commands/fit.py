@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from omnijax.commands import add_cpu_devices
 from omnijax.errors import InputError, SpecError
 
 SAMPLE_LOG = Path("data") / "omni3.mcap"
@@ -70,6 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequential", action="store_true",
                         help="with several logs, fit them one after another instead of together "
                              "(omnijax.identify.fit_many); the results are the same")
+    add_cpu_devices(parser, "the logs fitted together are")
     parser.add_argument("--no-compile-cache", action="store_true",
                         help="do not keep compiled code between runs (default: in $OMNIJAX_CACHE_DIR or "
                              "~/.cache/omnijax/jax, unless JAX_COMPILATION_CACHE_DIR is set)")
@@ -528,6 +530,13 @@ def run(args: argparse.Namespace) -> int:
     jax_import_s = time.perf_counter() - t
     cache = None if args.no_compile_cache else enable_compile_cache()
     several = len(jobs) > 1
+    if several and not args.sequential:
+        from omnijax import sharding
+
+        # Before any JAX work: the logs are sharded over the host devices, and XLA:CPU runs
+        # one device's loops on one core (benchmarks/bench_fleet.py: 2.3x faster evaluations
+        # on 2 host devices).
+        sharding.split_cpu(args.cpu_devices)
     status = 0
     used: set[str] = set()
     planned = []  # (log, spec, out) with the spec found and one folder per log
@@ -597,7 +606,9 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
         from omnijax.identify import fit_many
 
         t = time.perf_counter()
-        progress.stage(f"fitting {len(ready)} logs together")
+        import jax
+
+        progress.stage(f"fitting {len(ready)} logs together on {len(jax.devices())} device(s)")
         results = fit_many([job["log"] for job, _ in ready], [job["spec"] for job, _ in ready],
                            progress=progress)
         elapsed = time.perf_counter() - t

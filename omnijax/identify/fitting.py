@@ -629,19 +629,22 @@ def fit(log, spec: FitSpec, *, progress=None) -> FitResult:
         return _fit(log, spec, progress)
 
 
-def _fit(log, spec: FitSpec, progress) -> FitResult:
+def _fit(log, spec: FitSpec, progress, problem: Problem | None = None, prepare_s: float = 0.0) -> FitResult:
+    """``fit``; with ``problem``, the log's preparation (offset guess, Problem) was done by the caller
+    in ``prepare_s`` seconds (``fleet.fit_many`` checks every log before fitting any)."""
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     t0 = time.perf_counter()
-    check_log_matches_spec(log, spec)  # before the offset search, which indexes wheels
-    offset_spec = spec.parameters["time_offset"]
-    guess = offset_spec.initial
-    if offset_spec.free and log.pose is not None and log.joints is not None:
-        guess = _offset_guess(log, spec.robot, spec.method.offset_search) if spec.method.offset_search > 0 else offset_spec.initial
-    problem = Problem(log, spec, guess)
-    if not problem.has_pose and not problem.has_torque:
-        raise InputError(f"{log.source or 'log'}: neither a usable pose track nor wheel torques: nothing to fit")
-    timings["prepare"] = time.perf_counter() - t0
+    if problem is None:
+        check_log_matches_spec(log, spec)  # before the offset search, which indexes wheels
+        offset_spec = spec.parameters["time_offset"]
+        guess = offset_spec.initial
+        if offset_spec.free and log.pose is not None and log.joints is not None:
+            guess = _offset_guess(log, spec.robot, spec.method.offset_search) if spec.method.offset_search > 0 else offset_spec.initial
+        problem = Problem(log, spec, guess)
+        if not problem.has_pose and not problem.has_torque:
+            raise InputError(f"{log.source or 'log'}: neither a usable pose track nor wheel torques: nothing to fit")
+    timings["prepare"] = time.perf_counter() - t0 + prepare_s
     t0 = time.perf_counter()
     problem.raw(problem.theta0)  # compiles (once per problem shape)
     timings["compile"] = time.perf_counter() - t0

@@ -36,6 +36,15 @@ logs together:
    batched calls; the logs run again and get further. Only ``_fit``'s orchestration between
    these steps and its assembly of the result are mirrored here (:func:`_result`).
 
+Where it pays: on a single CPU device a batched evaluation costs the sum of its logs (XLA:CPU
+runs one device's loops on one core) and the batch's bookkeeping comes on top, so by default
+``fit_many`` there checks every log and then fits them one by one with ``fit``'s code
+(``batched=None``; measured 0.8× the loop's speed batched, ``benchmarks/bench_fleet.py``). On
+several devices — GPUs, or a CPU split into one host device per core by
+:func:`omnijax.sharding.split_cpu`, as ``omnijax fit LOG1 LOG2 …`` does — the batch is the
+default (1.4× the loop on this project's 2-core machine, whose floor — the evaluations alone,
+spread evenly — allows at most 4.4×).
+
 Logs that leave the common path — no usable pose track or no torques (the single fit's
 scale-ambiguity branch), or a parameter the data do not identify (the single fit then holds
 it and refits the rest) — are fitted by ``fit`` itself, one by one, after the batch; their
@@ -273,8 +282,10 @@ def _name(i: int, log) -> str:
     return f"logs[{i}]" + (f" ({log.source})" if getattr(log, "source", None) else "")
 
 
-def _build_problem(i, log, spec: FitSpec) -> _FleetProblem:
-    """The single fit's preparation of one log (offset guess, Problem), errors naming the log."""
+def _build_problem(i, log, spec: FitSpec, kind=None) -> Problem:
+    """The single fit's preparation of one log (offset guess, a ``kind`` problem: default
+    :class:`_FleetProblem`), errors naming the log."""
+    kind = _FleetProblem if kind is None else kind
     try:
         if log.joints is None:
             raise InputError(f"{log.source or 'log'}: no wheel joint states to fit")
@@ -286,7 +297,7 @@ def _build_problem(i, log, spec: FitSpec) -> _FleetProblem:
         guess = offset.initial
         if offset.free and log.pose is not None and log.joints is not None and spec.method.offset_search > 0:
             guess = _fitting._offset_guess(log, spec.robot, spec.method.offset_search)
-        problem = _FleetProblem(log, spec, guess)
+        problem = kind(log, spec, guess)
     except InputError as error:
         raise InputError(f"{_name(i, log)}: {error}") from None
     except (ValueError, TypeError, IndexError, np.linalg.LinAlgError) as error:
@@ -685,11 +696,8 @@ def _lm_batched(batch: _Batch, active, theta0, free, stage: str, progress, max_i
 
 
 def _take(raw, members):
-    """Host copies of the rows ``members`` of a round's raw outputs (one gather per array)."""
-    # Whole arrays to the host, then numpy indexing: indexing on the device would compile a
-    # gather for every distinct number of members.
-    index = np.asarray(members, int)
-    return jax.tree.map(lambda a: a[index], sharding.gather(raw))
+    """Host copies of the rows ``members`` of a round's raw outputs (read from the shards holding them)."""
+    return sharding.take_rows(raw, members)
 
 
 def _serve_at(batch: _Batch, thetas, idx):
@@ -872,7 +880,7 @@ def _fit_group(batch: _Batch, idx, progress, timings, info) -> dict:
 
 
 def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None, devices=None,
-             info: FleetInfo | None = None) -> list[FitResult]:
+             info: FleetInfo | None = None, batched: bool | None = None) -> list[FitResult]:
     """Identify the parameters of many logs at once; each result is what ``fit(log, spec)`` returns.
 
     Arguments:
@@ -884,6 +892,12 @@ def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None,
             moving; cost summed over the batch), then once per log fitted alone.
         devices: the devices to shard the log axis over (default ``jax.devices()``).
         info: an optional :class:`FleetInfo` to fill with how the fit went.
+        batched: fit the logs in batches (True) or one by one with ``fit`` after checking them
+            all (False). Default: batched unless ``devices`` is a single CPU device, where a
+            batched evaluation costs the sum of its logs and the batch's bookkeeping makes the
+            whole 0.8× the speed of the loop (``benchmarks/bench_fleet.py``; on 2 host devices
+            it is 1.4×). A CPU becomes several devices with ``omnijax.sharding.split_cpu``
+            before JAX starts (``omnijax fit LOG1 LOG2 …`` does it).
 
     Returns:
         K :class:`~omnijax.identify.FitResult`, in the order of ``logs``. ``timings`` of a
@@ -911,8 +925,30 @@ def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None,
     if not devices:
         raise InputError("devices: expected at least one device, got none")
     info.devices = len(devices)
+    if batched is None:
+        batched = len(devices) > 1 or any(d.platform != "cpu" for d in devices)
+    elif not isinstance(batched, bool):
+        raise InputError(f"batched: expected True, False or None, got {batched!r}")
     with jax.enable_x64(True):
+        if not batched:
+            return _one_by_one(logs, specs, progress, info)
         return _fit_many(logs, specs, progress, devices, info)
+
+
+def _one_by_one(logs, specs, progress, info: FleetInfo):
+    """Every log checked and prepared first (errors before any fit), then fitted by ``fit``'s code."""
+    t_start = time.perf_counter()
+    prepared = []
+    for i, (log, spec) in enumerate(zip(logs, specs)):
+        t0 = time.perf_counter()
+        prepared.append((_build_problem(i, log, spec, kind=Problem), time.perf_counter() - t0))
+    results = []
+    for i, ((problem, prepare_s), log, spec) in enumerate(zip(prepared, logs, specs)):
+        results.append(_fitting._fit(log, spec, progress, problem=problem, prepare_s=prepare_s))
+        info.single.append(i)
+        info.reasons[i] = "fitted one by one (batched=False)"
+    info.timings = {"total": time.perf_counter() - t_start}
+    return results
 
 
 def _fit_many(logs, specs, progress, devices, info: FleetInfo):
