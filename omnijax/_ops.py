@@ -1,8 +1,8 @@
 """Small elementwise kernels that XLA fuses well on every backend.
 
 XLA's CPU backend lowers ``sin``/``cos`` to scalar library calls (≈ 0.1 G/s on this machine's
-cores, 14× slower than its fused polynomial code), its float32 ``tanh`` costs about twice the
-same rational function written as multiply–adds (``benchmarks/bench_sweep.py``), and a ``dot``
+cores, 14× slower than its fused polynomial code), in the sweep kernel its float32 ``tanh`` costs
+1.4× the same rational function written as multiply–adds (``benchmarks/bench_sweep.py``), and a ``dot``
 with a contraction of 3 is a separate, unfused library call. The model's per-sample work is a rotation by φ and products
 with (N, 3) matrices, so these helpers write both as plain multiply–adds: one fused loop per
 model call, reading each input once.
@@ -96,7 +96,12 @@ def _fast_tanh_jvp(primals, tangents):
 
 def tanh(x):
     """tanh x of an array: a fused rational function in float32 (within 4.4 ulp, as XLA's own),
-    ``jnp.tanh`` in other dtypes (float64 stays exact to the last digit)."""
+    ``jnp.tanh`` in other dtypes (float64 stays exact to the last digit).
+
+    Use it where it was measured faster: in the sweep kernel it is 1.4× ``jnp.tanh``; in
+    ``dynamics.wheel_torques`` it broke XLA's fusion (42 against 145 M samples/s), so the core
+    model keeps ``jnp.tanh``.
+    """
     x = jnp.asarray(x)
     if x.dtype == jnp.float32:
         return _fast_tanh(x)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from omnijax._ops import columns_times, components, per_robot, rows_times, tanh
+from omnijax._ops import columns_times, components, per_robot, rows_times
 from omnijax.frames import rotate, rotate_components, world_to_body
 from omnijax.kinematics import wheel_jacobian
 from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry, wrench_matrix
@@ -46,7 +46,7 @@ __all__ = [
 
 def smooth_sign(value, width) -> jax.Array:
     """tanh(value / width): sgn with a smooth, finite-gradient transition of half-width ``width``."""
-    return tanh(value / width)
+    return jnp.tanh(value / width)
 
 
 def mass_matrix(robot: Robot) -> jax.Array:
