@@ -5,10 +5,17 @@ In one run, on the same K simulated logs and the same spec:
 1. **baseline**: ``omnijax.identify.fit(log, spec)`` on every log in turn. The first call
    compiles the residual function (its compile time is measured apart: the first call minus a
    second call on the same log); the steady-state total is the sum of K warm calls.
-2. **fleet**: ``omnijax.identify.fleet.fit_many(logs, spec)`` cold (in this process its
+2. **fleet**: ``omnijax.identify.fleet.fit_many(logs, spec, batched=True)`` cold (in this process its
    batched evaluation has not been compiled yet: compile time reported apart, from the fit's
    own timings) and then warm.
 3. **check**: the estimates of both agree (the largest relative difference is recorded).
+4. **floor**: the single fit's own residual+Jacobian call timed alone; times the fleet's number
+   of log evaluations, divided by the devices, it is what a fleet fit would take with no host
+   work at all, so sequential / floor bounds any fleet speedup on this machine.
+
+The fleet shards its logs over ``--cpu-devices`` host devices (default: one per usable core,
+what ``omnijax fit LOG1 LOG2 …`` does: XLA:CPU runs one device's loops on one core); the
+sequential fits run on one device either way.
 
 Speedups are reported steady state (compilation excluded from both) and end to end
 (each side's compilation included once). Where the fleet's time goes: its stage timings,
@@ -21,7 +28,7 @@ drive), fitted with ``fitting/omni3_short.toml``.
 
 Prints a table (stderr) and the JSON (stdout); writes benchmarks/results/bench_fleet.json.
 
-    /tmp/venv/bin/python benchmarks/bench_fleet.py [--logs 100] [--seconds 25] [--drives 10]
+    python benchmarks/bench_fleet.py [--logs 100] [--seconds 25] [--drives 10] [--cpu-devices N]
 """
 
 from __future__ import annotations
@@ -68,11 +75,18 @@ def main(argv=None) -> int:
     parser.add_argument("--logs", type=int, default=100, help="K, the number of logs (default 100)")
     parser.add_argument("--seconds", type=float, default=25.0, help="length of each log in s (default 25)")
     parser.add_argument("--drives", type=int, default=10, help="distinct trajectories among the logs (default 10)")
+    parser.add_argument("--cpu-devices", type=int, default=None,
+                        help="host devices the fleet shards its logs over (default: one per usable core, as "
+                             "`omnijax fit LOG1 LOG2 ...` does; the sequential fits use one)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
 
     t_import = time.perf_counter()
     import jax
+
+    from omnijax import sharding
+
+    cpu_devices = sharding.split_cpu(args.cpu_devices)
 
     from omnijax.identify import fit, load_spec
     from omnijax.identify.fleet import FleetInfo, fit_many
@@ -126,13 +140,28 @@ def main(argv=None) -> int:
         excitation_numpy = (time.perf_counter() - t0) / 3
     seq_fair = seq_total - len(logs) * max(excitation - excitation_numpy, 0.0)
 
+    # --- the floor under any fleet fit on this machine: the single fit's own residual+Jacobian
+    # call (its compute only, no host work), as many times as the fleet evaluates, spread
+    # perfectly over the devices
+    from omnijax.identify.residuals import residuals_and_jacobian
+
+    with _jax.enable_x64(True):
+        data = _jax.tree.map(_jax.numpy.asarray, problem.data.arrays)
+        theta = _jax.numpy.asarray(problem.theta0)
+        _jax.block_until_ready(residuals_and_jacobian(theta, data, problem.layout))
+        calls = 50
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            _jax.block_until_ready(residuals_and_jacobian(theta, data, problem.layout))
+        single_evaluation = (time.perf_counter() - t0) / calls
+
     # --- fleet: cold (compiles), then warm
     cold_info, warm_info = FleetInfo(), FleetInfo()
     t0 = time.perf_counter()
-    fit_many(logs, spec, info=cold_info)
+    fit_many(logs, spec, info=cold_info, batched=True)
     fleet_cold = time.perf_counter() - t0
     t0 = time.perf_counter()
-    many = fit_many(logs, spec, info=warm_info)
+    many = fit_many(logs, spec, info=warm_info, batched=True)
     fleet_warm = time.perf_counter() - t0
     compile_fleet = cold_info.timings.get("compile", 0.0) - warm_info.timings.get("compile", 0.0)
 
@@ -148,12 +177,13 @@ def main(argv=None) -> int:
                 worst_se = max(worst_se, abs(pa.value - pb.value) / pa.standard_error)
 
     steady = seq_total / fleet_warm
+    floor = warm_info.evaluations * single_evaluation / warm_info.devices
     end_to_end = (compile_single + seq_total) / fleet_cold
     out = {
         "benchmark": "bench_fleet",
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()],
+                    "devices": [str(d) for d in jax.devices()], "cpu_devices": cpu_devices,
                     "load_average_start": load_start, "load_average_end": load_average()},
         "logs": {"count": len(logs), "seconds": args.seconds, "rate_hz": 100.0, "drives": args.drives,
                  "spec": "fitting/omni3_short.toml", "free_parameters": len(first.free_names)},
@@ -169,7 +199,12 @@ def main(argv=None) -> int:
                   "evaluation_s_warm": warm_info.evaluation_s, "rounds": warm_info.rounds,
                   "log_evaluations": warm_info.evaluations, "batched": len(warm_info.batched),
                   "fitted_alone": len(warm_info.single), "unserved": warm_info.unserved,
-                  "devices": warm_info.devices},
+                  "devices": warm_info.devices,
+                  "default_mode": "batched" if warm_info.devices > 1 else "one by one (a single CPU device)"},
+        "floor": {"single_evaluation_s": single_evaluation, "log_evaluations": warm_info.evaluations,
+                  "devices": warm_info.devices, "seconds": floor, "ceiling_speedup": seq_total / floor,
+                  "model": "fleet time with no host work at all: the fleet's log evaluations at the single "
+                           "fit's own cost per evaluation, divided evenly over the devices"},
         "speedup": {"steady_state": steady, "end_to_end": end_to_end, "target": TARGET,
                     "steady_state_vs_fit_without_excitation_compile": seq_fair / fleet_warm,
                     "met": bool(min(steady, end_to_end) >= TARGET)},
@@ -186,6 +221,8 @@ def main(argv=None) -> int:
         ("  of which batched evaluations", f"{warm_info.evaluation_s:.1f} s ({warm_info.rounds} rounds, "
                                            f"{warm_info.evaluations} log evaluations)"),
         ("speedup steady state / end to end", f"{steady:.1f}x / {end_to_end:.1f}x (target {TARGET:g}x)"),
+        (f"floor: {warm_info.evaluations} evaluations x {1e3 * single_evaluation:.2f} ms / {warm_info.devices} device(s)",
+         f"{floor:.1f} s (ceiling {seq_total / floor:.1f}x)"),
         ("fit()'s _excitation per call (it compiles every time) / numpy", f"{excitation:.3f} s / {excitation_numpy:.4f} s"),
         ("speedup steady state if fit() did not recompile _excitation", f"{seq_fair / fleet_warm:.1f}x"),
         ("largest difference of an estimate: relative / in standard errors", f"{worst:.1e} ({worst_name}) / {worst_se:.1e}"),

@@ -534,7 +534,7 @@ def run(args: argparse.Namespace) -> int:
         from omnijax import sharding
 
         # Before any JAX work: the logs are sharded over the host devices, and XLA:CPU runs
-        # one device's loops on one core (benchmarks/bench_fleet.py: 2.3x faster evaluations
+        # one device's loops on one core (benchmarks/bench_fleet.py: 1.9-2.3x faster evaluations
         # on 2 host devices).
         sharding.split_cpu(args.cpu_devices)
     status = 0

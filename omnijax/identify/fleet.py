@@ -39,11 +39,11 @@ logs together:
 Where it pays: on a single CPU device a batched evaluation costs the sum of its logs (XLA:CPU
 runs one device's loops on one core) and the batch's bookkeeping comes on top, so by default
 ``fit_many`` there checks every log and then fits them one by one with ``fit``'s code
-(``batched=None``; measured 0.8× the loop's speed batched, ``benchmarks/bench_fleet.py``). On
-several devices — GPUs, or a CPU split into one host device per core by
+(``batched=None``; measured 0.8–0.9× the loop's speed batched, ``benchmarks/bench_fleet.py``).
+On several devices — GPUs, or a CPU split into one host device per core by
 :func:`omnijax.sharding.split_cpu`, as ``omnijax fit LOG1 LOG2 …`` does — the batch is the
-default (1.4× the loop on this project's 2-core machine, whose floor — the evaluations alone,
-spread evenly — allows at most 4.4×).
+default (1.3–1.4× the loop on this project's 2-core machine, whose floor — the evaluations
+alone, spread evenly — allows at most 4.6×).
 
 Logs that leave the common path — no usable pose track or no torques (the single fit's
 scale-ambiguity branch), or a parameter the data do not identify (the single fit then holds
@@ -895,8 +895,8 @@ def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None,
         batched: fit the logs in batches (True) or one by one with ``fit`` after checking them
             all (False). Default: batched unless ``devices`` is a single CPU device, where a
             batched evaluation costs the sum of its logs and the batch's bookkeeping makes the
-            whole 0.8× the speed of the loop (``benchmarks/bench_fleet.py``; on 2 host devices
-            it is 1.4×). A CPU becomes several devices with ``omnijax.sharding.split_cpu``
+            whole 0.8–0.9× the speed of the loop (``benchmarks/bench_fleet.py``; on 2 host
+            devices it is 1.3–1.4×). A CPU becomes several devices with ``omnijax.sharding.split_cpu``
             before JAX starts (``omnijax fit LOG1 LOG2 …`` does it).
 
     Returns:
