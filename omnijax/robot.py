@@ -113,6 +113,10 @@ jax.tree_util.register_pytree_with_keys(
 def _is_concrete_array(value) -> bool:
     if isinstance(value, jax.core.Tracer):
         return False
+    if isinstance(value, jax.Array) and not value.is_fully_addressable:
+        # A global array of several processes (jax.distributed): this process holds only its
+        # shards, so it cannot read the values; they were checked as host data before sharding.
+        return False
     if isinstance(value, (np.ndarray, jax.Array)):
         return value.dtype.kind in "fiu"
     return isinstance(value, (float, int)) and not isinstance(value, bool)

@@ -23,7 +23,10 @@ One CPU, several GPUs, many hosts: the same code.
   of every host, ``batch_mesh()`` spans them all, :func:`shard_batch` builds each global array
   from the process's own copy of the host data (every process must hold the same host array,
   e.g. built from the same spec and seed), and :func:`gather` brings results back to every
-  process with ``multihost_utils.process_allgather``.
+  process with ``multihost_utils.process_allgather``. CPU-only hosts need CPU collectives:
+  ``jax.config.update("jax_cpu_collectives_implementation", "gloo")`` before ``initialize``.
+  ``tests/test_distributed.py`` runs a sweep and a fleet fit this way in two processes on one
+  machine and checks them against one process.
 
 >>> import numpy as np
 >>> mesh = batch_mesh()
