@@ -71,7 +71,7 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def split_cpu(count: int | None = None) -> int:
+def split_cpu(count: int | None = None, at_most: int | None = None) -> int:
     """Split the CPU into ``count`` JAX host devices (default: :func:`usable_cores`); returns the CPU
     device count in effect.
 
@@ -84,14 +84,18 @@ def split_cpu(count: int | None = None) -> int:
 
     Args:
         count: ≥ 1 host devices (default: one per usable core, unless the user chose).
+        at_most: a cap on the default count (e.g. the number of items in the batch: a device
+            with nothing to do would only hold padding).
     """
-    if count is not None and (not isinstance(count, int) or isinstance(count, bool) or count < 1):
-        raise ValueError(f"count: expected an integer >= 1, got {count!r}")
+    for name, value in (("count", count), ("at_most", at_most)):
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+            raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
     # The user's own choice stands unless a count is asked for here.
     chosen = ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
               or jax.config.jax_num_cpu_devices not in (-1, None))
     if count is not None or not chosen:
-        count = usable_cores() if count is None else count
+        if count is None:
+            count = usable_cores() if at_most is None else min(usable_cores(), at_most)
         try:
             jax.config.update("jax_num_cpu_devices", count)
         except RuntimeError:  # backends already started: keep their devices

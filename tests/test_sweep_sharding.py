@@ -61,8 +61,8 @@ SPLIT_SCRIPT = textwrap.dedent(
     import json, os, sys
     import jax
     from omnijax import sharding
-    asked = None if sys.argv[1] == "default" else int(sys.argv[1])
-    count = sharding.split_cpu(asked)
+    asked = None if sys.argv[1] in ("default", "one item") else int(sys.argv[1])
+    count = sharding.split_cpu(asked, at_most=1 if sys.argv[1] == "one item" else None)
     later = sharding.split_cpu(5)  # JAX has started: the count stays
     print(json.dumps({"count": count, "later": later, "devices": len(jax.devices("cpu")),
                       "cores": sharding.usable_cores()}))
@@ -83,6 +83,7 @@ def test_split_cpu_gives_one_device_per_core_unless_the_user_chose():
     assert default["count"] == default["devices"] == default["later"] == default["cores"]
     three = _split("3")
     assert (three["count"], three["later"], three["devices"]) == (3, 3, 3)
+    assert _split("one item")["count"] == 1  # the default capped: one item to shard, one device
     # A host device count in XLA_FLAGS is the user's choice: the default keeps it, an explicit count wins.
     assert _split("default", "--xla_force_host_platform_device_count=2")["count"] == 2
     assert _split("3", "--xla_force_host_platform_device_count=2")["count"] == 3
@@ -96,6 +97,8 @@ def test_split_cpu_rejects_a_bad_count():
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="count: expected an integer >= 1"):
             sharding.split_cpu(bad)
+        with pytest.raises(ValueError, match="at_most: expected an integer >= 1"):
+            sharding.split_cpu(at_most=bad)
 
 
 TAKE_SCRIPT = textwrap.dedent(

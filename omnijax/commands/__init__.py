@@ -16,8 +16,9 @@ def positive_int(text: str) -> int:
     return value
 
 
-def add_cpu_devices(parser: argparse.ArgumentParser, what: str) -> None:
-    """``--cpu-devices N``: the host devices ``what`` is sharded over (``omnijax.sharding.split_cpu``)."""
+def add_cpu_devices(parser: argparse.ArgumentParser, what: str, cap: str = "") -> None:
+    """``--cpu-devices N``: the host devices ``what`` is sharded over (``omnijax.sharding.split_cpu``);
+    ``cap`` words a limit on the default (", at most one per log")."""
     parser.add_argument("--cpu-devices", type=positive_int, metavar="N",
                         help=f"split the CPU into N JAX devices {what} sharded over (default: one per usable "
-                             f"core, unless XLA_FLAGS sets a host device count)")
+                             f"core{cap}, unless XLA_FLAGS sets a host device count)")

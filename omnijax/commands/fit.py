@@ -71,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequential", action="store_true",
                         help="with several logs, fit them one after another instead of together "
                              "(omnijax.identify.fit_many); the results are the same")
-    add_cpu_devices(parser, "the logs fitted together are")
+    add_cpu_devices(parser, "the logs fitted together are", cap=", at most one per log")
     parser.add_argument("--no-compile-cache", action="store_true",
                         help="do not keep compiled code between runs (default: in $OMNIJAX_CACHE_DIR or "
                              "~/.cache/omnijax/jax, unless JAX_COMPILATION_CACHE_DIR is set)")
@@ -536,7 +536,7 @@ def run(args: argparse.Namespace) -> int:
         # Before any JAX work: the logs are sharded over the host devices, and XLA:CPU runs
         # one device's loops on one core (benchmarks/bench_fleet.py: 1.9-2.3x faster evaluations
         # on 2 host devices).
-        sharding.split_cpu(args.cpu_devices)
+        sharding.split_cpu(args.cpu_devices, at_most=len(jobs))
     status = 0
     used: set[str] = set()
     planned = []  # (log, spec, out) with the spec found and one folder per log

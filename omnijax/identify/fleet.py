@@ -521,6 +521,7 @@ class _Batch:
         streams = np.ones((self.k, 2), bool) if streams is None else np.asarray(streams, bool)
         flags = running[:, None] & self.need & streams
         (padded, flags), _ = sharding.pad_to_multiple((thetas, flags.astype(float)), len(self.devices))
+        flags[self.k:] = 0.0  # padding rows (copies of the last log) are skipped, not evaluated
         t0 = time.perf_counter()
         cost, g, h, raw = self.fn(self._put(padded), self.data, self.weights, self._put(flags))
         cost = np.array(sharding.gather(cost)[: self.k])  # waits for the round
