@@ -1,8 +1,8 @@
 """Small elementwise kernels that XLA fuses well on every backend.
 
 XLA's CPU backend lowers ``sin``/``cos`` to scalar library calls (≈ 0.1 G/s on this machine's
-cores, 14× slower than its fused polynomial code), in the sweep kernel its float32 ``tanh`` costs
-1.4× the same rational function written as multiply–adds (``benchmarks/bench_sweep.py``), and a ``dot``
+cores, 14× slower than its fused polynomial code), in the sweep kernel its ``tanh`` costs 1.3–1.4×
+the same rational function written as multiply–adds (``benchmarks/bench_sweep.py``), and a ``dot``
 with a contraction of 3 is a separate, unfused library call. The model's per-sample work is a rotation by φ and products
 with (N, 3) matrices, so these helpers write both as plain multiply–adds: one fused loop per
 model call, reading each input once.
@@ -82,9 +82,35 @@ def _tanh_float32(x):
     return jnp.where(jnp.abs(x) < _TANH_CLAMP, clamped * numerator / denominator, jnp.sign(x))
 
 
+# float64: the rational function XLA:CPU itself emits for a float64 tanh (read from its LLVM IR:
+# x P(x²) / Q(x²), both of degree 9 in x², on |x| ≤ 17.71, ±1 from |x| ≥ 20), within 6 ulp.
+# Written as multiply–adds it gives XLA's values (the tests compare with numpy's tanh) and fuses
+# into the sweep's sample loop 1.27× faster than the tanh op.
+_TANH64_NUMERATOR = tuple(np.frombuffer(bytes.fromhex(word)[::-1], np.float64)[0] for word in (
+    "3B3F9F82E5D782DF", "3C2C3C836C04B4C8", "3CEC3379F905E662", "3D929AFF6C8EDD96", "3E2525A389DCE7C2",
+    "3EA708819BE51CD9", "3F18996F4026A7FA", "3F787F80B957ED00", "3FC36FBA9B450E5A")) + (np.float64(1.0),)
+_TANH64_DENOMINATOR = tuple(np.frombuffer(bytes.fromhex(word)[::-1], np.float64)[0] for word in (
+    "3BBE8630CF903250", "3C90AABCA9A5FEA0", "3D4232981AA2BBA8", "3DDEE2F015EA8065", "3E681F1947C52304",
+    "3EE26C82AB46D140", "3F4B2E7C4D488C04", "3FA1998830265B50", "3FDF0D32A2F7DC79")) + (np.float64(1.0),)
+_TANH64_CLAMP = np.frombuffer(bytes.fromhex("4031B6D58F246197")[::-1], np.float64)[0]
+_TANH64_SATURATED = np.float64(20.0)
+
+
+def _tanh_float64(x):
+    clamped = jnp.clip(x, -_TANH64_CLAMP, _TANH64_CLAMP)
+    x2 = clamped * clamped
+    numerator = _TANH64_NUMERATOR[0]
+    for coefficient in _TANH64_NUMERATOR[1:]:
+        numerator = numerator * x2 + coefficient
+    denominator = _TANH64_DENOMINATOR[0]
+    for coefficient in _TANH64_DENOMINATOR[1:]:
+        denominator = denominator * x2 + coefficient
+    return jnp.where(jnp.abs(x) >= _TANH64_SATURATED, jnp.sign(x), clamped * numerator / denominator)
+
+
 @jax.custom_jvp
 def _fast_tanh(x):
-    return _tanh_float32(x)
+    return _tanh_float32(x) if x.dtype == jnp.float32 else _tanh_float64(x)
 
 
 @_fast_tanh.defjvp
@@ -95,15 +121,15 @@ def _fast_tanh_jvp(primals, tangents):
 
 
 def tanh(x):
-    """tanh x of an array: a fused rational function in float32 (within 4.4 ulp, as XLA's own),
-    ``jnp.tanh`` in other dtypes (float64 stays exact to the last digit).
+    """tanh x of an array: XLA's own rational functions written as multiply–adds in float32
+    (within 4.4 ulp) and float64 (within 6 ulp), ``jnp.tanh`` in other dtypes.
 
-    Use it where it was measured faster: in the sweep kernel it is 1.4× ``jnp.tanh``; in
-    ``dynamics.wheel_torques`` it broke XLA's fusion (42 against 145 M samples/s), so the core
-    model keeps ``jnp.tanh``.
+    Use it where it was measured faster: in the sweep kernel it is 1.4× (float32) and 1.27×
+    (float64) ``jnp.tanh``; in ``dynamics.wheel_torques`` it broke XLA's fusion (42 against
+    145 M samples/s in float32), so the core model keeps ``jnp.tanh``.
     """
     x = jnp.asarray(x)
-    if x.dtype == jnp.float32:
+    if x.dtype in (jnp.float32, jnp.float64):
         return _fast_tanh(x)
     return jnp.tanh(x)
 

@@ -52,14 +52,33 @@ def test_float32_tanh_within_a_few_ulp_and_saturates_exactly():
     assert tanh(jnp.float32(-np.inf)) == -1.0
 
 
-def test_tanh_derivative_and_float64_passthrough():
+# XLA:CPU's own float64 tanh (the same rational function) measured 6.0 ulp at worst, near
+# |x| = 19 where tanh is within 1e-16 of 1; 7 leaves one unit for another summation order.
+TANH_FLOAT64_ULP = 7.0
+
+
+def test_float64_tanh_within_a_few_ulp_and_saturates_exactly():
+    x = np.concatenate([np.linspace(-25, 25, 1_000_001), np.geomspace(1e-300, 1, 50_001),
+                        -np.geomspace(1e-8, 20, 50_001), [0.0, 17.7, 19.99, 20.0, 1e300]])
+    y = np.asarray(jax.jit(tanh)(jnp.asarray(x)))
+    assert y.dtype == np.float64
+    exact = np.tanh(x)
+    nonzero = exact != 0
+    assert np.max(np.abs(y - exact)[nonzero] / np.spacing(np.abs(exact[nonzero]))) <= TANH_FLOAT64_ULP
+    assert np.all(np.abs(y) <= 1.0) and np.all(y[x == 0.0] == 0.0)
+    np.testing.assert_array_equal(y[np.abs(x) >= 20], np.sign(x[np.abs(x) >= 20]))
+    assert np.isnan(tanh(jnp.float64(np.nan)))
+
+
+def test_tanh_derivatives():
     x = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float32)
     derivative = jax.vmap(jax.grad(tanh))(x)
     # 1 − y² with y within 4.4 ulp (2.6e-7 near 1) of tanh x: 2 × 2.6e-7, as jnp.tanh's own.
     np.testing.assert_allclose(derivative, 1 - np.tanh(np.asarray(x, np.float64)) ** 2, atol=5.5e-7)
     x64 = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float64)
-    np.testing.assert_array_equal(tanh(x64), jnp.tanh(x64))
     jax.test_util.check_grads(tanh, (x64,), order=2, modes=("fwd", "rev"))
+    # 1 − y² with y within 6 ulp (6.7e-16 near 1) of tanh x: 2 × 6.7e-16.
+    np.testing.assert_allclose(jax.vmap(jax.grad(tanh))(x64), 1 - np.tanh(np.asarray(x64)) ** 2, rtol=0, atol=1.4e-15)
 
 
 def test_small_matrix_products_match_matmul():
