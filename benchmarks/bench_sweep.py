@@ -56,6 +56,9 @@ FEATURES = 9
 PAIR_OUTPUTS = 7
 
 
+PREVIOUS_RUNS = 3  # earlier runs kept in bench_sweep.json
+
+
 def machine() -> dict:
     return {
         "platform": platform.platform(),
@@ -433,7 +436,16 @@ def main(argv=None) -> int:
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_sweep.json").write_text(json.dumps(results, indent=1))
+    path = out / "bench_sweep.json"
+    if path.is_file():
+        # Keep the history: the last runs' figures, and the (10-minute) --full-scale run.
+        earlier = json.loads(path.read_text())
+        kept = {k: earlier[k] for k in ("machine", "throughput", "roofline", "sharded_scaling", "targets", "note")
+                if k in earlier}
+        results["previous_runs"] = ([kept] + earlier.get("previous_runs", []))[:PREVIOUS_RUNS]
+        if "full_scale_run" in earlier.get("chunked_memory", {}):
+            results["chunked_memory"]["full_scale_run"] = earlier["chunked_memory"]["full_scale_run"]
+    path.write_text(json.dumps(results, indent=1))
     plot(out / "sweep_throughput.png", results)
     print(json.dumps(results, indent=1))
     return 0
