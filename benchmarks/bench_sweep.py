@@ -1,6 +1,6 @@
 """Sweep throughput, numpy baseline, memory roofline, sharded scaling and chunked peak memory.
 
-    /tmp/venv/bin/python benchmarks/bench_sweep.py [--quick]
+    python benchmarks/bench_sweep.py [--quick] [--full-scale]
 
 Writes benchmarks/results/bench_sweep.json and benchmarks/results/sweep_throughput.png and
 prints the JSON. Units: "samples" are robot-trajectory-samples (one robot at one time sample
@@ -11,7 +11,10 @@ What is measured, all in this run on this machine:
 1. Throughput of the jitted sweep kernel (``omnijax.sweep.core._chunk_summary``: per-robot
    coefficients, the fused per-(robot, trajectory) reductions and the per-robot summaries) for
    batch sizes 1 … 1e7 samples, float32 and float64, 4-wheel robots. Compilation is timed
-   apart (``lower().compile()``); runs block on the outputs; best of repeats.
+   apart (``lower().compile()``); runs block on the outputs; best of repeats. A batch is
+   T = 1000 samples × up to 100 trajectories × the rest in robots (``shape_for``); the batches
+   1e4–1e6 are measured again with robots first (up to 100 robots × the rest in trajectories),
+   where each trajectory's features serve several robots per call.
 2. The same computation in vectorised numpy (written apart from the JAX code: its own
    coefficients, broadcasting over robots × trajectories × wheels × samples, chunked over
    robots), checked against the JAX result, timed the same way.
@@ -57,6 +60,7 @@ PAIR_OUTPUTS = 7
 
 
 PREVIOUS_RUNS = 3  # earlier runs kept in bench_sweep.json
+ROBOT_MAJOR_BATCHES = (10**4, 10**5, 10**6)  # 1e7 is 100 x 100 x 1000 either way
 
 
 def machine() -> dict:
@@ -171,10 +175,13 @@ def numpy_sweep(c: dict, features: np.ndarray, chunk_elements=2**22) -> np.ndarr
 # ----------------------------------------------------------------------------- throughput
 
 
-def shape_for(batch: int) -> tuple[int, int, int]:
+def shape_for(batch: int, order: str = "trajectories") -> tuple[int, int, int]:
+    """(robots, trajectories, samples) of a batch: T = 1000 samples, then up to 100 trajectories
+    and the rest robots ("trajectories", the table's shape), or up to 100 robots first ("robots")."""
     samples = min(batch, 1000)
-    n_traj = min(batch // samples, 100)
-    return batch // (samples * n_traj), n_traj, samples
+    first = min(batch // samples, 100)
+    rest = batch // (samples * first)
+    return (rest, first, samples) if order == "trajectories" else (first, rest, samples)
 
 
 def _pairs_fn(robot, mask, features):
@@ -186,8 +193,8 @@ def _pairs_fn(robot, mask, features):
 _pairs_jit = jax.jit(_pairs_fn, compiler_options=core.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
 
 
-def throughput(batch: int, dtype, numpy_limit: int) -> dict:
-    n_robots, n_traj, samples = shape_for(batch)
+def throughput(batch: int, dtype, numpy_limit: int, order: str = "trajectories") -> dict:
+    n_robots, n_traj, samples = shape_for(batch, order)
     robot, mask = make_robots(n_robots, dtype)
     features = make_features(n_traj, samples, dtype)
     args = (robot, mask, features, np.asarray(np.inf, dtype), np.asarray(np.inf, dtype))
@@ -322,6 +329,10 @@ def plot(path: Path, results: dict) -> None:
                     color=colours[dtype], alpha=0.6, label=f"numpy {dtype}")
         axis.axhline(results["roofline"][dtype]["samples_per_s"], color=colours[dtype], ls=":",
                      label=f"bandwidth roofline {dtype}")
+        first = results.get("throughput_robots_first", {}).get(dtype, [])
+        if first:
+            axis.loglog([r["batch"] for r in first], [r["jax_samples_per_s"] for r in first], "^-.",
+                        color=colours[dtype], alpha=0.8, label=f"omnijax {dtype}, robots first")
     axis.set_xlabel("batch (robot-trajectory-samples per call)")
     axis.set_ylabel("robot-trajectory-samples / s")
     axis.set_title(f"sweep throughput, {results['machine']['cpu_count']} CPU cores")
@@ -383,6 +394,18 @@ def main(argv=None) -> int:
                     + (f", numpy {row['numpy_samples_per_s']:.3g}/s ({row['speedup_vs_numpy']:.1f}x)"
                        if "numpy_samples_per_s" in row else ""))
             results["throughput"][name] = rows
+            # The same batch sizes with robots first: a call then reuses each trajectory's
+            # features across its robots (with one robot, the trajectory-major 1e5 streams them).
+            robot_rows = []
+            for batch in ROBOT_MAJOR_BATCHES:
+                row = throughput(batch, dtype, numpy_limit, order="robots")
+                row["fraction_of_roofline"] = row["jax_samples_per_s"] / results["roofline"][name]["samples_per_s"]
+                robot_rows.append(row)
+                log(f"{name} batch {row['batch']:>9} robots first ({row['robots']} x {row['trajectories']} x "
+                    f"{row['samples']}): {row['jax_samples_per_s']:.3g}/s"
+                    + (f", numpy {row['numpy_samples_per_s']:.3g}/s ({row['speedup_vs_numpy']:.1f}x)"
+                       if "numpy_samples_per_s" in row else ""))
+            results.setdefault("throughput_robots_first", {})[name] = robot_rows
 
     scaling_shape = (128, 64, 1000) if quick else (256, 100, 1000)
     results["sharded_scaling"] = {"shape": scaling_shape, "rows": []}
@@ -432,6 +455,10 @@ def main(argv=None) -> int:
         "fraction_of_roofline_at_batch_ge_1e5": {
             name: min(r["fraction_of_roofline"] for r in rows if r["batch"] >= 1e5)
             for name, rows in results["throughput"].items()},
+        "robots_first_at_batch_ge_1e5": {
+            name: {"speedup_vs_numpy": min(r["speedup_vs_numpy"] for r in rows if r["batch"] >= 1e5 and "speedup_vs_numpy" in r),
+                   "fraction_of_roofline": min(r["fraction_of_roofline"] for r in rows if r["batch"] >= 1e5)}
+            for name, rows in results["throughput_robots_first"].items()},
         "goal": {"speedup_vs_numpy": 10.0, "fraction_of_roofline": 0.4},
     }
     out = Path(args.out)
