@@ -15,8 +15,8 @@ One CPU, several GPUs, many hosts: the same code.
 - One CPU, all its cores: XLA:CPU runs one device's fused loops on one core, so a batch gains
   the other cores only as several host devices. :func:`split_cpu` (called by ``omnijax sweep``
   and ``omnijax fit LOG1 LOG2 …``, before any JAX work) sets ``jax_num_cpu_devices`` to the
-  number of usable cores; measured on this project's 2-core machine, a sweep runs 1.7× faster
-  on 2 host devices (``benchmarks/bench_sweep.py``).
+  number of usable cores; measured on this project's 2-core machine, a sweep runs
+  1.35–1.67× faster on 2 host devices (``benchmarks/bench_sweep.py``).
 - Many hosts: call ``jax.distributed.initialize()`` (coordinator address, process count and id;
   on SLURM/TPU pods it reads them from the environment) in every process *before* any other JAX
   call, then run the same program in every process. ``jax.devices()`` then lists every device

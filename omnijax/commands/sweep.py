@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from omnijax import sharding
 
     # Before any JAX work: XLA:CPU runs a device's loop on one core, so the other cores serve
-    # only as further host devices (1.7x on 2 cores, benchmarks/bench_sweep.py).
+    # only as further host devices (1.35-1.67x on 2 cores, benchmarks/bench_sweep.py).
     sharding.split_cpu(args.cpu_devices)
     from omnijax.sweep import METRICS, evaluate
     from omnijax.sweep.spec import build_robots, build_trajectories, load_spec
