@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from omnijax.commands import positive_int
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "bench_fleet.json"
 TARGET = 20.0  # issue 5: batched fit of 100 logs vs 100 sequential fits
@@ -75,7 +77,7 @@ def main(argv=None) -> int:
     parser.add_argument("--logs", type=int, default=100, help="K, the number of logs (default 100)")
     parser.add_argument("--seconds", type=float, default=25.0, help="length of each log in s (default 25)")
     parser.add_argument("--drives", type=int, default=10, help="distinct trajectories among the logs (default 10)")
-    parser.add_argument("--cpu-devices", type=int, default=None,
+    parser.add_argument("--cpu-devices", type=positive_int, default=None,
                         help="host devices the fleet shards its logs over (default: one per usable core, as "
                              "`omnijax fit LOG1 LOG2 ...` does; the sequential fits use one)")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -200,7 +202,8 @@ def main(argv=None) -> int:
                   "log_evaluations": warm_info.evaluations, "batched": len(warm_info.batched),
                   "fitted_alone": len(warm_info.single), "unserved": warm_info.unserved,
                   "devices": warm_info.devices,
-                  "default_mode": "batched" if warm_info.devices > 1 else "one by one (a single CPU device)"},
+                  "default_mode": ("batched" if warm_info.devices > 1 or jax.devices()[0].platform != "cpu"
+                                   else "one by one (a single CPU device)")},
         "floor": {"single_evaluation_s": single_evaluation, "log_evaluations": warm_info.evaluations,
                   "devices": warm_info.devices, "seconds": floor, "ceiling_speedup": seq_total / floor,
                   "model": "fleet time with no host work at all: the fleet's log evaluations at the single "

@@ -2,8 +2,8 @@
 
     python benchmarks/bench_sweep.py [--quick] [--full-scale]
 
-Writes benchmarks/results/bench_sweep.json and benchmarks/results/sweep_throughput.png and
-prints the JSON. Units: "samples" are robot-trajectory-samples (one robot at one time sample
+Writes benchmarks/results/bench_sweep.json and benchmarks/results/sweep_throughput.png (with
+``--quick``: bench_sweep_quick.json and sweep_throughput_quick.png) and prints the JSON. Units: "samples" are robot-trajectory-samples (one robot at one time sample
 of one trajectory: N wheel speeds and torques evaluated and reduced).
 
 What is measured, all in this run on this machine:
@@ -63,8 +63,19 @@ PREVIOUS_RUNS = 3  # earlier runs kept in bench_sweep.json
 ROBOT_MAJOR_BATCHES = (10**4, 10**5, 10**6)  # 1e7 is 100 x 100 x 1000 either way
 
 
+def source_revision() -> str | None:
+    """``git describe --always --dirty`` of the checkout the benchmark runs from (None outside git)."""
+    try:
+        done = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=HERE, capture_output=True,
+                              text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() or None
+
+
 def machine() -> dict:
     return {
+        "source": source_revision(),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
@@ -346,10 +357,12 @@ def plot(path: Path, results: dict) -> None:
 def full_scale(out: Path) -> int:
     """Run the 1e5-geometry sweep once in a subprocess (single call, compilation included)."""
     path = out / "bench_sweep.json"
-    results = json.loads(path.read_text())
+    results = json.loads(path.read_text()) if path.is_file() else {"machine": machine(), "chunked_memory": {}}
     print("full-scale sweep: 100000 geometries x 1000 trajectories x 1000 samples", file=sys.stderr)
     row = run_script(MEMORY_SCRIPT, [100_000, 1000, 1000, 16 * 2**20, "once"], timeout=3600)
     row["load_average_end"] = os.getloadavg()
+    row["source"] = source_revision()
+    out.mkdir(parents=True, exist_ok=True)
     results["chunked_memory"]["full_scale_run"] = row
     path.write_text(json.dumps(results, indent=1))
     print(json.dumps(row, indent=1))
@@ -463,17 +476,20 @@ def main(argv=None) -> int:
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "bench_sweep.json"
+    # A --quick run writes beside the full one, never over it.
+    stem = "bench_sweep_quick" if quick else "bench_sweep"
+    path = out / f"{stem}.json"
     if path.is_file():
-        # Keep the history: the last runs' figures, and the (10-minute) --full-scale run.
+        # Keep the history: the last runs' figures, and the (5-minute) --full-scale run.
         earlier = json.loads(path.read_text())
-        kept = {k: earlier[k] for k in ("machine", "throughput", "roofline", "sharded_scaling", "targets", "note")
+        kept = {k: earlier[k] for k in ("quick", "machine", "bandwidth", "roofline", "throughput",
+                                        "throughput_robots_first", "sharded_scaling", "targets", "note")
                 if k in earlier}
         results["previous_runs"] = ([kept] + earlier.get("previous_runs", []))[:PREVIOUS_RUNS]
         if "full_scale_run" in earlier.get("chunked_memory", {}):
             results["chunked_memory"]["full_scale_run"] = earlier["chunked_memory"]["full_scale_run"]
     path.write_text(json.dumps(results, indent=1))
-    plot(out / "sweep_throughput.png", results)
+    plot(out / ("sweep_throughput_quick.png" if quick else "sweep_throughput.png"), results)
     print(json.dumps(results, indent=1))
     return 0
 

@@ -60,7 +60,8 @@ def sincos(x):
 
 
 # tanh(x) ≈ x P(x²) / Q(x²) on |x| ≤ 7.905 (Eigen's ``generic_fast_tanh_float``, the rational
-# function XLA itself uses for float32): within 4.4 ulp of the exact value, as XLA's own tanh.
+# function XLA itself uses for float32): within 4.4 ulp of the exact value on XLA:CPU, as XLA's
+# own tanh (5.5 where a backend fuses no multiply–adds).
 # Beyond the clamp tanh rounds to ±1 in float32 (to within 4 ulp), returned exactly.
 _TANH_NUMERATOR = tuple(np.float32(c) for c in (
     4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
@@ -83,7 +84,8 @@ def _tanh_float32(x):
 
 
 # float64: the rational function XLA:CPU itself emits for a float64 tanh (read from its LLVM IR:
-# x P(x²) / Q(x²), both of degree 9 in x², on |x| ≤ 17.71, ±1 from |x| ≥ 20), within 6 ulp.
+# x P(x²) / Q(x²), both of degree 9 in x², on |x| ≤ 17.71, ±1 from |x| ≥ 20), within 6 ulp on
+# XLA:CPU (8 where a backend fuses no multiply–adds).
 # Written as multiply–adds it gives XLA's values (the tests compare with numpy's tanh) and fuses
 # into the sweep's sample loop 1.27× faster than the tanh op.
 _TANH64_NUMERATOR = tuple(np.frombuffer(bytes.fromhex(word)[::-1], np.float64)[0] for word in (
@@ -122,7 +124,7 @@ def _fast_tanh_jvp(primals, tangents):
 
 def tanh(x):
     """tanh x of an array: XLA's own rational functions written as multiply–adds in float32
-    (within 4.4 ulp) and float64 (within 6 ulp), ``jnp.tanh`` in other dtypes.
+    (within 4.4 ulp on XLA:CPU) and float64 (within 6 ulp), ``jnp.tanh`` in other dtypes.
 
     Use it where it was measured faster: in the sweep kernel it is 1.4× (float32) and 1.27×
     (float64) ``jnp.tanh``; in ``dynamics.wheel_torques`` it broke XLA's fusion (42 against

@@ -100,7 +100,10 @@ def split_cpu(count: int | None = None, at_most: int | None = None) -> int:
             jax.config.update("jax_num_cpu_devices", count)
         except RuntimeError:  # backends already started: keep their devices
             pass
-    return len(jax.devices("cpu"))
+    try:
+        return len(jax.devices("cpu"))
+    except RuntimeError:  # JAX_PLATFORMS without cpu (an accelerator only): no CPU devices
+        return 0
 
 
 def batch_mesh(devices: Sequence[jax.Device] | None = None, axis_name: str = BATCH_AXIS) -> Mesh:
@@ -225,10 +228,20 @@ def take_rows(tree: Any, index) -> Any:
     0.2 ms for its shards). With several processes it gathers (every process gets the rows).
 
     Args:
-        tree: pytree of arrays sharing their axis-0 size.
-        index: (k,) int row indices.
+        tree: pytree of arrays sharing their axis-0 size n.
+        index: (k,) int row indices in [-n, n) (negative ones count from the end, as in numpy).
+
+    Raises:
+        IndexError: an index outside [-n, n).
     """
-    index = np.asarray(index, dtype=int)
+    index = np.asarray(index, dtype=int).reshape(-1)
+    sizes = {np.shape(leaf)[0] for leaf in jax.tree.leaves(tree)}
+    if len(sizes) > 1:
+        raise ValueError(f"tree: expected one size along axis 0, got {sorted(sizes)}")
+    size = sizes.pop() if sizes else 0
+    if np.any((index < -size) | (index >= size)):
+        raise IndexError(f"index: expected rows in [-{size}, {size}), got {index.min()} … {index.max()}")
+    index = index % max(size, 1)  # numpy's negative indices
     if jax.process_count() > 1:  # pragma: no cover - needs several processes
         return jax.tree.map(lambda a: np.asarray(a)[index], gather(tree))
 
@@ -250,6 +263,8 @@ def take_rows(tree: Any, index) -> Any:
             filled |= inside
         if out is None:  # no rows asked for
             return np.asarray(a[:0])
+        if not filled.all():  # pragma: no cover - every row lives in some addressable shard
+            raise RuntimeError("take_rows: some rows are in no addressable shard")
         return out
 
     return jax.tree.map(take, tree)

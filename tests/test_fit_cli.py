@@ -302,28 +302,22 @@ def test_several_logs_one_report_each_and_the_worst_status(tmp_path):
 
 
 def test_several_logs_are_fitted_together_as_they_are_one_by_one(tmp_path):
-    """The batched path (omnijax.identify.fit_many) reports what the sequential path reports."""
+    """``omnijax fit A B`` (omnijax.identify.fit_many) reports what ``--sequential`` reports: in this
+    process, one CPU device, fit_many fits one by one; a fresh process splits the CPU into two
+    devices and fits the logs as one batch."""
     other = tmp_path / "copy" / SHORT_LOG.name
     other.parent.mkdir()
     other.write_bytes(SHORT_LOG.read_bytes())
     reports = {}
-    for mode in ("batched", "sequential"):
+    for mode in ("together", "sequential"):
         extra = ["--sequential"] if mode == "sequential" else []
         code, stdout, _ = run_cli("fit", str(SHORT_LOG), str(other), "--spec", str(SHORT_SPEC),
                                   "--out", str(tmp_path / mode), "--json", "--quiet", "--no-plots", *extra)
         assert code == 0
         reports[mode] = [json.loads(line) for line in stdout.splitlines()]
-    assert len(reports["batched"]) == 2
-    for batched, sequential in zip(reports["batched"], reports["sequential"]):
-        assert batched["log"]["path"] == sequential["log"]["path"]
-        for a, b in zip(batched["parameters"], sequential["parameters"]):
-            assert a["name"] == b["name"]
-            if a["value"] is not None:
-                # fit_many's documented agreement with fit: 1e-5 standard errors (tests/test_fleet.py)
-                np.testing.assert_allclose(a["value"], b["value"], rtol=1e-6, err_msg=a["name"])
-    assert reports["batched"][0]["timings"]["batch_size"] == 2
-    # A fresh process splits the CPU (this one has started JAX): the logs go to two devices,
-    # with the same estimates.
+    assert len(reports["together"]) == 2
+    assert reports["together"][0]["timings"]["batch_size"] == 2
+    # The batch: a fresh process (this one has started JAX) split into two devices.
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
     done = subprocess.run([sys.executable, "-m", "omnijax.cli", "fit", str(SHORT_LOG), str(other), "--spec",
                            str(SHORT_SPEC), "--out", str(tmp_path / "split"), "--json", "--no-plots",
@@ -331,11 +325,15 @@ def test_several_logs_are_fitted_together_as_they_are_one_by_one(tmp_path):
                           env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "fitting 2 logs together on 2 device(s)" in done.stderr
-    split = [json.loads(line) for line in done.stdout.splitlines()]
-    for one, two in zip(reports["batched"], split):
-        for a, b in zip(one["parameters"], two["parameters"]):
-            if a["value"] is not None:
-                np.testing.assert_allclose(a["value"], b["value"], rtol=1e-6, err_msg=a["name"])
+    reports["batched"] = [json.loads(line) for line in done.stdout.splitlines()]
+    for mode in ("together", "batched"):
+        for mine, sequential in zip(reports[mode], reports["sequential"], strict=True):
+            assert mine["log"]["path"] == sequential["log"]["path"]
+            for a, b in zip(mine["parameters"], sequential["parameters"], strict=True):
+                assert a["name"] == b["name"]
+                if a["value"] is not None:
+                    # fit_many's documented agreement with fit: 1e-5 standard errors (tests/test_fleet.py)
+                    np.testing.assert_allclose(a["value"], b["value"], rtol=1e-6, err_msg=(mode, a["name"]))
 
 
 def test_report_json_is_strict_json(short_fit):

@@ -33,8 +33,9 @@ def test_sincos_derivatives_and_float64_passthrough():
 
 
 # XLA's own float32 tanh is the same rational function; both measured at 4.37 ulp at worst over
-# |x| ≤ 12 (numpy's float32 tanh: 1.37), so 5 ulp bounds it with a little room.
-TANH_FLOAT32_ULP = 5.0
+# |x| ≤ 12 on XLA:CPU (numpy's float32 tanh: 1.37). Evaluated without fused multiply–adds (a
+# backend may not contract them) the same function reaches 5.47 ulp: 6 bounds both.
+TANH_FLOAT32_ULP = 6.0
 
 
 def test_float32_tanh_within_a_few_ulp_and_saturates_exactly():
@@ -53,8 +54,8 @@ def test_float32_tanh_within_a_few_ulp_and_saturates_exactly():
 
 
 # XLA:CPU's own float64 tanh (the same rational function) measured 6.0 ulp at worst, near
-# |x| = 19 where tanh is within 1e-16 of 1; 7 leaves one unit for another summation order.
-TANH_FLOAT64_ULP = 7.0
+# |x| = 19 where tanh is within 1e-16 of 1; without fused multiply–adds it reaches 8: 9 bounds both.
+TANH_FLOAT64_ULP = 9.0
 
 
 def test_float64_tanh_within_a_few_ulp_and_saturates_exactly():
@@ -73,12 +74,12 @@ def test_float64_tanh_within_a_few_ulp_and_saturates_exactly():
 def test_tanh_derivatives():
     x = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float32)
     derivative = jax.vmap(jax.grad(tanh))(x)
-    # 1 − y² with y within 4.4 ulp (2.6e-7 near 1) of tanh x: 2 × 2.6e-7, as jnp.tanh's own.
-    np.testing.assert_allclose(derivative, 1 - np.tanh(np.asarray(x, np.float64)) ** 2, atol=5.5e-7)
+    # 1 − y² with y within TANH_FLOAT32_ULP (6 × 6e-8 near 1) of tanh x: 2 × 3.6e-7.
+    np.testing.assert_allclose(derivative, 1 - np.tanh(np.asarray(x, np.float64)) ** 2, atol=7.2e-7)
     x64 = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float64)
     jax.test_util.check_grads(tanh, (x64,), order=2, modes=("fwd", "rev"))
-    # 1 − y² with y within 6 ulp (6.7e-16 near 1) of tanh x: 2 × 6.7e-16.
-    np.testing.assert_allclose(jax.vmap(jax.grad(tanh))(x64), 1 - np.tanh(np.asarray(x64)) ** 2, rtol=0, atol=1.4e-15)
+    # 1 − y² with y within TANH_FLOAT64_ULP (9 × 1.1e-16 near 1) of tanh x: 2 × 1e-15.
+    np.testing.assert_allclose(jax.vmap(jax.grad(tanh))(x64), 1 - np.tanh(np.asarray(x64)) ** 2, rtol=0, atol=2e-15)
 
 
 def test_small_matrix_products_match_matmul():

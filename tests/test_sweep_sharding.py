@@ -125,3 +125,32 @@ def test_take_rows_reads_the_rows_from_their_shards():
     done = subprocess.run([sys.executable, "-c", TAKE_SCRIPT], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert json.loads(done.stdout.strip().splitlines()[-1]) == {"devices": 4, "ok": True, "empty": [0, 3]}
+
+
+def test_take_rows_indexes_as_numpy_does():
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    from omnijax import sharding
+
+    tree = {"a": jnp.arange(12.0).reshape(4, 3), "b": np.arange(4)}
+    rows = sharding.take_rows(tree, [-1, 0, 2])
+    np.testing.assert_array_equal(rows["a"], np.arange(12.0).reshape(4, 3)[[-1, 0, 2]])
+    np.testing.assert_array_equal(rows["b"], [3, 0, 2])
+    for bad in ([4], [-5]):
+        with pytest.raises(IndexError, match=r"index: expected rows in \[-4, 4\)"):
+            sharding.take_rows(tree, bad)
+
+
+def test_split_cpu_without_a_cpu_backend_reports_no_cpu_devices(monkeypatch):
+    # JAX_PLATFORMS naming only an accelerator: jax.devices("cpu") raises; the split is moot.
+    import jax
+
+    from omnijax import sharding
+
+    def devices(backend=None):
+        raise RuntimeError(f"Unknown backend {backend}")
+
+    monkeypatch.setattr(jax, "devices", devices)
+    assert sharding.split_cpu() == 0

@@ -464,8 +464,8 @@ def _evaluator(layout: Layout, devices: tuple, map_over_logs: bool):
 
     def local(theta, data, weights, flags):
         if map_over_logs:
-            # CPU: a loop over the logs inside one XLA call runs each log's kernels as fast as a
-            # single fit's (vmapped gathers and searches measured 1.6x slower per log), and the
+            # CPU: a loop over the logs inside one XLA call (2.1-2.6 ms a log, against 1.9-2.9 ms
+            # vmapped and 1.5-2.0 ms for the single fit's own call: benchmarks/README.md), whose
             # conditionals really skip the logs and streams not needed this round.
             return jax.lax.map(lambda x: one(*x), (theta, data, weights, flags))
         return jax.vmap(one)(theta, data, weights, flags)
@@ -898,7 +898,8 @@ def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None,
             batched evaluation costs the sum of its logs and the batch's bookkeeping makes the
             whole 0.8–0.9× the speed of the loop (``benchmarks/bench_fleet.py``; on 2 host
             devices it is 1.3–1.4×). A CPU becomes several devices with ``omnijax.sharding.split_cpu``
-            before JAX starts (``omnijax fit LOG1 LOG2 …`` does it).
+            before JAX starts (``omnijax fit LOG1 LOG2 …`` does it). Fitted one by one, the logs
+            run on ``devices[0]``.
 
     Returns:
         K :class:`~omnijax.identify.FitResult`, in the order of ``logs``. ``timings`` of a
@@ -928,16 +929,21 @@ def fit_many(logs: Sequence, spec_or_specs, *, progress: Callable | None = None,
     info.devices = len(devices)
     if batched is None:
         batched = len(devices) > 1 or any(d.platform != "cpu" for d in devices)
+        why = "fitted one by one: one CPU device, where the batch is slower than the loop"
     elif not isinstance(batched, bool):
         raise InputError(f"batched: expected True, False or None, got {batched!r}")
+    else:
+        why = "fitted one by one (batched=False)"
     with jax.enable_x64(True):
         if not batched:
-            return _one_by_one(logs, specs, progress, info)
+            with jax.default_device(devices[0]):
+                return _one_by_one(logs, specs, progress, info, why)
         return _fit_many(logs, specs, progress, devices, info)
 
 
-def _one_by_one(logs, specs, progress, info: FleetInfo):
-    """Every log checked and prepared first (errors before any fit), then fitted by ``fit``'s code."""
+def _one_by_one(logs, specs, progress, info: FleetInfo, why: str):
+    """Every log checked and prepared first (errors before any fit), then fitted by ``fit``'s code
+    (on the default device: the caller sets it)."""
     t_start = time.perf_counter()
     prepared = []
     for i, (log, spec) in enumerate(zip(logs, specs)):
@@ -947,7 +953,7 @@ def _one_by_one(logs, specs, progress, info: FleetInfo):
     for i, ((problem, prepare_s), log, spec) in enumerate(zip(prepared, logs, specs)):
         results.append(_fitting._fit(log, spec, progress, problem=problem, prepare_s=prepare_s))
         info.single.append(i)
-        info.reasons[i] = "fitted one by one (batched=False)"
+        info.reasons[i] = why
     info.timings = {"total": time.perf_counter() - t_start}
     return results
 

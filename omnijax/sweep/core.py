@@ -356,8 +356,9 @@ def _chunk(robot: Robot, mask, features, max_speed, max_torque):
 
 
 # XLA:CPU's newer (MLIR) fusion emitters compile the variadic time reduction of pair_metrics to
-# scalar code; its classic emitters vectorise it: 4–6× the throughput on this project's CPUs,
-# the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py). XLA:CPU also
+# scalar code; its classic emitters vectorise it: 2.6–3.4× the float32 throughput on this
+# project's CPU, the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py).
+# XLA:CPU also
 # prefers 256-bit vectors by default; where the CPU has 512-bit ones (AVX-512) the arithmetic-
 # bound kernel runs 1.2–1.3× faster with them (a preference: narrower CPUs keep their width).
 # The options are passed to these jitted functions only, and only when the sweep runs on CPU
