@@ -398,27 +398,24 @@ def main(argv=None) -> int:
                 "model": f"{FEATURES} features in + {PAIR_OUTPUTS} reductions out per (robot, trajectory) "
                          f"over T = {samples} samples",
             }
-            rows = []
-            for batch in batches:
-                row = throughput(batch, dtype, numpy_limit)
-                row["fraction_of_roofline"] = row["jax_samples_per_s"] / results["roofline"][name]["samples_per_s"]
-                rows.append(row)
-                log(f"{name} batch {row['batch']:>9}: {row['jax_samples_per_s']:.3g}/s"
-                    + (f", numpy {row['numpy_samples_per_s']:.3g}/s ({row['speedup_vs_numpy']:.1f}x)"
-                       if "numpy_samples_per_s" in row else ""))
-            results["throughput"][name] = rows
+            roofline = results["roofline"][name]["samples_per_s"]
+
+            def series(sizes, order):
+                rows = []
+                for batch in sizes:
+                    row = throughput(batch, dtype, numpy_limit, order)
+                    row["fraction_of_roofline"] = row["jax_samples_per_s"] / roofline
+                    rows.append(row)
+                    log(f"{name} batch {row['batch']:>9} ({row['robots']} x {row['trajectories']} x "
+                        f"{row['samples']}): {row['jax_samples_per_s']:.3g}/s"
+                        + (f", numpy {row['numpy_samples_per_s']:.3g}/s ({row['speedup_vs_numpy']:.1f}x)"
+                           if "numpy_samples_per_s" in row else ""))
+                return rows
+
+            results["throughput"][name] = series(batches, "trajectories")
             # The same batch sizes with robots first: a call then reuses each trajectory's
             # features across its robots (with one robot, the trajectory-major 1e5 streams them).
-            robot_rows = []
-            for batch in ROBOT_MAJOR_BATCHES:
-                row = throughput(batch, dtype, numpy_limit, order="robots")
-                row["fraction_of_roofline"] = row["jax_samples_per_s"] / results["roofline"][name]["samples_per_s"]
-                robot_rows.append(row)
-                log(f"{name} batch {row['batch']:>9} robots first ({row['robots']} x {row['trajectories']} x "
-                    f"{row['samples']}): {row['jax_samples_per_s']:.3g}/s"
-                    + (f", numpy {row['numpy_samples_per_s']:.3g}/s ({row['speedup_vs_numpy']:.1f}x)"
-                       if "numpy_samples_per_s" in row else ""))
-            results.setdefault("throughput_robots_first", {})[name] = robot_rows
+            results.setdefault("throughput_robots_first", {})[name] = series(ROBOT_MAJOR_BATCHES, "robots")
 
     scaling_shape = (128, 64, 1000) if quick else (256, 100, 1000)
     results["sharded_scaling"] = {"shape": scaling_shape, "rows": []}
