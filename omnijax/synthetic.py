@@ -24,7 +24,7 @@ How a log is made
    kd (q̇_ref − q̇), at the measured state — feed-forward and PD feedback mapped to the wheels
    through the model (the reference taken at the middle of the step the torque is held). For N > 3 wheels, internal torques are added: a smooth random signal
    (sums of sines up to ``internal_bandwidth_hz``, rms ``internal_torque_nm`` per wheel)
-   projected onto the null space of A_b diag(1/ρ), so they move nothing (DESIGN.md, eq 2.8).
+   projected onto the null space of A_b diag(1/ρ), so they move nothing (docs/model.md, eq 2.8).
 3. The closed loop runs in a jitted ``lax.scan`` of the core's RK4 step
    (``omnijax.rollout.step``), torques held over each step of sim_dt_s. The controller
    computes step j's torque from the state at its start t_j and the reference at its middle
@@ -57,15 +57,19 @@ Top level:
     angles, and the drive unless ``drive.seed`` is set; duration_s (s, 60.0);
     sim_dt_s (s, 0.001): the simulation and controller step, it must divide both sample
     periods; start_time_s (s, 1.7e9): the epoch time of t = 0, ≥ |clock.offset_s|.
-[robot]:
-    builder ("omni" | "mecanum" | "seed", "omni");
+[robot]: the robot table of every spec (:mod:`omnijax.robot_table`), with these defaults
+    layout ("omni" | "mecanum" | "custom" | "seed", "omni");
     omni: n_wheels (int ≥ 3, 3), wheel_distance (m, 0.2), angle_offset (rad, 0.0);
     mecanum: half_length (m, 0.2), half_width (m, 0.15);
-    seed: alpha (list of N angles, rad), wheel_distance (m, one or N values);
+    seed: alpha (list of N angles, rad, required), wheel_distance (m, 0.2, one or N values);
+    custom: wheel_position (N [x, y] pairs, m, required), wheel_angle (N angles, rad,
+    required);
     all: wheel_radius (m, 0.05, one or N values), mass (kg, 12.0), inertia (kg·m²; default
-    the builder's ½ M R²), rolling_friction (m, 0.0, one or N values), wheel_inertia
-    (kg·m², 0.0, one or N values), viscous_friction (N·m·s/rad, 0.0, one or N values),
-    friction_width (rad/s, 0.05), joint_names (list of N str, wheel_0 ...).
+    ½ M R² of the farthest wheel), roller_angle (rad, one or N values; default the layout's),
+    rolling_friction (m, 0.0, one or N values), wheel_inertia (kg·m², 0.0, one or N values),
+    viscous_friction (N·m·s/rad, 0.0, one or N values), friction_width (rad/s, 0.05);
+    simulation only: joint_names (list of N str, wheel_0 ...). The old names ``builder``
+    (for layout) and ``wheels`` (for n_wheels) are deprecated.
 [drive]:
     kind ("sines"); start_pose ([x m, y m, φ rad], [0, 0, 0]): c; amplitude_m (0.5);
     amplitude_rad (1.5); max_speed_m_s (0.8); max_rate_rad_s (2.0); max_accel_m_s2 (2.0);
@@ -104,6 +108,7 @@ import dataclasses
 import functools
 import math
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +118,7 @@ import numpy as np
 
 from omnijax.errors import SpecError
 from omnijax.logs.types import JointStates, Log, PoseTrack
+from omnijax.robot_table import parse_table, robot_from_table, wheel_count
 
 __all__ = ["load_spec", "parse_spec", "build_robot", "make_log", "make_logs", "signal_digest"]
 
@@ -173,15 +179,6 @@ def _numbers(element, length=None):
     return check
 
 
-def _number_or_list(element):
-    def check(key, value):
-        if isinstance(value, (list, tuple)):
-            return _numbers(element)(key, value)
-        return element(key, value)
-
-    return check
-
-
 def _strings(key, value):
     if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
         raise SpecError(f"{key}: expected a list of strings, got {value!r}")
@@ -207,7 +204,7 @@ _NONNEG = _number(0.0)
 _FRACTION = _number(0.0, 1.0, high_open=True)
 
 # section -> key -> (default, checker); a default of None means "absent unless given"
-_SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
+_SCHEMA: dict[str, dict[str, tuple[Any, Any]] | None] = {
     "": {
         "name": ("simulated", _string),
         "seed": (0, _integer(0)),
@@ -215,23 +212,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "sim_dt_s": (0.001, _POSITIVE),
         "start_time_s": (1.7e9, _NONNEG),
     },
-    "robot": {
-        "builder": ("omni", _choice("omni", "mecanum", "seed")),
-        "n_wheels": (None, _integer(3)),
-        "wheel_distance": (None, _number_or_list(_POSITIVE)),
-        "angle_offset": (None, _number()),
-        "half_length": (None, _POSITIVE),
-        "half_width": (None, _POSITIVE),
-        "alpha": (None, _numbers(_number())),
-        "wheel_radius": (0.05, _number_or_list(_POSITIVE)),
-        "mass": (12.0, _POSITIVE),
-        "inertia": (None, _POSITIVE),
-        "rolling_friction": (0.0, _number_or_list(_NONNEG)),
-        "wheel_inertia": (0.0, _number_or_list(_NONNEG)),
-        "viscous_friction": (0.0, _number_or_list(_NONNEG)),
-        "friction_width": (0.05, _POSITIVE),
-        "joint_names": (None, _strings),
-    },
+    "robot": None,  # the robot table of every spec: omnijax.robot_table, with _ROBOT_DEFAULTS
     "drive": {
         "kind": ("sines", _choice("sines")),
         "start_pose": ([0.0, 0.0, 0.0], _numbers(_number(), length=3)),
@@ -283,19 +264,22 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
     },
 }
 
-_BUILDER_KEYS = {
-    "omni": {"n_wheels": 3, "wheel_distance": 0.2, "angle_offset": 0.0},
-    "mecanum": {"half_length": 0.2, "half_width": 0.15},
-    "seed": {"alpha": None, "wheel_distance": None},
+# The simulation's robot when a spec says nothing: a 3-wheel omni robot (each layout takes its keys)
+_ROBOT_DEFAULTS = {
+    "layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "angle_offset": 0.0, "half_length": 0.2,
+    "half_width": 0.15, "wheel_radius": 0.05, "mass": 12.0, "rolling_friction": 0.0, "wheel_inertia": 0.0,
+    "viscous_friction": 0.0, "friction_width": 0.05,
 }
-_PER_WHEEL = ("wheel_radius", "rolling_friction", "wheel_inertia", "viscous_friction", "wheel_distance")
+_ROBOT_EXTRA_KEYS = ("joint_names",)
 
 
-def load_spec(path) -> dict:
+def load_spec(path, *, notes: list | None = None) -> dict:
     """Read a simulation spec from a TOML file and check it (:func:`parse_spec`).
 
     Arguments:
         path: the TOML file.
+        notes: a list that gets a sentence (naming the file) for each deprecated key;
+            None: a FutureWarning instead.
 
     Returns:
         The complete spec (every key, defaults filled in).
@@ -312,22 +296,32 @@ def load_spec(path) -> dict:
         raise SpecError(f"{path}: cannot read the spec: {error.strerror}") from None
     except tomllib.TOMLDecodeError as error:
         raise SpecError(f"{path}: not valid TOML: {error}") from None
+    found: list[str] = []
     try:
-        return parse_spec(raw)
+        spec = parse_spec(raw, notes=found)
     except SpecError as error:
         raise SpecError(f"{path}: {error}") from None
+    for sentence in found:
+        if notes is None:
+            warnings.warn(f"{path}: {sentence}", FutureWarning, stacklevel=2)
+        else:
+            notes.append(f"{path}: {sentence}")
+    return spec
 
 
-def parse_spec(spec: dict | None = None) -> dict:
+def parse_spec(spec: dict | None = None, *, notes: list | None = None) -> dict:
     """Check a simulation spec and fill in the defaults (the keys are in the module docstring).
 
     Arguments:
         spec: a nested dict as ``tomllib`` returns it (sections as sub-dicts), or None for all
             defaults. Not modified.
+        notes: a list that gets a sentence for each deprecated key of [robot] (``builder``:
+            write ``layout``); None: a FutureWarning instead.
 
     Returns:
         A new nested dict with every key of every section (``robot`` has the keys of its
-        builder only), values normalised (floats, lists).
+        layout only, and ``joint_names``), values normalised (floats, lists). Parsing it again
+        returns an equal dict.
 
     Raises:
         SpecError: naming the first unknown key or bad value, e.g. ``robot.mass``.
@@ -355,6 +349,9 @@ def parse_spec(spec: dict | None = None) -> dict:
         given = spec.get(section, {})
         if not isinstance(given, dict):
             raise SpecError(f"{section}: expected a table [{section}], got {given!r}")
+        if schema is None:
+            out[section] = _robot_section(given, notes)
+            continue
         for key in given:
             if key not in schema:
                 raise SpecError(f"{section}.{key}: unknown key (expected one of {', '.join(schema)})")
@@ -365,35 +362,20 @@ def parse_spec(spec: dict | None = None) -> dict:
             elif default is not None:
                 values[key] = default
         out[section] = values
-    _finish_robot(out["robot"])
     _check_consistency(out)
     return out
 
 
-def _finish_robot(robot: dict) -> None:
-    builder = robot["builder"]
-    allowed = _BUILDER_KEYS[builder]
-    for other, keys in _BUILDER_KEYS.items():
-        for key in keys:
-            if key in robot and key not in allowed:
-                raise SpecError(f"robot.{key}: not a parameter of builder {builder!r} (only of {other!r})")
-    for key, default in allowed.items():
-        if key not in robot:
-            if default is None:
-                raise SpecError(f"robot.{key}: required by builder {builder!r}")
-            robot[key] = default
-    n = {"omni": robot.get("n_wheels"), "mecanum": 4, "seed": len(robot.get("alpha", []))}[builder]
-    if builder == "seed" and n < 3:
-        raise SpecError(f"robot.alpha: expected at least 3 wheel angles, got {n}")
-    if builder != "seed" and isinstance(robot.get("wheel_distance"), list):
-        raise SpecError("robot.wheel_distance: expected one number for builder 'omni'")
-    for key in _PER_WHEEL:
-        if isinstance(robot.get(key), list) and len(robot[key]) != n:
-            raise SpecError(f"robot.{key}: expected one value or {n} (one per wheel), got {len(robot[key])}")
-    names = robot.get("joint_names", [f"wheel_{i}" for i in range(n)])
+def _robot_section(given: dict, notes: list | None) -> dict:
+    """The checked [robot] table with the simulation's defaults, and its joint names."""
+    robot = parse_table(given, prefix="robot.", defaults=_ROBOT_DEFAULTS, extra_keys=_ROBOT_EXTRA_KEYS, notes=notes)
+    n = wheel_count(robot)
+    names = _strings("robot.joint_names", robot["joint_names"]) if "joint_names" in robot else [
+        f"wheel_{i}" for i in range(n)]
     if len(names) != n:
         raise SpecError(f"robot.joint_names: expected {n} names (one per wheel), got {len(names)}")
     robot["joint_names"] = names
+    return robot
 
 
 def _steps(rate_hz: float, dt: float, key: str) -> int:
@@ -443,30 +425,9 @@ def build_robot(spec: dict, dtype=None):
     Raises:
         SpecError: the builder rejects the parameters (e.g. a rank-deficient layout).
     """
-    from omnijax.robot import from_seed, mecanum, omni
-
     robot = spec["robot"] if "robot" in spec else spec
-    common = dict(
-        inertia=robot.get("inertia"),
-        rolling_friction=robot["rolling_friction"],
-        wheel_inertia=robot["wheel_inertia"],
-        viscous_friction=robot["viscous_friction"],
-        friction_width=robot["friction_width"],
-        dtype=dtype,
-    )
-    try:
-        if robot["builder"] == "omni":
-            return omni(
-                robot["n_wheels"], robot["wheel_radius"], robot["wheel_distance"], robot["mass"],
-                angle_offset=robot["angle_offset"], **common,
-            )
-        if robot["builder"] == "mecanum":
-            return mecanum(robot["half_length"], robot["half_width"], robot["wheel_radius"], robot["mass"], **common)
-        return from_seed(robot["alpha"], robot["wheel_distance"], robot["wheel_radius"], robot["mass"], **common)
-    except SpecError:
-        raise
-    except ValueError as error:
-        raise SpecError(f"robot: {error}") from None
+    return robot_from_table(robot, prefix="robot.", defaults=_ROBOT_DEFAULTS, dtype=dtype,
+                            extra_keys=_ROBOT_EXTRA_KEYS)
 
 
 # --------------------------------------------------------------------------- the drive
@@ -820,7 +781,7 @@ def _truth(spec: dict, seed: int, robot, log: Log, motion: dict) -> dict:
         "seed": int(seed),
         "drive_seed": int(spec["drive"].get("seed", seed)),
         "robot": {
-            "builder": spec["robot"]["builder"],
+            "layout": spec["robot"]["layout"],
             "n_wheels": robot.n_wheels,
             "joint_names": list(spec["robot"]["joint_names"]),
             "mass": _floats(robot.mass),

@@ -21,7 +21,7 @@ GEOMETRY_TOL = 1e-9  # m, rad: the spec's builder must reproduce the simulated l
 MINIMAL = """
 [robot]
 layout = "omni"
-wheels = 3
+n_wheels = 3
 wheel_distance = 0.2
 wheel_radius = 0.05
 mass = 10.0
@@ -103,15 +103,18 @@ def test_bad_values_name_the_key(tmp_path, extra, fragment):
 @pytest.mark.parametrize(
     "robot, fragment",
     [
-        ({"layout": "triangle"}, "[robot] layout: expected one of 'omni', 'mecanum', 'custom'"),
+        ({"layout": "triangle"}, "[robot] layout: expected one of 'omni', 'mecanum', 'custom', 'seed'"),
         ({"mass": -1.0}, "[robot] mass: expected a number > 0"),
-        ({"wheels": 2}, "[robot] wheels: expected an integer >= 3"),
-        ({"wheel_radius": [0.05, 0.05]}, "[robot] wheel_radius: expected a number or a list of 3 numbers"),
+        ({"n_wheels": 2}, "[robot] n_wheels: expected an integer >= 3"),
+        ({"wheel_radius": [0.05, 0.05]}, "[robot] wheel_radius: expected one value or 3 (one per wheel), got 2"),
         ({"wheel_distance": None}, "[robot] wheel_distance: expected a value"),
+        ({"mass": None}, "[robot] mass: expected a value (required for layout 'omni')"),
+        ({"half_length": 0.2}, "[robot] half_length: unknown key for layout 'omni'"),
+        ({"wheels": 3}, "[robot] wheels: expected n_wheels or its deprecated name wheels, not both"),
     ],
 )
 def test_bad_robot_tables(robot, fragment):
-    base = {"layout": "omni", "wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 10.0}
+    base = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 10.0}
     base.update(robot)
     base = {k: v for k, v in base.items() if v is not None}
     with pytest.raises(SpecError) as info:
@@ -123,8 +126,21 @@ def test_custom_layout_with_rank_deficient_wheels_is_a_spec_error():
     # Three wheels all rolling along X_l cannot produce a lateral force: rank 2.
     robot = {"layout": "custom", "wheel_position": [[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0]],
              "wheel_angle": [-1.5707963267948966] * 3, "wheel_radius": 0.05, "mass": 10.0}
-    with pytest.raises(SpecError, match=r"\[robot\]: Robot: the wheel layout's wrench matrix has rank 2"):
+    with pytest.raises(SpecError, match=r"\[robot\] layout: Robot: the wheel layout's wrench matrix has rank 2"):
         load_spec({"robot": robot})
+
+
+def test_deprecated_wheels_key_gives_a_note_and_the_same_spec(tmp_path):
+    old = _write(tmp_path, MINIMAL.replace("n_wheels = 3", "wheels = 3"), "old.toml")
+    notes = []
+    spec = load_spec(old, notes=notes)
+    assert notes == [f"fit spec {old}: [robot] wheels is deprecated: write n_wheels = 3"]
+    new = load_spec(_write(tmp_path, MINIMAL), notes=notes)
+    assert len(notes) == 1  # the new key gives none
+    for field in ("wheel_position", "wheel_angle", "wheel_radius", "mass", "inertia"):
+        np.testing.assert_array_equal(np.asarray(getattr(spec.robot, field)), np.asarray(getattr(new.robot, field)))
+    with pytest.warns(FutureWarning, match="wheels is deprecated"):
+        load_spec(old)
 
 
 def test_not_toml_and_missing_file(tmp_path):

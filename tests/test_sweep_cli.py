@@ -11,7 +11,7 @@ from omnijax.sweep.spec import build_robots, grid, load_spec
 
 SPEC = """
 [robots]
-builder = ["omni", "mecanum"]
+layout = ["omni", "mecanum"]
 n_wheels = [3, 4]
 wheel_radius = {min = 0.04, max = 0.06, num = 2}
 wheel_distance = 0.2
@@ -63,7 +63,7 @@ def test_sweep_writes_table_json_and_plot(tmp_path, capsys):
     assert document["best"] == expected.tolist()
     assert "rms_torque" in printed and printed.count("\n") >= 5
     first_row = printed.splitlines()[2].split()
-    assert first_row[0] == "1" and first_row[1] == document["layouts"][expected[0]]["builder"]
+    assert first_row[0] == "1" and first_row[1] == document["layouts"][expected[0]]["layout"]
 
 
 def test_sweep_json_flag_prints_json(tmp_path, capsys):
@@ -112,7 +112,10 @@ def test_cpu_devices_must_be_a_positive_integer(tmp_path, capsys):
         (("max_torque = 0.5", "max_torque = -0.5"), "limits.max_torque"),
         (("count = 3", "count = 3\nwiggle = 2"), "trajectories.sines[0].wiggle"),
         (('metric = "rms_torque"', 'metric = "torque"'), "sweep.metric"),
-        (('builder = ["omni", "mecanum"]', 'builder = "omni"'), "robots.half_length"),
+        (('layout = ["omni", "mecanum"]', 'layout = "omni"'), "robots.half_length"),
+        (('layout = ["omni", "mecanum"]', 'layout = ["omni", "seed"]'), "robots.layout"),
+        (('layout = ["omni", "mecanum"]', 'layout = ["omni", "mecanum"]\nbuilder = "omni"'), "robots.builder"),
+        (("mass = 10.0", "mass = [10.0, -1.0]"), "robots.mass: expected a number > 0, got -1.0"),
         (("num = 2}", "num = 2, step = 1}"), "robots.wheel_radius.step"),
         (("n_wheels = [3, 4]", "n_wheels = [2, 4]"), "robots.n_wheels"),
     ],
@@ -134,10 +137,36 @@ def test_missing_and_broken_files_exit_2(tmp_path, capsys):
     assert "not valid TOML" in capsys.readouterr().err
 
 
-def test_grid_is_the_product_per_builder(tmp_path):
+def test_grid_is_the_product_per_layout(tmp_path):
     spec = load_spec(_write(tmp_path, SPEC))
     layouts = grid(spec)
-    assert sum(layout["builder"] == "omni" for layout in layouts) == 4
+    assert sum(layout["layout"] == "omni" for layout in layouts) == 4
     assert {layout["wheel_radius"] for layout in layouts} == {0.04, 0.06}
     _, robots = build_robots(spec)
     assert [r.n_wheels for r in robots] == [3, 3, 4, 4, 4, 4]
+
+
+def test_deprecated_builder_key_gives_a_note_and_the_same_grid(tmp_path):
+    old = _write(tmp_path, SPEC.replace("layout = ", "builder = ", 1), "old.toml")
+    notes = []
+    spec = load_spec(old, notes=notes)
+    assert notes == [f'sweep spec {old}: robots.builder is deprecated: write layout = ["omni", "mecanum"]']
+    assert grid(spec) == grid(load_spec(_write(tmp_path, SPEC), notes=notes)) and len(notes) == 1
+    assert grid(spec)[0]["layout"] == "omni" and "builder" not in grid(spec)[0]
+    with pytest.warns(FutureWarning, match="robots.builder is deprecated"):
+        load_spec(old)
+
+
+def test_rank_deficient_layout_names_its_values(tmp_path):
+    # Mecanum rollers at δ = 0 all push along X_l: no lateral force, rank 2. Each value alone
+    # is fine, so the spec loads; building the grid finds the layout and names its values.
+    text = SPEC.replace('layout = ["omni", "mecanum"]', 'layout = "mecanum"').replace(
+        "n_wheels = [3, 4]\n", "").replace("wheel_distance = 0.2\n", "").replace(
+        "rolling_friction = 0.002", "roller_angle = [0.0, 0.7853981633974483]")
+    spec = load_spec(_write(tmp_path, text))
+    with pytest.raises(SpecError) as info:
+        build_robots(spec)
+    message = str(info.value)
+    assert message.startswith(f"sweep spec {spec.source}: robots.layout: Robot: the wheel layout's wrench matrix "
+                              "has rank 2"), message
+    assert "'roller_angle': 0.0" in message and "'wheel_radius': 0.04" in message

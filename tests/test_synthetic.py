@@ -54,7 +54,7 @@ BASE = {
     "sim_dt_s": 0.001,
     "rates": {"joint_hz": 1000.0, "pose_hz": 100.0},
     "robot": {
-        "builder": "omni",
+        "layout": "omni",
         "n_wheels": 4,
         "wheel_distance": 0.25,
         "wheel_radius": [0.060, 0.0603, 0.0598, 0.0601],
@@ -70,7 +70,7 @@ BASE = {
     "noise": ZERO_NOISE,
 }
 MECANUM = {
-    "builder": "mecanum",
+    "layout": "mecanum",
     "half_length": 0.2,
     "half_width": 0.15,
     "wheel_radius": 0.05,
@@ -265,9 +265,10 @@ def test_truth_holds_the_parameters_and_the_spec(clean):
         ({"robot": {"mass": "heavy"}}, "robot.mass"),
         ({"robot": {"half_length": 0.2}}, "robot.half_length"),
         ({"robot": {"wheel_radius": [0.05, 0.05]}}, "robot.wheel_radius"),
-        ({"robot": {"builder": "tank"}}, "robot.builder"),
+        ({"robot": {"layout": "tank"}}, "robot.layout"),
+        ({"robot": {"builder": "omni", "layout": "omni"}}, "robot.builder"),
         ({"rates": {"pose_hz": 120.0}}, "rates.pose_hz"),
-        ({"robot": {"builder": "seed", "alpha": [0.0, 0.0, 0.0], "wheel_distance": 0.2}}, "robot"),
+        ({"robot": {"layout": "seed", "alpha": [0.0, 0.0, 0.0], "wheel_distance": 0.2}}, "robot.layout"),
         ({"drive": {"spin_rate_rad_s": 5.0}}, "drive.spin_rate_rad_s"),
         ({"dropouts": {"pose_windows": [[2.0, 1.0]]}}, "dropouts.pose_windows[0]"),
         ({"seed": -1}, "seed"),
@@ -277,6 +278,18 @@ def test_spec_errors_name_the_key(spec, key):
     with pytest.raises(SpecError) as error:
         synthetic.build_robot(synthetic.parse_spec(spec))
     assert str(error.value).startswith(f"{key}")
+
+
+def test_deprecated_builder_key_gives_a_note_and_the_same_spec():
+    old = dict(MECANUM)
+    old["builder"] = old.pop("layout")
+    notes = []
+    parsed = synthetic.parse_spec(_spec(robot=old), notes=notes)
+    assert notes == ['robot.builder is deprecated: write layout = "mecanum"']
+    assert parsed == synthetic.parse_spec(_spec(robot=MECANUM), notes=notes)
+    assert len(notes) == 1 and "builder" not in parsed["robot"]
+    with pytest.warns(FutureWarning, match="robot.builder is deprecated"):
+        synthetic.parse_spec(_spec(robot=old))
 
 
 def test_written_samples_read_back_as_their_truth():

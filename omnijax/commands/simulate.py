@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise InputError(f"--out: the folder {out.parent} does not exist")
     print(
-        f"simulating {spec['name']}: {spec['robot']['builder']} robot, {spec['duration_s']:g} s, seed {spec['seed']}",
+        f"simulating {spec['name']}: {spec['robot']['layout']} robot, {spec['duration_s']:g} s, seed {spec['seed']}",
         file=sys.stderr,
     )
     log, truth = synthetic.make_log(spec)

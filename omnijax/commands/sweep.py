@@ -60,7 +60,7 @@ def table(layouts, result, order, metric, swept) -> str:
     rows = []
     for rank, index in enumerate(order, start=1):
         layout = layouts[index]
-        params = [_format(layout.get(k, "-")) for k in swept] if swept else [layout["builder"]]
+        params = [_format(layout.get(k, "-")) for k in swept] if swept else [layout["layout"]]
         values = [_format(float(result.metrics[c][index])) for c in columns]
         rows.append([str(rank), *params, *values, "met" if result.meets_limits[index] else "MISSED"])
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
@@ -78,7 +78,7 @@ def plot(path: Path, layouts, result, metric: str, swept: list[str]) -> None:
 
     from omnijax.sweep import METRICS
 
-    keys = swept or ["builder"]
+    keys = swept or ["layout"]
     values = np.asarray(result.metrics[metric], dtype=float)
     ok = result.meets_limits
     ncols = min(3, len(keys))

@@ -3,7 +3,7 @@
 A spec (see ``benchmarks/sweeps/*.toml``)::
 
     [robots]                      # every value: a number, a list, or {min, max, num[, log]}
-    builder = ["omni", "mecanum"] # omni: n_wheels, wheel_distance, angle_offset
+    layout = ["omni", "mecanum"]  # omni: n_wheels, wheel_distance, angle_offset
     n_wheels = [3, 4, 5, 6]       # mecanum: half_length, half_width
     wheel_radius = {min = 0.03, max = 0.08, num = 6}
     wheel_distance = 0.2
@@ -34,9 +34,13 @@ A spec (see ``benchmarks/sweeps/*.toml``)::
     chunk_robots = 4096           # optional; default from memory_budget_mb
     memory_budget_mb = 256
 
-The robot grid is the Cartesian product of every listed value, per builder, over the keys that
-builder takes; in the trajectory tables a (min, max) pair is drawn uniformly per trajectory.
-Unknown keys, keys no chosen builder takes, and bad values raise :class:`SpecError` naming the key.
+The robot grid is the Cartesian product of every listed value, per layout, over the keys that
+layout takes; in the trajectory tables a (min, max) pair is drawn uniformly per trajectory.
+Each point of the grid is a robot table of :mod:`omnijax.robot_table` (the keys of fit and
+simulation specs), checked and built by :func:`~omnijax.robot_table.robot_from_table` with
+:data:`DEFAULTS`; a sweep grids the layouts "omni" and "mecanum". ``builder`` is the deprecated
+name of ``layout``. Unknown keys, keys no chosen layout takes, and bad values raise
+:class:`SpecError` naming the key.
 """
 
 from __future__ import annotations
@@ -51,22 +55,20 @@ from typing import Any
 import numpy as np
 
 from omnijax.errors import SpecError
-from omnijax.robot import Robot, mecanum, omni
+from omnijax.robot import Robot
+from omnijax.robot_table import LAYOUT_KEYS, LAYOUTS, check_keys, parse_table, resolve_deprecated, robot_from_table
 from omnijax.sweep import trajectories as traj
 from omnijax.sweep.core import METRICS, Limits
 
-__all__ = ["SweepSpec", "load_spec", "build_robots", "build_trajectories", "BUILDER_KEYS"]
+__all__ = ["SweepSpec", "load_spec", "grid", "build_robots", "build_trajectories", "SWEEP_LAYOUTS", "DEFAULTS"]
 
-COMMON_KEYS = ("wheel_radius", "mass", "inertia", "roller_angle", "rolling_friction",
-               "wheel_inertia", "viscous_friction", "friction_width")
-BUILDER_KEYS = {
-    "omni": ("n_wheels", "wheel_distance", "angle_offset") + COMMON_KEYS,
-    "mecanum": ("half_length", "half_width") + COMMON_KEYS,
-}
-DEFAULTS = {"n_wheels": 3, "wheel_distance": 0.2, "angle_offset": 0.0, "half_length": 0.2,
-            "half_width": 0.15, "wheel_radius": 0.05, "mass": 10.0, "inertia": None,
-            "roller_angle": 0.0, "rolling_friction": 0.0, "wheel_inertia": 0.0,
-            "viscous_friction": 0.0, "friction_width": 0.05}
+# The layouts whose keys take one number per robot: a list in [robots] is a grid axis, so
+# "seed" and "custom" (lists of wheel angles) cannot be gridded.
+SWEEP_LAYOUTS = ("omni", "mecanum")
+# What a layout of the grid gets for a required key [robots] leaves out (the other keys have
+# the builders' defaults: inertia ½ M R², no friction, the layout's roller angles, ...).
+DEFAULTS = {"n_wheels": 3, "wheel_distance": 0.2, "half_length": 0.2, "half_width": 0.15,
+            "wheel_radius": 0.05, "mass": 10.0}
 TRAJECTORY_KEYS = {
     "sines": ("count", "n_terms", "amplitude", "frequency"),
     "circles": ("count", "radius", "speed", "heading", "heading0", "spin_rate"),
@@ -81,7 +83,7 @@ class SweepSpec:
     """A parsed sweep spec.
 
     Attributes:
-        robots: dict key -> list of values (``builder`` included), the grid's axes.
+        robots: dict key -> list of values (``layout`` included), the grid's axes.
         trajectories: the [trajectories] table as given (validated).
         limits: :class:`Limits`.
         metric: ranking metric name; top: rows in the table; feasible_only: rank layouts that
@@ -120,8 +122,8 @@ def _number(source, key, value, *, integer=False, positive=False, nonnegative=Fa
     return int(value) if integer else float(value)
 
 
-def _values(source, key, value, **checks) -> list:
-    """A grid axis: a number, a list of numbers, or {min, max, num[, log]}."""
+def _axis(source, key, value, *, integer=False) -> list:
+    """A grid axis: a number, a list of values, or {min, max, num[, log]} (values checked later)."""
     if isinstance(value, dict):
         unknown = sorted(set(value) - {"min", "max", "num", "log"})
         if unknown:
@@ -129,56 +131,49 @@ def _values(source, key, value, **checks) -> list:
         for needed in ("min", "max", "num"):
             if needed not in value:
                 raise _error(source, key, f"a range needs min, max and num; {needed} is missing")
-        low = _number(source, f"{key}.min", value["min"], **checks)
-        high = _number(source, f"{key}.max", value["max"], **checks)
+        low = _number(source, f"{key}.min", value["min"])
+        high = _number(source, f"{key}.max", value["max"])
         num = _number(source, f"{key}.num", value["num"], integer=True, positive=True)
         if high < low:
             raise _error(source, key, f"expected min <= max, got {low} > {high}")
         if value.get("log", False):
             if low <= 0:
                 raise _error(source, key, "a log range needs min > 0")
-            grid = np.geomspace(low, high, num)
+            values = np.geomspace(low, high, num)
         else:
-            grid = np.linspace(low, high, num)
-        return [int(round(v)) for v in grid] if checks.get("integer") else [float(v) for v in grid]
+            values = np.linspace(low, high, num)
+        return [int(round(v)) for v in values] if integer else [float(v) for v in values]
     items = value if isinstance(value, list) else [value]
     if not items:
         raise _error(source, key, "expected at least one value, got an empty list")
-    return [_number(source, key, item, **checks) for item in items]
+    return list(items)
 
 
-_ROBOT_CHECKS = {
-    "n_wheels": {"integer": True, "positive": True},
-    "wheel_distance": {"positive": True}, "half_length": {"positive": True},
-    "half_width": {"positive": True}, "wheel_radius": {"positive": True},
-    "mass": {"positive": True}, "inertia": {"positive": True}, "friction_width": {"positive": True},
-    "angle_offset": {}, "roller_angle": {},
-    "rolling_friction": {"nonnegative": True}, "wheel_inertia": {"nonnegative": True},
-    "viscous_friction": {"nonnegative": True},
-}
-
-
-def _parse_robots(source, table) -> dict[str, list]:
+def _parse_robots(source, table, notes) -> dict[str, list]:
+    """The grid's axes: key -> values, ``layout`` first; every value checked as a robot table's."""
     if not isinstance(table, dict):
         raise _error(source, "[robots]", "expected a table")
-    builders = table.get("builder", "omni")
-    builders = builders if isinstance(builders, list) else [builders]
-    for name in builders:
-        if name not in BUILDER_KEYS:
-            raise _error(source, "robots.builder", f"expected one of {sorted(BUILDER_KEYS)}, got {name!r}")
-    robots = {"builder": list(dict.fromkeys(builders))}
+    prefix = f"sweep spec {source}: robots."
+    table = resolve_deprecated(table, prefix=prefix, notes=notes)
+    layouts = _axis(source, "robots.layout", table.get("layout", "omni"))
+    for name in layouts:
+        if name in LAYOUTS and name not in SWEEP_LAYOUTS:
+            raise SpecError(f"{prefix}layout: expected one of {', '.join(map(repr, SWEEP_LAYOUTS))} (a sweep grids "
+                            f"layouts of one number per key), got {name!r}")
+        # Any other name that is no layout gets the robot table's message, as in every spec.
+        parse_table({"layout": name}, prefix=prefix, defaults=DEFAULTS)
+    robots = {"layout": list(dict.fromkeys(layouts))}
+    check_keys(table, robots["layout"], prefix=prefix)
     for key, value in table.items():
-        if key == "builder":
+        if key == "layout":
             continue
-        if key not in _ROBOT_CHECKS:
-            raise _error(source, f"robots.{key}", f"unknown key (known: builder, {', '.join(sorted(_ROBOT_CHECKS))})")
-        if not any(key in BUILDER_KEYS[b] for b in robots["builder"]):
-            raise _error(source, f"robots.{key}", f"no chosen builder ({', '.join(robots['builder'])}) takes it")
-        values = _values(source, f"robots.{key}", value, **_ROBOT_CHECKS[key])
-        if key == "n_wheels" and min(values) < 3:
-            raise _error(source, "robots.n_wheels", f"expected integers >= 3, got {values}")
-        if key == "roller_angle" and max(abs(v) for v in values) >= math.pi / 2:
-            raise _error(source, "robots.roller_angle", f"expected |δ| < π/2 rad, got {values}")
+        values = _axis(source, f"robots.{key}", value, integer=key == "n_wheels")
+        # Each value alone in a robot table of every layout that takes it: the same checks
+        # and messages as fit and simulation specs, without building the whole grid here.
+        for layout in robots["layout"]:
+            if key in LAYOUT_KEYS[layout]:
+                for item in values:
+                    parse_table({"layout": layout, key: item}, prefix=prefix, defaults=DEFAULTS)
         robots[key] = values
     return robots
 
@@ -235,8 +230,13 @@ def _parse_trajectories(source, table) -> dict:
     return out
 
 
-def load_spec(spec: str | Path | dict) -> SweepSpec:
+def load_spec(spec: str | Path | dict, *, notes: list | None = None) -> SweepSpec:
     """Parse and check a sweep spec from a TOML file or a dict (the same layout).
+
+    Arguments:
+        spec: the TOML file, or a dict of its tables.
+        notes: a list that gets a sentence for each deprecated key of [robots] (``builder``:
+            write ``layout``); None: a FutureWarning instead.
 
     Raises:
         SpecError: naming the key, the expected and the given value.
@@ -254,7 +254,7 @@ def load_spec(spec: str | Path | dict) -> SweepSpec:
     for key in data:
         if key not in ("robots", "trajectories", "limits", "sweep"):
             raise _error(source, f"[{key}]", "unknown table (known: robots, trajectories, limits, sweep)")
-    robots = _parse_robots(source, data.get("robots", {}))
+    robots = _parse_robots(source, data.get("robots", {}), notes)
     trajectories = _parse_trajectories(source, data.get("trajectories", {"sines": [{"count": 16}]}))
     limits_table = data.get("limits", {})
     for key in limits_table:
@@ -287,47 +287,32 @@ def load_spec(spec: str | Path | dict) -> SweepSpec:
         memory_budget=int(_number(source, "sweep.memory_budget_mb", sweep.get("memory_budget_mb", 256), positive=True) * 2**20),
         source=source,
     )
-    size = len(grid(out))
+    size = sum(math.prod(len(robots[key]) for key in LAYOUT_KEYS[layout] if key in robots)
+               for layout in robots["layout"])
     if size > MAX_ROBOTS:
         raise _error(source, "[robots]", f"the grid has {size} layouts, more than {MAX_ROBOTS}")
     return out
 
 
 def grid(spec: SweepSpec) -> list[dict]:
-    """Every layout of the spec's grid: a list of dicts of the parameters each builder takes."""
+    """Every layout of the spec's grid: robot tables of the keys each layout takes (``layout`` first)."""
     layouts = []
-    for builder in spec.robots["builder"]:
-        keys = [k for k in BUILDER_KEYS[builder] if k in spec.robots]
+    for layout in spec.robots["layout"]:
+        keys = [k for k in LAYOUT_KEYS[layout] if k in spec.robots]
         for values in itertools.product(*(spec.robots[k] for k in keys)):
-            layouts.append({"builder": builder, **dict(zip(keys, values))})
+            layouts.append({"layout": layout, **dict(zip(keys, values))})
     return layouts
 
 
-def _build(layout: dict) -> Robot:
-    p = {**DEFAULTS, **layout}
-    common = dict(inertia=p["inertia"], rolling_friction=p["rolling_friction"], wheel_inertia=p["wheel_inertia"],
-                  viscous_friction=p["viscous_friction"], friction_width=p["friction_width"])
-    if layout["builder"] == "omni":
-        robot = omni(p["n_wheels"], p["wheel_radius"], p["wheel_distance"], p["mass"],
-                     angle_offset=p["angle_offset"], **common)
-        # A roller angle δ turns the omni layout into one with skewed rollers on every wheel.
-        return robot.replace(roller_angle=np.full(robot.n_wheels, p["roller_angle"]))
-    robot = mecanum(p["half_length"], p["half_width"], p["wheel_radius"], p["mass"], **common)
-    if "roller_angle" in layout:  # the X pattern's signs with |δ| from the spec
-        return robot.replace(roller_angle=np.sign(np.asarray(robot.roller_angle)) * abs(p["roller_angle"]))
-    return robot
-
-
 def build_robots(spec: SweepSpec) -> tuple[list[dict], list[Robot]]:
-    """The layouts of the grid and their robots (builders' checks apply: SpecError naming the layout)."""
+    """The layouts of the grid and their robots, each built by ``robot_table.robot_from_table``.
+
+    Raises:
+        SpecError: a layout the builders reject (the message gives its values).
+    """
     layouts = grid(spec)
-    robots = []
-    for layout in layouts:
-        try:
-            robots.append(_build(layout))
-        except ValueError as error:
-            raise SpecError(f"sweep spec {spec.source}: [robots] layout {layout}: {error}") from None
-    return layouts, robots
+    prefix = f"sweep spec {spec.source}: robots."
+    return layouts, [robot_from_table(layout, prefix=prefix, defaults=DEFAULTS) for layout in layouts]
 
 
 def build_trajectories(spec: SweepSpec, dtype=None) -> tuple[list[str], traj.Trajectories]:
