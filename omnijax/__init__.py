@@ -1,7 +1,7 @@
 """omnijax: differentiable models and identification of N-roller-wheel robots.
 
 The model functions are pure functions of ``(robot, arrays)`` that broadcast over leading axes;
-``jax.vmap`` over a stacked :class:`Robot` sweeps geometries. See ``DESIGN.md`` for the
+``jax.vmap`` over a stacked :class:`Robot` sweeps geometries. See ``docs/model.md`` for the
 conventions (SI units, body frame at the centre of mass, φ counter-clockwise).
 
 The names below are imported on first use, so ``import omnijax.logs`` (and ``omnijax

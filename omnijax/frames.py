@@ -2,7 +2,7 @@
 
 The pose is q = (x, y, φ), φ counter-clockwise from the world X axis to the body X axis (ROS
 yaw, REP 103). A body twist ν = (v_x, v_y, ω) and the world rate q̇ = (ẋ, ẏ, φ̇) are related by
-the rotation (the seed's eq 1.8 with its erratum resolved, DESIGN.md):
+the rotation (the seed's eq 1.8 with its erratum resolved, docs/model.md):
 
     q̇ = R(φ) ν,   R(φ) = [[cos φ, −sin φ, 0], [sin φ, cos φ, 0], [0, 0, 1]].
 """

@@ -1,6 +1,6 @@
 """The robot: a frozen dataclass pytree of wheel geometry and inertial parameters, and its builders.
 
-Conventions (``DESIGN.md``): wheel i sits at ``p_i`` in the body frame, rolls along
+Conventions (``docs/model.md``): wheel i sits at ``p_i`` in the body frame, rolls along
 ``τ_i = (−sin α_i, cos α_i)`` (α_i measured from the body Y axis), has radius ``r_i``, and its
 rollers' axes make the angle ``δ_i`` with ``τ_i`` (0: omni wheel, ±π/4: mecanum wheel). The
 contact cannot slip along the roller axis ``l_i = (−sin(α_i+δ_i), cos(α_i+δ_i))``, so every

@@ -1,8 +1,8 @@
 """A numpy reference of the model, written apart from the JAX code, straight from the equations.
 
 It works sample by sample in the *world* frame with the seed's matrices (eq 1.7, 2.6, 2.15 with
-DESIGN.md's errata) and ``numpy.linalg.pinv``, where the library works in the body frame with
-closed-form 3×3 solves: agreement between the two checks both.
+the errata of docs/model.md) and ``numpy.linalg.pinv``, where the library works in the body
+frame with closed-form 3×3 solves: agreement between the two checks both.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ needs_sample = pytest.mark.skipif(
     reason="the short sample data/omni3_short.mcap and fitting/omni3_short.toml are not there",
 )
 
-# The SI unit of each parameter, from DESIGN.md's conventions (written apart from the code).
+# The SI unit of each parameter, from docs/model.md's conventions (written apart from the code).
 EXPECTED_UNITS = {"mass": "kg", "inertia": "kg·m²", "wheel_radius": "m", "rolling_friction": "m",
                   "wheel_inertia": "kg·m²", "viscous_friction": "N·m·s/rad", "time_offset": "s"}
 # An estimate is "within tolerance of truth" inside 4 standard errors (a 4σ miss happens by
