@@ -6,6 +6,11 @@ the same rational function written as multiply–adds (``benchmarks/bench_sweep.
 with a contraction of 3 is a separate, unfused library call. The model's per-sample work is a rotation by φ and products
 with (N, 3) matrices, so these helpers write both as plain multiply–adds: one fused loop per
 model call, reading each input once.
+
+The polynomials are for XLA:CPU only: :func:`sincos` and :func:`tanh` choose their branch with
+``jax.lax.platform_dependent`` when the computation is lowered, so code lowered for a GPU or TPU
+(where the built-in ``sin``/``cos``/``tanh`` are fast and exact to the backend's own ulp) gets
+``jnp.sin``/``jnp.cos``/``jnp.tanh``, whatever the default backend of the tracing process.
 """
 
 from __future__ import annotations
@@ -50,13 +55,23 @@ def _fast_sincos_jvp(primals, tangents):
     return (sin, cos), (cos * dx, -sin * dx)
 
 
+def _builtin_sincos(x):
+    return jnp.sin(x), jnp.cos(x)
+
+
 def sincos(x):
-    """(sin x, cos x) of an array: a fused polynomial in float32 (error < 1.5e-7 for |x| < 6000),
-    ``jnp.sin``/``jnp.cos`` in other dtypes (float64 stays exact to the last digit)."""
+    """(sin x, cos x) of an array: on XLA:CPU a fused polynomial in float32 (error < 1.5e-7 for
+    |x| < 6000); ``jnp.sin``/``jnp.cos`` on other backends and in other dtypes (float64 stays
+    exact to the last digit). The backend is the one the computation is lowered for.
+
+    >>> s, c = sincos(jnp.float32(0.5))
+    >>> print(f"{float(s):.6f} {float(c):.6f}")
+    0.479426 0.877583
+    """
     x = jnp.asarray(x)
     if x.dtype == jnp.float32:
-        return _fast_sincos(x)
-    return jnp.sin(x), jnp.cos(x)
+        return jax.lax.platform_dependent(x, cpu=_fast_sincos, default=_builtin_sincos)
+    return _builtin_sincos(x)
 
 
 # tanh(x) ≈ x P(x²) / Q(x²) on |x| ≤ 7.905 (Eigen's ``generic_fast_tanh_float``, the rational
@@ -123,16 +138,21 @@ def _fast_tanh_jvp(primals, tangents):
 
 
 def tanh(x):
-    """tanh x of an array: XLA's own rational functions written as multiply–adds in float32
-    (within 4.4 ulp on XLA:CPU) and float64 (within 6 ulp), ``jnp.tanh`` in other dtypes.
+    """tanh x of an array: on XLA:CPU, XLA's own rational functions written as multiply–adds in
+    float32 (within 4.4 ulp) and float64 (within 6 ulp); ``jnp.tanh`` on other backends and in
+    other dtypes. The backend is the one the computation is lowered for.
 
     Use it where it was measured faster: in the sweep kernel it is 1.4× (float32) and 1.27×
     (float64) ``jnp.tanh``; in ``dynamics.wheel_torques`` it broke XLA's fusion (42 against
-    145 M samples/s in float32), so the core model keeps ``jnp.tanh``.
+    145 M samples/s in float32), so the core model keeps ``jnp.tanh``. Public as
+    ``omnijax.dynamics.fast_tanh``.
+
+    >>> print(f"{float(tanh(jnp.float32(0.5))):.6f}")
+    0.462117
     """
     x = jnp.asarray(x)
     if x.dtype in (jnp.float32, jnp.float64):
-        return _fast_tanh(x)
+        return jax.lax.platform_dependent(x, cpu=_fast_tanh, default=jnp.tanh)
     return jnp.tanh(x)
 
 

@@ -4,8 +4,11 @@ import jax
 import jax.test_util
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from omnijax._ops import columns_times, rows_times, sincos, tanh
+from omnijax._ops import columns_times, inverse_3x3, rows_times, sincos, tanh
+from omnijax.dynamics import fast_tanh
+from omnijax.kinematics import inverse_3x3 as public_inverse_3x3
 
 # float32 has a spacing of 6e-8 near 1; the polynomial and the three-part reduction add about
 # one more unit: 1.5e-7 absolute over |x| < 6000 rad.
@@ -89,3 +92,61 @@ def test_small_matrix_products_match_matmul():
     np.testing.assert_allclose(rows_times(rows, vectors3), vectors3 @ rows.T, atol=1e-14)
     np.testing.assert_allclose(rows_times(rows, tuple(np.moveaxis(vectors3, -1, 0))), vectors3 @ rows.T, atol=1e-14)
     np.testing.assert_allclose(columns_times(columns, vectors5), vectors5 @ columns.T, atol=1e-14)
+
+
+def lowered_text(function, x, platform):
+    """StableHLO text of ``function`` jitted and lowered for ``platform`` (no device of it needed)."""
+    return jax.jit(function).trace(x).lower(lowering_platforms=(platform,)).as_text()
+
+
+def cuda_lowering_or_skip():
+    try:
+        lowered_text(jnp.sin, jnp.zeros(2, jnp.float32), "cuda")
+    except Exception as error:  # noqa: BLE001 - any failure means this jax cannot lower for cuda
+        pytest.skip(f"this jax cannot lower for cuda without its plugin: {type(error).__name__}: {error}")
+
+
+BUILTINS = ("stablehlo.sine", "stablehlo.cosine", "stablehlo.tanh")
+
+
+# A constant of each polynomial as StableHLO prints it: the first part of the π/2 split (sincos),
+# the clamp of the float32 and float64 rational tanh.
+SINCOS_MARK, TANH32_MARK, TANH64_MARK = "1.5703125", "7.90531111", "17.714196"
+
+
+@pytest.mark.parametrize("name, function, dtype, builtins, mark", [
+    ("sincos", sincos, jnp.float32, ("stablehlo.sine", "stablehlo.cosine"), SINCOS_MARK),
+    ("jvp sincos", lambda x: jax.jvp(sincos, (x,), (jnp.ones_like(x),)), jnp.float32,
+     ("stablehlo.sine", "stablehlo.cosine"), SINCOS_MARK),
+    ("tanh", tanh, jnp.float32, ("stablehlo.tanh",), TANH32_MARK),
+    ("tanh", tanh, jnp.float64, ("stablehlo.tanh",), TANH64_MARK),
+    ("grad tanh", jax.vmap(jax.grad(tanh)), jnp.float32, ("stablehlo.tanh",), TANH32_MARK),
+    ("fast_tanh", fast_tanh, jnp.float32, ("stablehlo.tanh",), TANH32_MARK),
+])
+def test_polynomials_on_cpu_only_builtins_elsewhere(name, function, dtype, builtins, mark):
+    """Lowered for cpu: the polynomial and no transcendental op; lowered for cuda (from this CPU
+    process, no GPU needed): the built-ins and no polynomial, derivatives included."""
+    cuda_lowering_or_skip()
+    x = jnp.linspace(-3.0, 3.0, 8, dtype=dtype)
+    cpu = lowered_text(function, x, "cpu")
+    assert mark in cpu and not [op for op in BUILTINS if op in cpu], name
+    cuda = lowered_text(function, x, "cuda")
+    assert all(op in cuda for op in builtins) and mark not in cuda, name
+
+
+def test_float64_sincos_is_builtin_on_every_platform():
+    cuda_lowering_or_skip()
+    x = jnp.linspace(-3.0, 3.0, 8, dtype=jnp.float64)
+    for platform in ("cpu", "cuda"):
+        text = lowered_text(sincos, x, platform)
+        assert "stablehlo.sine" in text and "stablehlo.cosine" in text, platform
+
+
+def test_public_names_are_the_kernels():
+    x = jnp.linspace(-9.0, 9.0, 37, dtype=jnp.float32)
+    np.testing.assert_array_equal(jax.jit(fast_tanh)(x), jax.jit(tanh)(x))
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(3, 5))
+    gram = jnp.asarray(a @ a.T)
+    np.testing.assert_array_equal(public_inverse_3x3(gram), inverse_3x3(gram))
+    np.testing.assert_allclose(public_inverse_3x3(gram) @ gram, np.eye(3), atol=1e-12)

@@ -52,10 +52,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax._ops import inverse_3x3, tanh
 from omnijax import sharding
+from omnijax.dynamics import fast_tanh
 from omnijax.errors import InputError
 from omnijax.frames import world_to_body
+from omnijax.kinematics import inverse_3x3
 from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry
 from omnijax.sweep.trajectories import Trajectories
 
@@ -254,7 +255,7 @@ def masked_wheel_torques(robot: Robot, mask, pose, pose_rate, pose_accel) -> jax
     twist, inertial, coriolis = _body_features(pose, pose_rate, pose_accel)
     speeds = jnp.einsum("...j,nj->...n", twist, c["speed"])
     linear = jnp.einsum("...j,nj->...n", jnp.concatenate([inertial, coriolis], axis=-1), c["torque"])
-    friction = c["rolling"] * tanh(speeds * c["inverse_width"]) + c["viscous"] * speeds
+    friction = c["rolling"] * fast_tanh(speeds * c["inverse_width"]) + c["viscous"] * speeds
     return linear + friction
 
 
@@ -295,7 +296,7 @@ def pair_metrics(coefficients: dict, features) -> jax.Array:
         omega = k[i, 0] * features[0] + k[i, 1] * features[1] + k[i, 2] * features[2]
         torque = (w[i, 0] * features[3] + w[i, 1] * features[4] + w[i, 2] * features[5]
                   + w[i, 3] * features[6] + w[i, 4] * features[7])
-        torque = torque + rolling[i] * tanh(omega * inverse_width) + viscous[i] * omega
+        torque = torque + rolling[i] * fast_tanh(omega * inverse_width) + viscous[i] * omega
         speeds.append(omega)
         torques.append(torque)
     peak_speed, peak_torque = jnp.abs(speeds[0]), jnp.abs(torques[0])
