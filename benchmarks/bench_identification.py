@@ -1,35 +1,45 @@
 """Calibration of identification: coverage, bias and efficiency over many simulated logs.
 
-For each robot (a 3-wheel omni, a 4-wheel omni and a 4-wheel mecanum, both with null-space torques, the sample specs
-of data/), ``omnijax.synthetic.make_logs`` simulates one trajectory (one drive seed) recorded
-with independent noise many times (one noise seed per log: the logs share one rollout, so the
-design is fixed and the spread of the estimates is the noise's alone). Each log is fitted with
-the matching spec of fitting/, and for every free parameter the benchmark reports
+Each *set* is many logs simulated by ``omnijax.synthetic.make_logs`` from one simulation spec,
+**each log its own trajectory** (its own drive seed, so the spread of the estimates is that of
+noise and design together, as a user's logs are) and its own noise, fitted by
+``omnijax.identify.fit`` with the matching spec of ``fitting/``. For every free parameter:
 
-- coverage: the fraction of logs whose 95 % interval (± 1.96 standard errors) holds the truth
-  (target 90–99 %);
+- coverage: the fraction of logs whose 95 % interval (± 1.96 standard errors, cut at a bound
+  the estimate sits on) holds the truth (target 90–99 %);
 - bias: |mean error| / mean standard error (target < 1/3);
-- calibration: the standard deviation of the estimates over the logs / the mean standard error
-  (1 when the standard errors are true);
-- efficiency: the mean standard error / the Cramér–Rao bound (target ≤ 1.2). The bound is
-  computed from the same simulation's noise model at the true parameters and the noise-free
-  signals of the same trajectory: white Gaussian pose noise (σ_xy, σ_φ) on the pose samples,
-  whose path is the odometry of the (exact) wheel angles with one unknown start pose for the
-  whole log, and white torque noise σ_T on every wheel torque sample, whose mean is the
-  model's inverse dynamics plus unknown internal (null-space) torques, projected out. Noise on
-  the wheel angles and speeds is left out of the bound (it is small next to these), which
-  makes it slightly optimistic — a lower bound still.
+- calibration: the standard deviation of the errors / their mean standard error (1 when the
+  standard errors are true);
+- efficiency: the mean standard error / the mean Cramér–Rao bound of the same logs (target
+  ≤ 1.2). The bound of each log comes from its own noise-free signals at the true parameters:
+  white Gaussian pose noise (σ_xy, σ_φ) on the pose samples, whose path is the odometry of the
+  exact wheel angles with one unknown start pose for the whole log, and white torque noise σ_T
+  on every wheel torque sample, whose mean is the model's inverse dynamics plus unknown
+  internal (null-space) torques, projected out. Noise on the wheel angles and speeds is left
+  out of the bound (it is small next to these), which makes it a slightly optimistic — still a
+  lower — bound. It is independent of how the fit forms its residuals.
 
-Alternatives are measured on the same logs (``--alternatives``): the "savgol" dynamic residuals
-and plain Gauss–Newton covariance. Results go to benchmarks/results/bench_identification.json.
+The sets:
 
-    python benchmarks/bench_identification.py            # 100 logs per robot
-    python benchmarks/bench_identification.py --quick    # 12 per robot, a smoke run
+- ``omni3``, ``omni4``, ``mecanum4``: the samples' robots and drives (``data/*.toml``), 30 s;
+- ``zero_truth``: the omni3 robot with wheel spin inertia J_w = 0 and rolling friction η = 0
+  (both free in the fit: they must be estimated at 0, not anchored), weakly excited: speeds
+  and rates a quarter of the sample's, so many samples sit in the friction's smooth zone;
+- ``speed_noise``: the omni3 robot with a friction width ε = 0.01 rad/s and wheel-speed noise
+  0.05 rad/s, 5× ε (the errors-in-variables case of the friction's smooth sign).
+
+``--alternatives`` also fits every set with ``friction_speed = "measured"`` (the smooth sign on
+the logged speeds instead of on differenced wheel angles). Results go to
+``benchmarks/results/bench_identification.json``.
+
+    python benchmarks/bench_identification.py            # 100 logs per set
+    python benchmarks/bench_identification.py --quick    # 12 per set, a smoke run (≤ 2 min)
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -46,26 +56,53 @@ import numpy as np
 
 from omnijax import synthetic
 from omnijax.dynamics import wheel_torques_body
-from omnijax.identify import fit, load_spec
-from omnijax.identify import residuals as R
-from omnijax.identify.fitting import Problem
-from omnijax.robot import wrench_matrix
+from omnijax.identify import fit, load_spec, objective
+from omnijax.identify.problem import build_problem
+from omnijax.kinematics import body_twist
+from omnijax.robot import effective_geometry, wrench_matrix
 
 ROOT = Path(__file__).resolve().parent.parent
-ROBOTS = ("omni3", "omni4", "mecanum4")
 TARGET_COVERAGE = (0.90, 0.99)
 TARGET_BIAS = 1.0 / 3.0
 TARGET_EFFICIENCY = 1.2
-REPORTED = ("mass", "inertia", "wheel_radius", "rolling_friction", "wheel_inertia", "time_offset")
+JUDGED = ("mass", "inertia", "wheel_radius", "rolling_friction", "wheel_inertia")
 
 
-def sim_spec(name: str, duration: float) -> dict:
+def _sample_spec(name: str) -> dict:
     with open(ROOT / "data" / f"{name}.toml", "rb") as handle:
         spec = tomllib.load(handle)
-    spec["duration_s"] = duration
-    spec.setdefault("drive", {})["seed"] = int(spec.get("seed", 0))  # one rollout for all noise seeds
     spec.pop("log", None)
+    spec.get("drive", {}).pop("seed", None)  # each log its own trajectory
     return spec
+
+
+def sets(duration: float) -> dict:
+    """{set name: (simulation spec, fit spec name, fit spec overrides)}."""
+    out = {}
+    for robot in ("omni3", "omni4", "mecanum4"):
+        sim = _sample_spec(robot)
+        sim["duration_s"] = duration
+        out[robot] = (sim, robot, {})
+    weak = _sample_spec("omni3")
+    weak["duration_s"] = duration
+    weak["robot"].update(wheel_inertia=0.0, rolling_friction=0.0)
+    for key in ("max_speed_m_s", "max_rate_rad_s", "max_accel_m_s2", "max_angular_accel_rad_s2", "spin_rate_rad_s"):
+        weak["drive"][key] *= 0.25
+    out["zero_truth"] = (weak, "omni3", {})
+    noisy = _sample_spec("omni3")
+    noisy["duration_s"] = duration
+    noisy["robot"]["friction_width"] = 0.01
+    noisy["noise"]["wheel_speed_rad_s"] = 0.05
+    out["speed_noise"] = (noisy, "omni3", {"robot": {"friction_width": 0.01}})
+    return out
+
+
+def fit_spec(name: str, overrides: dict):
+    raw = tomllib.load(open(ROOT / "fitting" / f"{name}.toml", "rb"))
+    raw["truth"] = None
+    for table, values in overrides.items():
+        raw.setdefault(table, {}).update(values)
+    return load_spec(raw)
 
 
 def true_value(truth: dict, name: str) -> float:
@@ -75,161 +112,186 @@ def true_value(truth: dict, name: str) -> float:
     value = truth["robot"][base]
     if isinstance(value, list):
         return value[int(name.split("[")[1].rstrip("]"))] if "[" in name else float(np.mean(value))
-    return value
+    return float(value)
 
 
-def cramer_rao(name: str, duration: float, spec) -> dict:
-    """Cramér–Rao standard errors {parameter: σ} for the free parameters of ``spec`` (see the module doc)."""
-    sim = sim_spec(name, duration)
+def cramer_rao(sim: dict, seed: int, spec) -> dict:
+    """Cramér–Rao standard errors {parameter: σ} of one log's design (see the module docstring)."""
+    clean = copy.deepcopy(sim)
     noise = dict(sim["noise"])
-    clean_spec = dict(sim, noise={k: (0 if k == "encoder_counts_per_rev" else 1e-12) for k in noise})
-    (log, truth), = synthetic.make_logs(clean_spec, [0])
-    tr = truth["robot"]
+    clean["noise"] = {k: (0 if k == "encoder_counts_per_rev" else 0.0) for k in noise}
+    (log, truth), = synthetic.make_logs(clean, [seed])
     with jax.enable_x64(True):
-        # Pose part: one block over the whole log (one unknown start pose), at the true parameters.
-        whole = dataclasses.replace(spec, method=dataclasses.replace(spec.method, kinematic_window=2 * duration))
-        problem = Problem(log, whole, truth["clock_offset_s"])
-        theta = problem.theta0.copy()
-        for i, pname in enumerate(problem.names):
-            value = true_value(truth, pname)
-            theta[i] = math.log(value) if problem.kinds[i] == "log" else value
-        kin, _, jk, _ = problem.raw(theta)
-        sigma = np.array([noise["pose_position_m"], noise["pose_position_m"], noise["pose_angle_rad"]])
-        jk = (jk / sigma[:, None]).reshape(-1, len(theta))
-        info = jk.T @ jk
-        # Torque part: per sample, the wrench-space projection (internal torques are unknown).
-        t = np.asarray(log.joints.time)
+        whole = dataclasses.replace(spec, method=dataclasses.replace(spec.method, kinematic_window=0.0,
+                                                                     offset_search=0.0))
+        whole = dataclasses.replace(whole, parameters=dict(whole.parameters, time_offset=dataclasses.replace(
+            whole.parameters["time_offset"], initial=truth["clock_offset_s"])))
+        prepared = build_problem(log, whole)
+        problem = prepared.problem
+        layout = problem.config.layout
+        values = np.array([true_value(truth, n) for n in layout.scalar_names()])
+        x = jnp.asarray(layout.to_internal(values))
+        sigma = {"position": np.float64(noise["pose_position_m"]), "heading": np.float64(noise["pose_angle_rad"]),
+                 "estimate": np.array([False, False])}
+        problem = problem.replace(streams={"kinematic": problem.streams["kinematic"]}, noise={"kinematic": sigma},
+                                  config=dataclasses.replace(problem.config, streams=("kinematic",)))
+        _, h, _, _ = jax.jit(objective.linearize)(problem, x, {"kinematic": jnp.asarray(True)})
+        info = np.asarray(h)
+        # Torque part, per sample: the wrench-space projection (internal torques are unknown).
         speed = np.asarray(log.joints.velocity)
-        accel = np.gradient(speed, t, axis=0)
+        accel = np.gradient(speed, np.asarray(log.joints.time), axis=0)
 
-        def torques(th):
-            robot, _ = R.unpack(th, problem.layout, jax.tree.map(jnp.asarray, problem.data.arrays["geometry"]))
-            k = jnp.swapaxes(wrench_matrix(robot), 0, 1) / (robot.wheel_radius * jnp.cos(robot.roller_angle))[:, None]
-            kp = jnp.linalg.pinv(k)
-            return wheel_torques_body(robot, jnp.asarray(speed) @ kp.T, jnp.asarray(accel) @ kp.T)
+        def torques(x):
+            robot = objective.point_at(problem, x).robot
+            return wheel_torques_body(robot, body_twist(robot, jnp.asarray(speed)), body_twist(robot, jnp.asarray(accel)))
 
-        jt = np.asarray(jax.jacfwd(torques)(jnp.asarray(theta)))  # (T, N, P)
-        robot, _ = problem.robot(theta)
+        jt = np.asarray(jax.jit(jax.jacfwd(torques))(x))  # (T, N, P)
+        robot = objective.point_at(problem, x).robot
         a = np.asarray(wrench_matrix(robot))
-        rho = np.asarray(robot.wheel_radius) * np.cos(np.asarray(robot.roller_angle))
-        null = np.linalg.svd(a)[2][3:].T  # (N, N-3) ground forces that move nothing
+        rho = np.asarray(effective_geometry(robot)[1])
+        null = np.linalg.svd(a)[2][3:].T
+        proj = np.eye(len(rho))
         if null.size:
-            basis = np.diag(rho) @ null
-            q, _ = np.linalg.qr(basis)
-            proj = np.eye(len(rho)) - q @ q.T
-        else:
-            proj = np.eye(len(rho))
-        info += np.einsum("tnp,nm,tmq->pq", jt, proj, jt) / noise["effort_nm"] ** 2
+            q, _ = np.linalg.qr(np.diag(rho) @ null)
+            proj = proj - q @ q.T
+        info = info + np.einsum("tnp,nm,tmq->pq", jt, proj, jt) / noise["effort_nm"] ** 2
     idx = np.nonzero(problem.free)[0]
-    cov = np.linalg.inv(info[np.ix_(idx, idx)])
-    deriv = np.array([np.exp(theta[i]) if problem.kinds[i] == "log" else 1.0 for i in idx])
-    return {problem.names[i]: float(math.sqrt(cov[j, j]) * deriv[j]) for j, i in enumerate(idx)}
+    cov = np.linalg.pinv(info[np.ix_(idx, idx)])
+    derivative = np.asarray(layout.derivative(x))[idx]
+    names = layout.scalar_names()
+    return {names[i]: float(math.sqrt(max(cov[j, j], 0.0)) * derivative[j]) for j, i in enumerate(idx)}
 
 
-def run_config(name: str, n_logs: int, duration: float, overrides: dict, first_seed: int, crb=None):
-    raw = tomllib.load(open(ROOT / "fitting" / f"{name}.toml", "rb"))
-    raw["truth"] = None
-    for table, values in overrides.items():
-        raw.setdefault(table, {}).update(values)
-    spec = load_spec(raw)
+def _interval_holds(value, se, truth, bound) -> bool:
+    lo, hi = value - 1.96 * se, value + 1.96 * se
+    if bound == "lower":
+        lo = min(lo, value)
+    return lo <= truth <= hi
+
+
+def run_set(name: str, sim: dict, spec, n_logs: int, first_seed: int, crb_logs: int) -> dict:
     t0 = time.perf_counter()
-    logs = synthetic.make_logs(sim_spec(name, duration), range(first_seed, first_seed + n_logs))
+    seeds = list(range(first_seed, first_seed + n_logs))
+    logs = synthetic.make_logs(sim, seeds)
     t_sim = time.perf_counter() - t0
-    rows, times = {}, []
-    for log, truth in logs:
+    rows, times, failures = {}, [], []
+    for (log, truth), seed in zip(logs, seeds):
         t1 = time.perf_counter()
         result = fit(log, spec)
         times.append(time.perf_counter() - t1)
+        if not result.converged:
+            failures.append(f"seed {seed}: {result.message}")
         for p in result.parameters:
-            if not p.free:
-                continue
-            rows.setdefault(p.name, []).append((p.value, p.standard_error, true_value(truth, p.name)))
+            if p.free:
+                rows.setdefault(p.name, []).append((p.value, p.standard_error, true_value(truth, p.name), p.bound,
+                                                    p.identifiable))
+    t2 = time.perf_counter()
+    bounds = [cramer_rao(sim, seed, spec) for seed in seeds[:crb_logs]]
+    t_crb = time.perf_counter() - t2
     table = {}
     for pname, values in rows.items():
-        arr = np.array([(v, np.nan if s is None else s, t) for v, s, t in values], float)
-        err, se = arr[:, 0] - arr[:, 2], arr[:, 1]
+        value = np.array([v[0] for v in values])
+        se = np.array([np.nan if v[1] is None else v[1] for v in values])
+        truth = np.array([v[2] for v in values])
         ok = np.isfinite(se)
+        err = value - truth
+        held = [_interval_holds(v, s, t, b) for v, s, t, b, _ in values if s is not None]
         entry = {
-            "logs": int(len(arr)), "identified": int(ok.sum()),
-            "truth": float(arr[0, 2]),
-            "coverage_95": float(np.mean(np.abs(err[ok]) < 1.96 * se[ok])) if ok.any() else None,
-            "mean_error": float(np.mean(err)),
-            "bias_over_se": float(abs(np.mean(err)) / np.mean(se[ok])) if ok.any() else None,
-            "sd_estimate": float(np.std(err, ddof=1)),
+            "logs": len(values), "identified": int(ok.sum()), "truth_mean": float(np.mean(truth)),
+            "coverage_95": float(np.mean(held)) if held else None,
+            "mean_error": float(np.mean(err[ok])) if ok.any() else None,
+            "bias_over_se": float(abs(np.mean(err[ok])) / np.mean(se[ok])) if ok.any() else None,
+            "sd_over_se": float(np.std(err[ok], ddof=1) / np.mean(se[ok])) if ok.sum() > 1 else None,
             "mean_se": float(np.mean(se[ok])) if ok.any() else None,
-            "sd_over_se": float(np.std(err, ddof=1) / np.mean(se[ok])) if ok.any() else None,
-            "max_relative_error": float(np.max(np.abs(err / arr[:, 2]))) if arr[0, 2] else None,
+            "at_bound": int(sum(1 for v in values if v[3] is not None)),
+            "max_relative_error": float(np.max(np.abs(err[ok] / truth[ok]))) if ok.any() and np.all(truth[ok] != 0) else None,
         }
-        if crb is not None and pname in crb:
-            entry["cramer_rao_se"] = crb[pname]
-            entry["se_over_crb"] = float(np.mean(se[ok]) / crb[pname]) if ok.any() else None
+        crb = [b[pname] for b in bounds if pname in b]
+        if crb and ok[: len(crb)].all():
+            entry["cramer_rao_se"] = float(np.mean(crb))
+            entry["se_over_crb"] = float(np.mean(se[: len(crb)]) / np.mean(crb))
         table[pname] = entry
-    return table, {"simulate_s": t_sim, "fit_s_mean": float(np.mean(times)), "fit_s_first": float(times[0])}
+    return {"parameters": table, "failures": failures,
+            "timing": {"simulate_s": t_sim, "fit_s_mean": float(np.mean(times)), "fit_s_first": float(times[0]),
+                       "cramer_rao_s": t_crb}}
 
 
 def verdict(entry: dict, name: str) -> list[str]:
     base = name.split("[")[0]
+    if base not in JUDGED:
+        return []
     problems = []
-    if base in ("mass", "inertia", "wheel_radius", "rolling_friction"):
-        cov = entry["coverage_95"]
-        if cov is None or not TARGET_COVERAGE[0] <= cov <= TARGET_COVERAGE[1]:
-            problems.append(f"coverage {cov}")
-        if entry["bias_over_se"] is None or entry["bias_over_se"] >= TARGET_BIAS:
-            problems.append(f"bias {entry['bias_over_se']:.2f} SE")
-        if entry.get("se_over_crb") is not None and entry["se_over_crb"] > TARGET_EFFICIENCY:
-            problems.append(f"SE {entry['se_over_crb']:.2f}x CRB")
+    cov = entry["coverage_95"]
+    if cov is None or not TARGET_COVERAGE[0] <= cov <= TARGET_COVERAGE[1]:
+        problems.append(f"coverage {cov}")
+    if entry["bias_over_se"] is None or entry["bias_over_se"] >= TARGET_BIAS:
+        problems.append(f"bias {entry['bias_over_se']:.2f} SE" if entry["bias_over_se"] is not None else "no SE")
+    if entry.get("se_over_crb") is not None and entry["se_over_crb"] > TARGET_EFFICIENCY:
+        problems.append(f"SE {entry['se_over_crb']:.2f}x CRB")
     return problems
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="12 logs per robot (smoke run)")
-    parser.add_argument("--logs", type=int, default=None, help="logs per robot (default 100)")
-    parser.add_argument("--duration", type=float, default=30.0, help="s per simulated log")
-    parser.add_argument("--alternatives", action="store_true", help="also the savgol residuals and Gauss–Newton covariance")
+    parser.add_argument("--quick", action="store_true", help="12 logs per set, 10 s each (smoke run)")
+    parser.add_argument("--logs", type=int, default=None, help="logs per set (default 100)")
+    parser.add_argument("--duration", type=float, default=None, help="s per simulated log (default 30)")
+    parser.add_argument("--sets", default=None, help="comma-separated set names (default: all)")
+    parser.add_argument("--crb-logs", type=int, default=20, help="logs per set whose Cramér–Rao bound is computed")
+    parser.add_argument("--alternatives", action="store_true", help="also friction_speed = 'measured'")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_identification.json"))
     args = parser.parse_args(argv)
     n_logs = args.logs or (12 if args.quick else 100)
+    duration = args.duration or (10.0 if args.quick else 30.0)
+    crb_logs = min(args.crb_logs, n_logs, 4 if args.quick else args.crb_logs)
     started = time.perf_counter()
+    chosen = sets(duration)
+    if args.sets:
+        chosen = {k: v for k, v in chosen.items() if k in args.sets.split(",")}
     results = {
         "benchmark": "bench_identification",
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()]},
-        "settings": {"logs_per_robot": n_logs, "duration_s": args.duration, "robots": list(ROBOTS),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
+                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
+                    "load_average_1min": os.getloadavg()[0]},
+        "settings": {"logs_per_set": n_logs, "duration_s": duration, "cramer_rao_logs": crb_logs,
                      "targets": {"coverage_95": TARGET_COVERAGE, "bias_over_se_below": TARGET_BIAS,
                                  "se_over_crb_at_most": TARGET_EFFICIENCY}},
-        "configs": {},
+        "sets": {},
     }
     failures = []
     variants = [("default", {})]
     if args.alternatives:
-        variants += [("savgol", {"method": {"dynamic": "savgol"}}),
-                     ("gauss_newton_covariance", {"method": {"covariance": "gauss_newton"}})]
-    for robot in ROBOTS:
-        spec = load_spec(dict(tomllib.load(open(ROOT / "fitting" / f"{robot}.toml", "rb")), truth=None))
-        t0 = time.perf_counter()
-        crb = cramer_rao(robot, args.duration, spec)
-        print(f"{robot}: Cramér–Rao bound in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-        for label, overrides in variants:
+        variants.append(("measured_friction_speed", {"method": {"friction_speed": "measured"}}))
+    for index, (set_name, (sim, spec_name, overrides)) in enumerate(chosen.items()):
+        for label, extra in variants:
+            merged = copy.deepcopy(overrides)
+            for table, values in extra.items():
+                merged.setdefault(table, {}).update(values)
+            spec = fit_spec(spec_name, merged)
             t0 = time.perf_counter()
-            table, timing = run_config(robot, n_logs, args.duration, overrides, 1000, crb)
-            key = f"{robot}/{label}"
-            results["configs"][key] = {"parameters": table, "timing": timing}
-            print(f"{key}: {n_logs} logs in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-            print(f"  {'parameter':18s} {'cover95':>7s} {'bias/SE':>7s} {'sd/SE':>6s} {'SE/CRB':>6s} {'max rel err':>11s}", file=sys.stderr)
-            for pname, e in table.items():
+            out = run_set(set_name, sim, spec, n_logs, 1000 + 1000 * index, crb_logs if label == "default" else 0)
+            key = f"{set_name}/{label}"
+            results["sets"][key] = out
+            print(f"{key}: {n_logs} logs in {time.perf_counter() - t0:.1f} s"
+                  f"{'; not converged: ' + '; '.join(out['failures']) if out['failures'] else ''}", file=sys.stderr)
+            print(f"  {'parameter':18s} {'cover95':>7s} {'bias/SE':>7s} {'sd/SE':>6s} {'SE/CRB':>6s} {'bound':>5s}",
+                  file=sys.stderr)
+            for pname, e in out["parameters"].items():
                 bad = verdict(e, pname) if label == "default" else []
                 if bad:
                     failures.append(f"{key} {pname}: " + ", ".join(bad))
-                print(f"  {pname:18s} {e['coverage_95'] if e['coverage_95'] is not None else float('nan'):7.2f} "
-                      f"{e['bias_over_se'] or float('nan'):7.2f} {e['sd_over_se'] or float('nan'):6.2f} "
-                      f"{e.get('se_over_crb') or float('nan'):6.2f} {e['max_relative_error'] or float('nan'):11.2e}"
-                      f"{'  <- ' + ', '.join(bad) if bad else ''}", file=sys.stderr)
+
+                def f(v):
+                    return float("nan") if v is None else v
+                print(f"  {pname:18s} {f(e['coverage_95']):7.2f} {f(e['bias_over_se']):7.2f} {f(e['sd_over_se']):6.2f} "
+                      f"{f(e.get('se_over_crb')):6.2f} {e['at_bound']:5d}{'  <- ' + ', '.join(bad) if bad else ''}",
+                      file=sys.stderr)
+            failures.extend(f"{key}: not converged: {m}" for m in out["failures"])
     results["failures"] = failures
     results["total_s"] = time.perf_counter() - started
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2))
+    if args.out != "-":
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(results, indent=2))
     print(json.dumps({"failures": failures, "total_s": results["total_s"], "out": args.out}))
     return 0
 

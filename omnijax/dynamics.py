@@ -24,13 +24,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from omnijax._ops import columns_times, components, per_robot, rows_times
+from omnijax._ops import columns_times, components, inverse_3x3, per_robot, rows_times
+from omnijax._ops import tanh as _ops_tanh
 from omnijax.frames import rotate, rotate_components, world_to_body
 from omnijax.kinematics import wheel_jacobian
 from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry, wrench_matrix
 
 __all__ = [
     "smooth_sign",
+    "fast_tanh",
     "mass_matrix",
     "effective_mass_matrix",
     "force_distribution",
@@ -41,12 +43,36 @@ __all__ = [
     "twist_rate",
     "body_acceleration",
     "coriolis",
+    "coriolis_of_second_moment",
+    "rolling_resistance",
+    "friction_torque",
+    "torque_wrench",
 ]
 
 
 def smooth_sign(value, width) -> jax.Array:
     """tanh(value / width): sgn with a smooth, finite-gradient transition of half-width ``width``."""
     return jnp.tanh(value / width)
+
+
+def fast_tanh(x) -> jax.Array:
+    """tanh x, written for XLA:CPU's fused loops: the rational function XLA itself uses (within
+    4.4 ulp in float32, 6 in float64) as plain multiply–adds on XLA:CPU, ``jnp.tanh`` on other
+    backends (the one the computation is lowered for) and in other dtypes. Derivatives are
+    exact: d tanh x = 1 − tanh² x.
+
+    A kernel to reach for where it was measured faster, not a default: in the sweep kernel
+    (:mod:`omnijax.sweep.core`) it is 1.3–1.4× ``jnp.tanh``, while in :func:`wheel_torques` it
+    broke XLA's fusion, so :func:`smooth_sign` keeps ``jnp.tanh``. It is a function of its own
+    rather than an option of :func:`smooth_sign` because callers such as the sweep take the
+    smooth sign as ``tanh(ω · (1/ε))`` with the reciprocal computed once per robot: a multiply
+    per sample where ``smooth_sign`` divides.
+
+    >>> import jax.numpy as jnp
+    >>> print(f"{float(fast_tanh(jnp.float32(0.5))):.6f}")
+    0.462117
+    """
+    return _ops_tanh(x)
 
 
 def mass_matrix(robot: Robot) -> jax.Array:
@@ -65,7 +91,7 @@ def effective_mass_matrix(robot: Robot) -> jax.Array:
 def force_distribution(robot: Robot) -> jax.Array:
     """A_b⁺ (N, 3): the minimum-norm wheel forces [N] per unit body wrench [N, N, N·m]."""
     matrix = wrench_matrix(robot)
-    return jnp.linalg.solve(matrix @ matrix.T, matrix).T
+    return (inverse_3x3(matrix @ matrix.T) @ matrix).T  # by cofactors, as kinematics.twist_estimator
 
 
 def coriolis(twist) -> jax.Array:
@@ -76,6 +102,33 @@ def coriolis(twist) -> jax.Array:
     )
 
 
+def coriolis_of_second_moment(second) -> jax.Array:
+    """ω × ν (..., 3) averaged: the same term from a second moment S = E[ν νᵀ] (..., 3, 3) of the twist.
+
+    ω × ν = (−ω v_y, ω v_x, 0) is bilinear in ν, so any weighted average of it over time is
+    (−S₂₁, S₂₀, 0) of the same average of ν νᵀ (how the impulse form of identification
+    integrates it against a test function).
+    """
+    return jnp.stack([-second[..., 2, 1], second[..., 2, 0], jnp.zeros_like(second[..., 0, 0])], axis=-1)
+
+
+def rolling_resistance(robot: Robot, n_wheels: int) -> jax.Array:
+    """The rolling-resistance torque magnitude M g η_i / N (() or (N,)) N·m of each wheel (eq 2.12).
+
+    The normal force M g / N of a wheel (weight shared equally by the N wheels) times the lever η_i.
+    """
+    return robot.mass * STANDARD_GRAVITY * robot.rolling_friction / n_wheels
+
+
+def friction_torque(robot: Robot, sign, wheel_speeds) -> jax.Array:
+    """Resisting torque (..., N) N·m from a smooth sign (..., N) of each wheel's speed and the speeds (..., N).
+
+    (M g η_i / N) sign_i + b_i ω_i. Linear in ``sign`` and ``wheel_speeds``, so a time average of
+    the friction torque is this of the averages of tanh(ω/ε) and ω.
+    """
+    return rolling_resistance(robot, wheel_speeds.shape[-1]) * sign + robot.viscous_friction * wheel_speeds
+
+
 def wheel_friction(robot: Robot, wheel_speeds) -> jax.Array:
     """Resisting torque (..., N) N·m of each wheel at speeds (..., N) rad/s (eq 2.12, sign resolved).
 
@@ -83,9 +136,18 @@ def wheel_friction(robot: Robot, wheel_speeds) -> jax.Array:
     lever η_i) opposing the rotation through a smooth sign of width ε = ``robot.friction_width``,
     and viscous friction.
     """
-    n_wheels = wheel_speeds.shape[-1]
-    rolling = robot.mass * STANDARD_GRAVITY * robot.rolling_friction / n_wheels
-    return rolling * smooth_sign(wheel_speeds, robot.friction_width) + robot.viscous_friction * wheel_speeds
+    return friction_torque(robot, smooth_sign(wheel_speeds, robot.friction_width), wheel_speeds)
+
+
+def torque_wrench(robot: Robot, ground_torques) -> jax.Array:
+    """Body wrench (..., 3) [N, N, N·m] of torques (..., N) N·m that reach the ground: A_b diag(1/ρ) T.
+
+    Each wheel pushes along its roller-free direction with force T_i / ρ_i (eq 2.6 and 2.10
+    corrected); the null space of A_b (internal forces of N > 3 robots) gives no wrench.
+    """
+    _, effective_radius, _ = effective_geometry(robot)
+    effective_radius, matrix = per_robot(effective_radius, wrench_matrix(robot))
+    return columns_times(matrix, ground_torques / effective_radius)
 
 
 def wheel_wrench(robot: Robot, torques, wheel_speeds, wheel_accelerations) -> jax.Array:
@@ -99,12 +161,8 @@ def wheel_wrench(robot: Robot, torques, wheel_speeds, wheel_accelerations) -> ja
         wheel_speeds: (..., N) rad/s.
         wheel_accelerations: (..., N) rad/s².
     """
-    _, effective_radius, _ = effective_geometry(robot)
-    effective_radius, matrix = per_robot(effective_radius, wrench_matrix(robot))
-    ground = (
-        torques - wheel_friction(robot, wheel_speeds) - robot.wheel_inertia * wheel_accelerations
-    ) / effective_radius
-    return columns_times(matrix, ground)
+    return torque_wrench(
+        robot, torques - wheel_friction(robot, wheel_speeds) - robot.wheel_inertia * wheel_accelerations)
 
 
 def wheel_torques_body(robot: Robot, twist, twist_rate) -> jax.Array:
@@ -170,7 +228,7 @@ def twist_rate(robot: Robot, twist, torques) -> jax.Array:
     _, effective_radius, _ = effective_geometry(robot)
     effective_radius, jacobian, matrix, inverse_mass = per_robot(
         effective_radius, wheel_jacobian(robot), wrench_matrix(robot),
-        jnp.linalg.inv(effective_mass_matrix(robot)))
+        inverse_3x3(effective_mass_matrix(robot)))
     speeds = rows_times(jacobian, twist)
     ground = (torques - wheel_friction(robot, speeds)) / effective_radius
     wrench = columns_times(matrix, ground)

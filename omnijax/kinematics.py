@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from omnijax._ops import columns_times, per_robot, rows_times
+from omnijax._ops import inverse_3x3 as _inverse_3x3
 from omnijax.frames import rotate, rotate_components, se2_exp
 from omnijax.robot import Robot, effective_geometry, wrench_matrix
 
@@ -30,6 +31,8 @@ __all__ = [
     "odometry_increments",
     "odometry",
     "integrate_twist",
+    "prefix_sum",
+    "inverse_3x3",
 ]
 
 
@@ -62,7 +65,25 @@ def twist_estimator(robot: Robot) -> jax.Array:
     """K⁺ (3, N): the least-squares map from wheel speeds to the body twist (N > 3: over-determined)."""
     jacobian = wheel_jacobian(robot)
     gram = jnp.swapaxes(jacobian, -1, -2) @ jacobian
-    return jnp.linalg.solve(gram, jnp.swapaxes(jacobian, -1, -2))
+    # The 3×3 Gram matrix by cofactors: no LAPACK call, which would split a vmapped batch over
+    # XLA:CPU's shared thread pool (a deadlock with several host devices, identify/linalg.py).
+    return _inverse_3x3(gram) @ jnp.swapaxes(jacobian, -1, -2)
+
+
+def inverse_3x3(matrix) -> jax.Array:
+    """Inverse (3, 3) of one 3×3 matrix by cofactors: a few dozen fused flops, no LU call per robot.
+
+    Meant for the Gram matrices of wheel layouts, A Aᵀ (the minimum-norm forces A⁺ = Aᵀ(AAᵀ)⁻¹)
+    and KᵀK (the twist estimator K⁺ = (KᵀK)⁻¹Kᵀ): symmetric positive definite and well
+    conditioned for any valid robot (layouts of rank < 3 are rejected), where cofactors are as
+    accurate as a pivoted solve. Not a general inverse: no pivoting, no check of the determinant.
+    ``matrix`` is one (3, 3) matrix; ``jax.vmap`` it for batches.
+
+    >>> import jax.numpy as jnp
+    >>> print(inverse_3x3(jnp.diag(jnp.array([2.0, 4.0, 0.5]))).diagonal())
+    [0.5  0.25 2.  ]
+    """
+    return _inverse_3x3(matrix)
 
 
 def body_twist(robot: Robot, wheel_speeds) -> jax.Array:
@@ -75,6 +96,28 @@ def body_twist(robot: Robot, wheel_speeds) -> jax.Array:
     return columns_times(estimator, wheel_speeds)
 
 
+def _sequential_prefix_sum(values, axis: int):
+    moved = jnp.moveaxis(values, axis, 0)
+
+    def step(total, value):
+        total = total + value
+        return total, total
+
+    return jnp.moveaxis(jax.lax.scan(step, jnp.zeros(moved.shape[1:], moved.dtype), moved)[1], 0, axis)
+
+
+def prefix_sum(values, axis: int = -1) -> jax.Array:
+    """``jnp.cumsum(values, axis)``, as a sequential ``lax.scan`` on XLA:CPU.
+
+    XLA:CPU lowers a cumulative sum to a reduce-window that costs 0.4–0.9 s to compile and runs
+    5× slower on 6.5e4 samples than a scan, which compiles in 0.1 s (measured on this project's
+    2-core machine); on other backends (parallel hardware) the built-in cumulative sum.
+    """
+    values = jnp.asarray(values)
+    return jax.lax.platform_dependent(values, cpu=lambda v: _sequential_prefix_sum(v, axis),
+                                      default=lambda v: jnp.cumsum(v, axis=axis))
+
+
 def integrate_twist(pose0, increments) -> jax.Array:
     """Poses (..., T + 1, 3) from a start pose (..., 3) and body-frame increments (..., T, 3).
 
@@ -84,11 +127,11 @@ def integrate_twist(pose0, increments) -> jax.Array:
     pose0 = jnp.asarray(pose0)
     dphi = increments[..., 2]
     heading = pose0[..., None, 2] + jnp.concatenate(
-        [jnp.zeros_like(dphi[..., :1]), jnp.cumsum(dphi, axis=-1)], axis=-1
+        [jnp.zeros_like(dphi[..., :1]), prefix_sum(dphi, axis=-1)], axis=-1
     )
     step_world = rotate(heading[..., :-1], se2_exp(increments))
     position = pose0[..., None, :2] + jnp.concatenate(
-        [jnp.zeros_like(step_world[..., :1, :2]), jnp.cumsum(step_world[..., :2], axis=-2)], axis=-2
+        [jnp.zeros_like(step_world[..., :1, :2]), prefix_sum(step_world[..., :2], axis=-2)], axis=-2
     )
     return jnp.concatenate([position, heading[..., None]], axis=-1)
 

@@ -45,7 +45,7 @@ WORKER = textwrap.dedent("""
     out = {"process": process, "processes": jax.process_count(), "devices": len(jax.devices()),
            "local_devices": len(jax.local_devices()), "sweep_devices": swept.devices,
            "sweep": {k: v.tolist() for k, v in swept.metrics.items()},
-           "fleet_devices": info.devices, "batched": info.batched, "results": [r.to_dict() for r in results]}
+           "fleet_devices": info.devices, "groups": info.groups, "results": [r.to_dict() for r in results]}
     print(json.dumps(out))
 """)
 
@@ -113,7 +113,7 @@ def test_fleet_over_two_processes_equals_fit(outputs):
     spec = load_spec({"robot": ROBOT_GUESS})
     singles = [fit(log, spec).to_dict() for log in logs]
     for out in outputs:
-        assert out["batched"] == [0, 1, 2]  # 3 logs padded to 4 rows, 2 on each process' device
+        assert out["groups"] == [[0, 1, 2]]  # 3 logs padded to 4 rows, 2 on each process' device
         for many, single in zip(out["results"], singles, strict=True):
             assert many["converged"] and single["converged"]
             for a, b in zip(many["parameters"], single["parameters"], strict=True):

@@ -37,7 +37,8 @@ needs_sample = pytest.mark.skipif(
 
 # The SI unit of each parameter, from docs/model.md's conventions (written apart from the code).
 EXPECTED_UNITS = {"mass": "kg", "inertia": "kg·m²", "wheel_radius": "m", "rolling_friction": "m",
-                  "wheel_inertia": "kg·m²", "viscous_friction": "N·m·s/rad", "time_offset": "s"}
+                  "wheel_inertia": "kg·m²", "viscous_friction": "N·m·s/rad", "friction_width": "rad/s",
+                  "time_offset": "s"}
 # An estimate is "within tolerance of truth" inside 4 standard errors (a 4σ miss happens by
 # chance once in ~16 000 parameters, so a failure means a bias or an overconfident error)...
 TRUTH_SIGMAS = 4.0

@@ -1,6 +1,7 @@
-"""fit_many: each log's result equals the single fit's (equal and unequal lengths), a bad log is
-named before anything is fitted, and the log axis sharded over 4 CPU devices gives the
-single-device result (in a subprocess: the device count is fixed when JAX starts).
+"""fit_many: each log's result equals the single fit's (equal and unequal lengths: padded, not
+refitted), logs of another structure get their own batch, a bad log is named before anything is
+fitted, and the log axis sharded over 4 CPU devices gives the single-device result (in a
+subprocess: the device count is fixed when JAX starts).
 
 The oracle is ``fit(log, spec)``, run log by log: fit_many must reproduce its estimates,
 standard errors, covariance, diagnostics and validation. Logs: short simulated ones from
@@ -25,27 +26,28 @@ from omnijax.errors import InputError
 from omnijax.identify import fit, load_spec
 from omnijax.identify.fleet import FleetInfo, fit_many
 
-# The batch and the single fit run the same arithmetic but for the order of a few sums (the
-# normal equations and costs are summed on the device, in numpy by fit): on the same iteration
-# path the iterates agree to ~1e-13 relative, the estimates to < 1e-9 and a standard error (a
+# The batch runs the single fit's programs vmapped: the same arithmetic, but for the order of a
+# few reductions that XLA may reassociate for a batch and for padded rows (which add exact
+# zeros). Iterates agree to ~1e-13 relative, the estimates to < 1e-9, a standard error (a
 # derivative of them) to < 1e-7.
 VALUE_RTOL = 1e-8
 SE_RTOL = 1e-6
 # At the optimum a last step changes the cost by ~1e-13 of itself: whether it counts as a
-# decrease can go either way between the two summation orders, and one fit then stops one
-# iteration apart. Both are converged within the solver's own step test (1e-6 in θ, i.e.
-# relative for the log-parametrised values), so the estimates agree to that, the standard
-# errors to ~1e-4.
+# decrease can go either way between two summation orders, and one fit then stops one
+# iteration apart. Both are converged within the solver's own step test (1e-6 of each entry's
+# scale), so the estimates agree to that, the standard errors to ~1e-4.
 TIE_VALUE_RTOL = 2e-6
 TIE_SE_RTOL = 1e-4
-# The sharded batch runs each log's kernels unchanged on its own device: the same bits, up to
-# reassociated sums.
+# The sharded batch runs one log per device where the local batch ran three on one device: XLA
+# may vectorise the batched reductions differently, so sums are reassociated (agreement to
+# rounding in the estimates, 1e-9 in the standard errors, measured 6e-10).
 SHARDED_RTOL = 1e-10
+SHARDED_SE_RTOL = 1e-8
 SECONDS, SHORT_SECONDS = 8.0, 6.0
 SEEDS = (1, 2, 3)
-SIM_ROBOT = {"builder": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
+SIM_ROBOT = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
              "mass": 12.0, "inertia": 0.215, "rolling_friction": 1e-3, "wheel_inertia": 2e-4}
-ROBOT_GUESS = {"layout": "omni", "wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
+ROBOT_GUESS = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
                "inertia": 0.25, "rolling_friction": 0.002, "wheel_inertia": 1e-4}
 
 
@@ -85,10 +87,9 @@ def singles(logs, short_log, spec):
 
 @pytest.fixture(scope="module")
 def fleet(logs, spec):
-    # every residual evaluation the batch serves is checked against the single fit's own
-    info = FleetInfo(check_served=True)
+    info = FleetInfo()
     calls = []
-    results = fit_many(logs, spec, info=info, progress=lambda *args: calls.append(args), batched=True)
+    results = fit_many(logs, spec, info=info, progress=lambda *args: calls.append(args))
     return results, info, calls
 
 
@@ -111,13 +112,20 @@ def assert_same(batched, single):
         else:
             assert b.standard_error == pytest.approx(s.standard_error, rel=se_rtol), b.name
     assert batched.free_names == single.free_names
-    scale = np.max(np.abs(single.covariance))
+    assert batched.covariance.shape == single.covariance.shape
+    scale = np.max(np.abs(single.covariance), initial=0.0)
     np.testing.assert_allclose(batched.covariance, single.covariance, rtol=0, atol=se_rtol * scale)
     np.testing.assert_allclose(batched.correlation, single.correlation, rtol=0, atol=se_rtol)
     assert batched.covariance_method == single.covariance_method
     assert batched.cost == pytest.approx(single.cost, rel=value_rtol)
     bi, si = batched.identifiability, single.identifiability
-    assert (bi.rank, bi.n_free, bi.warnings, bi.unidentified) == (si.rank, si.n_free, si.warnings, si.unidentified)
+    assert (bi.rank, bi.n_free, bi.warnings, bi.dependencies) == (si.rank, si.n_free, si.warnings, si.dependencies)
+    assert len(bi.unidentified) == len(si.unidentified)
+    for b, s in zip(bi.unidentified, si.unidentified):  # eigen-directions: to the rounding of their algebra
+        assert b["direction"].keys() == s["direction"].keys()
+        assert b["eigenvalue"] == pytest.approx(s["eigenvalue"], rel=se_rtol, abs=1e-12)
+        for name, weight in s["direction"].items():
+            assert b["direction"][name] == pytest.approx(weight, rel=se_rtol, abs=1e-9), name
     assert bi.condition_number == pytest.approx(si.condition_number, rel=se_rtol)
     for b, s in zip(batched.residuals, single.residuals, strict=True):
         assert (b.name, b.unit, b.count, b.noise_assumed) == (s.name, s.unit, s.count, s.noise_assumed)
@@ -143,36 +151,35 @@ def assert_same(batched, single):
 def test_fit_many_equals_the_single_fits(fleet, singles):
     results, info, calls = fleet
     assert len(results) == len(SEEDS)
-    # every log went through the batch, and the batch served every residual evaluation
-    assert info.batched == [0, 1, 2] and info.single == [] and info.unserved == 0
-    assert info.checked >= 10 * len(SEEDS)  # it ran: noise estimates, warm starts, scores, statistics
+    assert info.groups == [[0, 1, 2]]  # one compiled batch
     for batched, single in zip(results, singles[0]):
         assert single.converged
         assert_same(batched, single)
-    # progress as fit reports it: (stage, step, total, cost) from the host, every solver stage
-    stages = {c[0].split(" (")[0] for c in calls}
+    # progress as fit reports it: (stage, step, total, cost) from the host, every stage
+    stages = {c[0] for c in calls}
     assert {"kinematic", "dynamic", "joint", "validation", "covariance"} <= stages, stages
     assert all(isinstance(c[1], int) and (c[3] is None or np.isfinite(c[3])) for c in calls)
 
 
-def test_a_log_without_pose_is_fitted_alone_in_order(logs, spec, fleet):
-    # No pose track: the single fit's scale-ambiguity branch, which the batch leaves to fit().
+def test_a_log_without_pose_gets_a_batch_of_its_own(logs, spec, fleet):
+    # No pose track: another structure (no kinematic stream), so another compiled batch.
     no_pose = dataclasses.replace(logs[0], pose=None)
     info = FleetInfo()
-    results = fit_many([logs[0], no_pose, logs[1], logs[2]], spec, info=info, batched=True)
-    assert info.batched == [0, 2, 3] and info.single == [1] and "pose" in info.reasons[1]
+    results = fit_many([logs[0], no_pose, logs[1], logs[2]], spec, info=info)
+    assert info.groups == [[0, 2, 3], [1]]
     alone = results[1]
     assert not alone.parameter("mass").identifiable
     assert any("r–M–J" in w for w in alone.identifiability.warnings)
+    assert_same(alone, fit(no_pose, spec))
     for batched, previous in zip([results[0], results[2], results[3]], fleet[0]):
         assert_same(batched, previous)  # the same batch of three as the fixture's, in order
 
 
 def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec):
-    # the short log in the middle: padded to the others' windows and blocks, masked
+    # the short log in the middle: padded to the others' rows and chunks, masked
     info = FleetInfo()
-    results = fit_many([logs[0], short_log, logs[2]], [spec, spec, spec], info=info, batched=True)
-    assert info.batched == [0, 1, 2] and info.unserved == 0
+    results = fit_many([logs[0], short_log, logs[2]], [spec, spec, spec], info=info)
+    assert info.groups == [[0, 1, 2]]
     for batched, single in zip(results, [singles[0][0], singles[1], singles[0][2]]):
         assert_same(batched, single)
     # the short log really is shorter (its statistics count fewer residuals than the others')
@@ -180,14 +187,11 @@ def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec)
 
 
 def test_huber_loss_priors_and_bounds_follow_the_single_fit(logs):
-    # Huber's IRLS weights and cost on the device, a prior's rows and a bound on the host: the
-    # same parameter layout and shapes as the fixture's, so nothing compiles again.
+    # Huber's loss and the bounds are data of the problem; a prior adds a stream (another batch).
     spec = load_spec({"robot": ROBOT_GUESS, "method": {"loss": "huber", "huber_threshold": 1.5},
                       "parameters": {"mass": {"prior_mean": 12.0, "prior_sd": 0.5},
                                      "inertia": {"lower": 0.1, "upper": 0.3}}})
-    info = FleetInfo()
-    results = fit_many(logs, spec, info=info, batched=True)
-    assert info.batched == [0, 1, 2] and info.unserved == 0
+    results = fit_many(logs, spec)
     for batched, log in zip(results, logs):
         assert_same(batched, fit(log, spec))
 
@@ -199,37 +203,13 @@ def test_a_bad_log_is_named_before_anything_is_fitted(logs, spec):
         j, position=j.position[:, :2], velocity=j.velocity[:, :2], effort=j.effort[:, :2], names=j.names[:2]))
     info = FleetInfo()
     with pytest.raises(InputError, match=r"logs\[1\] \(robot7.mcap\).*2 wheels.*has 3") as error:
-        fit_many([logs[0], two, logs[1]], spec, info=info, batched=True)
+        fit_many([logs[0], two, logs[1]], spec, info=info)
     assert "\n" not in str(error.value)
-    assert info.rounds == 0  # raised while preparing: no evaluation ran
+    assert info.groups == []  # raised while preparing: nothing was fitted
     with pytest.raises(InputError, match=r"spec_or_specs: expected one FitSpec or 2 .* got 3"):
         fit_many(logs[:2], [spec] * 3)
     with pytest.raises(InputError, match=r"logs: expected at least one log"):
         fit_many([], spec)
-
-
-def test_one_cpu_device_fits_one_by_one_by_default(logs, singles, spec):
-    # A batch on one CPU device is slower than the loop (benchmarks/bench_fleet.py): the default
-    # there is fit()'s own code per log, after every log has been checked.
-    import jax
-
-    assert len(jax.devices()) == 1 and jax.devices()[0].platform == "cpu"
-    info = FleetInfo()
-    results = fit_many(logs, spec, info=info)
-    assert info.single == [0, 1, 2] and info.batched == [] and info.rounds == 0
-    assert all("one by one" in info.reasons[i] for i in range(3))
-    for mine, single in zip(results, singles[0]):
-        np.testing.assert_array_equal([p.value for p in mine.parameters], [p.value for p in single.parameters])
-        np.testing.assert_array_equal(mine.covariance, single.covariance)
-    j = logs[2].joints
-    two = dataclasses.replace(logs[2], source="robot7.mcap", joints=dataclasses.replace(
-        j, position=j.position[:, :2], velocity=j.velocity[:, :2], effort=j.effort[:, :2], names=j.names[:2]))
-    info = FleetInfo()
-    with pytest.raises(InputError, match=r"logs\[1\] \(robot7.mcap\).*2 wheels"):
-        fit_many([logs[0], two], spec, info=info, batched=False)
-    assert info.single == []  # refused before the first log was fitted
-    with pytest.raises(InputError, match=r"batched: expected True, False or None, got 'yes'"):
-        fit_many(logs, spec, batched="yes")
 
 
 SHARDED = textwrap.dedent("""
@@ -242,8 +222,8 @@ SHARDED = textwrap.dedent("""
     assert len(jax.devices()) == 4, jax.devices()
     logs = [log for log, _ in synthetic.make_logs(sim_spec(SECONDS), SEEDS)]
     info = FleetInfo()
-    results = fit_many(logs, load_spec({"robot": ROBOT_GUESS}), info=info, batched=True)
-    json.dump({"devices": info.devices, "batched": info.batched,
+    results = fit_many(logs, load_spec({"robot": ROBOT_GUESS}), info=info)
+    json.dump({"devices": info.devices, "groups": info.groups,
                "results": [r.to_dict() for r in results]}, sys.stdout)
 """)
 
@@ -265,14 +245,14 @@ def test_sharded_over_four_devices_equals_one_device(fleet, sharded_run):
     stdout, stderr = sharded_run.communicate(timeout=300)
     assert sharded_run.returncode == 0, stderr[-3000:]
     out = json.loads(stdout)
-    assert out["devices"] == 4 and out["batched"] == [0, 1, 2]  # 3 logs padded to 4, one a device
+    assert out["devices"] == 4 and out["groups"] == [[0, 1, 2]]  # 3 logs padded to 4, one a device
     for sharded, local in zip(out["results"], fleet[0], strict=True):
         local = local.to_dict()
         for a, b in zip(sharded["parameters"], local["parameters"], strict=True):
             assert a["name"] == b["name"]
             assert a["value"] == pytest.approx(b["value"], rel=SHARDED_RTOL), a["name"]
             if b["standard_error"] is not None:
-                assert a["standard_error"] == pytest.approx(b["standard_error"], rel=SHARDED_RTOL), a["name"]
+                assert a["standard_error"] == pytest.approx(b["standard_error"], rel=SHARDED_SE_RTOL), a["name"]
         scale = np.max(np.abs(local["covariance"]))
-        np.testing.assert_allclose(sharded["covariance"], local["covariance"], rtol=0, atol=SHARDED_RTOL * scale)
+        np.testing.assert_allclose(sharded["covariance"], local["covariance"], rtol=0, atol=SHARDED_SE_RTOL * scale)
         assert (sharded["iterations"], sharded["converged"]) == (local["iterations"], local["converged"])

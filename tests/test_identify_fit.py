@@ -14,13 +14,14 @@ import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from omnijax import synthetic
 from omnijax.identify import fit, load_spec
-from omnijax.identify import residuals as residual_module
-from omnijax.identify.fitting import Problem
+from omnijax.identify import fitting, objective
+from omnijax.identify.problem import build_problem
 from omnijax.logs import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,9 +32,9 @@ Z_LIMIT = 3.5
 # Relative error limits of issue 4 (1 % for M, J, r_i; 5 % for η), doubled for a 15 s log.
 RELATIVE = {"mass": 0.02, "inertia": 0.02, "wheel_radius": 0.02, "rolling_friction": 0.10}
 SIM_SECONDS = 10.0
-ROBOT_GUESS = {"layout": "omni", "wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
+ROBOT_GUESS = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
                "inertia": 0.25, "rolling_friction": 0.002, "wheel_inertia": 1e-4}
-SIM_ROBOT = {"builder": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
+SIM_ROBOT = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
              "mass": 12.0, "inertia": 0.215, "rolling_friction": 1e-3, "wheel_inertia": 2e-4}
 
 
@@ -120,12 +121,12 @@ def test_covariance_sanity(short):
 
 def test_frozen_parameters_stay_fixed_and_no_recompilation(short):
     log, spec, _, _ = short
-    before = residual_module.residuals_and_jacobian._cache_size()
+    before = fitting.stage_program._cache_size()
     frozen = dataclasses.replace(spec, parameters=dict(spec.parameters, mass=dataclasses.replace(
         spec.parameters["mass"], free=False)))
     result = fit(log, frozen)
-    # Same log shape and parameter layout: the compiled residual function is reused.
-    assert residual_module.residuals_and_jacobian._cache_size() == before
+    # Same log shape and parameter layout: the compiled stages are reused (the free mask is data).
+    assert fitting.stage_program._cache_size() == before
     mass = result.parameter("mass")
     assert not mass.free and mass.standard_error is None
     assert mass.value == mass.initial == float(spec.robot.mass)
@@ -139,14 +140,14 @@ def _sim_log(seed, **drive):
 
 def test_pure_translation_leaves_inertia_unidentified():
     log, truth = _sim_log(7, amplitude_rad=0.0)
-    # Without rotation J_w and M act alike on translation (DESIGN.md: J_w shows through ω × v), so
-    # hold J_w at a known value here: the test is about J.
+    # Without rotation J_w and M act alike on translation (docs/model.md: J_w shows through
+    # ω × v), so hold J_w at a known value here: the test is about J.
     spec = load_spec({"robot": dict(ROBOT_GUESS, wheel_inertia=2e-4),
                       "parameters": {"wheel_inertia": {"free": False}}})
     result = fit(log, spec)
     inertia = result.parameter("inertia")
     assert inertia.free and not inertia.identifiable and inertia.standard_error is None
-    assert inertia.value == inertia.initial  # not estimated: held at the guess
+    assert result.converged, result.message
     assert any(w.startswith("inertia:") and "rotation" in w for w in result.identifiability.warnings)
     assert any("inertia" in d["direction"] for d in result.identifiability.unidentified)
     assert "inertia" not in result.free_names
@@ -189,24 +190,31 @@ def test_jacobian_matches_finite_differences():
     log, _ = _sim_log(10)
     spec = load_spec({"robot": ROBOT_GUESS})
     with jax.enable_x64(True):
-        problem = Problem(log, spec, 0.004)
-        theta = problem.theta0 + 0.01 * np.random.default_rng(1).standard_normal(len(problem.theta0))
-        kin, dyn, jk, jd = problem.raw(theta)
+        problem = build_problem(log, spec).problem
+        x = jnp.asarray(problem.x0 + 0.01 * np.random.default_rng(1).standard_normal(len(problem.x0)))
+        use = {name: jnp.asarray(True) for name in problem.config.streams}
+        _, _, g, terms = jax.jit(objective.linearize)(problem, x, use)
         step = 1e-6  # in log units (relative) and s: central differences err O(step²) ≈ 1e-12
-        # The cubic resampling is C¹ in the offset: its second derivative jumps at sample times,
-        # where a central difference errs by O(step · jump); allow 1e-4 of the column's scale.
-        for i in range(len(theta)):
-            e = np.zeros_like(theta)
-            e[i] = step
-            kp, dp, _, _ = problem.raw(theta + e)
-            km, dm, _, _ = problem.raw(theta - e)
-            np.testing.assert_allclose(jk[..., i], (kp - km) / (2 * step), rtol=1e-5, atol=1e-4 * np.abs(jk[..., i]).max())
-            np.testing.assert_allclose(jd[..., i], (dp - dm) / (2 * step), rtol=1e-5, atol=1e-9 * np.abs(jd[..., i]).max())
-        # The numpy interface returns the same whitened residuals the solver uses.
-        r, j = problem.evaluate(theta)
-        problem.fixed_theta = theta.copy()
-        np.testing.assert_array_equal(problem.residuals_numpy(theta[problem.free]), r)
-        np.testing.assert_array_equal(problem.jacobian_numpy(theta[problem.free]), j[:, problem.free])
+        whitened = jax.jit(lambda x: {n: objective.whitened(problem, n, x) for n in problem.config.streams})
+        cost = jax.jit(lambda x: objective.cost(problem, x, use))
+        r0 = whitened(x)
+        for i in range(len(x)):
+            e = jnp.zeros_like(x).at[i].set(step)
+            plus, minus = whitened(x + e), whitened(x - e)
+            fd_gradient = (cost(x + e) - cost(x - e)) / (2 * step)
+            # The gradient Jᵀr: relative to its own scale (the cost is ~1e3-1e4, FD error ~1e-12 of that).
+            assert float(g[i]) == pytest.approx(float(fd_gradient), rel=1e-5, abs=1e-7 * float(jnp.max(jnp.abs(g)))), i
+            for name in problem.config.streams:
+                derivative = (plus[name] - minus[name]) / (2 * step)
+                # Score rows: Σ_d J r per chunk; check the full per-row Jacobian through one chunk sum.
+                scores = jax.ops.segment_sum(jnp.sum(derivative * r0[name], axis=-1),
+                                             problem.streams[name]["chunk"],
+                                             num_segments=problem.streams[name]["chunks"].shape[0])
+                # The cubic resampling is C¹ in the offset: its second derivative jumps at sample
+                # times, where a central difference errs by O(step · jump); allow 1e-4 of the scale.
+                scale = float(jnp.max(jnp.abs(scores))) + 1e-300
+                np.testing.assert_allclose(terms[name]["scores"][:, i], scores, rtol=1e-5, atol=1e-4 * scale,
+                                           err_msg=f"{name} {i}")
 
 
 def test_a_log_with_another_wheel_count_is_an_input_error(short):

@@ -29,6 +29,7 @@ class ParameterEstimate:
     identifiable: bool
     unit: str
     truth: float | None = None
+    bound: str | None = None  # "lower" or "upper": the estimate sits on that bound of the spec or of its sign
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +48,7 @@ class StreamResidual:
     noise_estimate: float
     noise_assumed: float | None
     lag1_autocorrelation: float
+    lag1_per_axis: tuple[float, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +57,9 @@ class Identifiability:
 
     ``unidentified`` lists directions the data do not pin down, each
     {"eigenvalue": float, "direction": {name: weight}}; ``warnings`` says it in plain words.
+    ``dependencies`` lists, for each fixed parameter with a stated uncertainty, how far it moves
+    the estimates: {"fixed": name, "uncertainty": value, "shifts": {estimate: shift in its
+    standard errors (before widening)}}.
     """
 
     rank: int
@@ -62,6 +67,7 @@ class Identifiability:
     condition_number: float
     unidentified: tuple[dict, ...]
     warnings: tuple[str, ...]
+    dependencies: tuple[dict, ...] = ()
 
 
 def _jsonable(value):

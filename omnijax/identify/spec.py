@@ -1,6 +1,8 @@
 """Fit specs: a TOML file (read with ``tomllib``) or a dict, checked key by key into a :class:`FitSpec`.
 
-Every key is explained in ``fitting/README.md``. Unknown keys and bad values raise
+Every key is explained in ``fitting/README.md``; the ``[robot]`` table is the one robot table of
+every spec, checked and built by :func:`omnijax.robot_table.robot_from_table` (a fit spec gets
+no defaults: it states ``wheel_radius``, ``mass`` and its layout's geometry). Unknown keys and bad values raise
 :class:`omnijax.errors.SpecError` naming the file, the table and the key, what was expected
 and what was found.
 """
@@ -18,24 +20,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax.errors import SpecError
-from omnijax.robot import DEFAULT_FRICTION_WIDTH, Robot, mecanum, omni
+from omnijax.identify.parameters import TABLE
+from omnijax.robot import Robot
+from omnijax.robot_table import robot_from_table
 
 __all__ = ["FitSpec", "ParameterSpec", "NoiseSpec", "MethodSpec", "TorqueSpec", "load_spec", "PARAMETERS"]
 
-# name -> (unit, per-wheel by default, free by default)
+# name -> (unit, per-wheel by default, free by default): the parameter table's (omnijax.identify.parameters)
 PARAMETERS: dict[str, tuple[str, bool, bool]] = {
-    "mass": ("kg", False, True),
-    "inertia": ("kg·m²", False, True),
-    "wheel_radius": ("m", True, True),
-    "rolling_friction": ("m", False, True),
-    "wheel_inertia": ("kg·m²", False, True),
-    "viscous_friction": ("N·m·s/rad", False, False),
-    "time_offset": ("s", False, True),
-}
-_CAN_BE_PER_WHEEL = ("wheel_radius", "rolling_friction", "wheel_inertia", "viscous_friction")
+    name: (p.unit, p.per_wheel_default, p.free_default) for name, p in TABLE.items()}
+_CAN_BE_PER_WHEEL = tuple(name for name, p in TABLE.items() if p.can_be_per_wheel)
 DYNAMIC_METHODS = ("impulse", "savgol")
 COVARIANCE_METHODS = ("sandwich", "bootstrap", "gauss_newton")
 LOSSES = ("squared", "huber")
+FRICTION_SPEEDS = ("angles", "measured")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +47,9 @@ class ParameterSpec:
         lower, upper: bounds in the parameter's unit (None: none beyond positivity).
         prior_mean, prior_sd: a Gaussian prior in the parameter's unit (None: none).
         initial: the initial value of ``time_offset`` in s (the others come from [robot]).
+        uncertainty: for a fixed parameter, the standard deviation of its stated value (in its
+            unit): the estimates that depend on it get their standard errors widened by it,
+            and the report names them (None: taken as exact).
     """
 
     name: str
@@ -59,6 +60,7 @@ class ParameterSpec:
     prior_mean: float | None = None
     prior_sd: float | None = None
     initial: float = 0.0
+    uncertainty: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,6 +110,8 @@ class MethodSpec:
     offset_search: float = 0.25
     identifiable_threshold: float = 0.5
     seed: int = 0
+    friction_speed: str = "angles"
+    friction_baseline: float = 0.04
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,99 +202,13 @@ def _check_keys(where, table, got: Mapping, allowed):
             )
 
 
-_ROBOT_KEYS = {
-    "layout", "wheels", "wheel_distance", "angle_offset", "half_length", "half_width",
-    "wheel_position", "wheel_angle", "roller_angle", "wheel_radius", "mass", "inertia",
-    "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width",
-}
+def _robot(where, table: dict, notes: list | None) -> Robot:
+    """The initial robot of a [robot] table, float64 (the keys are those of omnijax.robot_table)."""
+    with jax.enable_x64(True):  # the initial robot in float64, as the fit uses it
+        return robot_from_table(table, prefix=f"fit spec {where.source}: [robot] ", dtype=jnp.float64, notes=notes)
 
 
-def _robot(where, table: dict) -> Robot:
-    _check_keys(where, "robot", table, _ROBOT_KEYS)
-    layout = _choice(where, "robot", "layout", table.get("layout", "omni"), ("omni", "mecanum", "custom"))
-    for key in ("wheel_radius", "mass"):
-        if key not in table:
-            raise where.error("robot", key, "a value (it is required)", None)
-    common = {}
-    if layout == "omni":
-        if "wheels" not in table or "wheel_distance" not in table:
-            raise where.error("robot", "wheels" if "wheels" not in table else "wheel_distance",
-                              "a value (required for layout 'omni')", None)
-        n = _number(where, "robot", "wheels", table["wheels"], integer=True, low=3)
-    elif layout == "mecanum":
-        n = 4
-    else:
-        angles = table.get("wheel_angle")
-        if not isinstance(angles, list) or len(angles) < 3:
-            raise where.error("robot", "wheel_angle", "a list of >= 3 angles in rad (layout 'custom')", angles)
-        n = len(angles)
-    kw = dict(
-        wheel_radius=_numbers(where, "robot", "wheel_radius", table["wheel_radius"], n, positive=True),
-        mass=_number(where, "robot", "mass", table["mass"], positive=True),
-        rolling_friction=_numbers(where, "robot", "rolling_friction", table.get("rolling_friction", 0.0), n, nonnegative=True),
-        wheel_inertia=_numbers(where, "robot", "wheel_inertia", table.get("wheel_inertia", 0.0), n, nonnegative=True),
-        viscous_friction=_numbers(where, "robot", "viscous_friction", table.get("viscous_friction", 0.0), n, nonnegative=True),
-        friction_width=_number(where, "robot", "friction_width", table.get("friction_width", DEFAULT_FRICTION_WIDTH), positive=True),
-        dtype=np.float64,
-    )
-    if "inertia" in table:
-        kw["inertia"] = _number(where, "robot", "inertia", table["inertia"], positive=True)
-    try:
-        with jax.enable_x64(True):  # the initial robot in float64, as the fit uses it
-            return _build(where, table, layout, n, kw)
-    except ValueError as error:
-        if isinstance(error, SpecError):
-            raise
-        raise SpecError(f"fit spec {where.source}: [robot]: {error}") from None
-
-
-def _build(where, table, layout, n, kw) -> Robot:
-    """The initial robot of a [robot] table (float64 leaves; host-checked by omnijax.robot)."""
-    if layout == "omni":
-        return omni(
-            n, wheel_distance=_number(where, "robot", "wheel_distance", table["wheel_distance"], positive=True),
-            angle_offset=_number(where, "robot", "angle_offset", table.get("angle_offset", 0.0)), **kw,
-        )
-    if layout == "mecanum":
-        for key in ("half_length", "half_width"):
-            if key not in table:
-                raise where.error("robot", key, "a value (required for layout 'mecanum')", None)
-        return mecanum(
-            _number(where, "robot", "half_length", table["half_length"], positive=True),
-            _number(where, "robot", "half_width", table["half_width"], positive=True), **kw,
-        )
-    position = table.get("wheel_position")
-    if (not isinstance(position, list) or len(position) != n
-            or not all(isinstance(p, list) and len(p) == 2 for p in position)):
-        raise where.error("robot", "wheel_position", f"a list of {n} [x, y] pairs in m", position)
-    for i, p in enumerate(position):
-        _numbers(where, "robot", f"wheel_position[{i}]", p, 2)
-    angles = [_number(where, "robot", f"wheel_angle[{i}]", a) for i, a in enumerate(table["wheel_angle"])]
-    roller = _numbers(where, "robot", "roller_angle", table.get("roller_angle", 0.0), n)
-    inertia = kw.get("inertia")
-    if inertia is None:  # eq 2.2 with R = the farthest wheel
-        inertia = 0.5 * kw["mass"] * float(np.max(np.hypot(*np.asarray(position, float).T))) ** 2
-
-    def wheel(value):
-        return jnp.broadcast_to(jnp.asarray(value, jnp.float64), (n,))
-
-    return Robot(
-        wheel_position=jnp.asarray(position, jnp.float64),
-        wheel_angle=jnp.asarray(angles, jnp.float64),
-        wheel_radius=wheel(kw["wheel_radius"]),
-        roller_angle=wheel(roller),
-        mass=jnp.asarray(kw["mass"], jnp.float64),
-        inertia=jnp.asarray(inertia, jnp.float64),
-        rolling_friction=wheel(kw["rolling_friction"]) if isinstance(kw["rolling_friction"], list)
-        else jnp.asarray(kw["rolling_friction"], jnp.float64),
-        wheel_inertia=wheel(kw["wheel_inertia"]),
-        viscous_friction=wheel(kw["viscous_friction"]) if isinstance(kw["viscous_friction"], list)
-        else jnp.asarray(kw["viscous_friction"], jnp.float64),
-        friction_width=jnp.asarray(kw["friction_width"], jnp.float64),
-    )
-
-
-_PARAMETER_KEYS = {"free", "per_wheel", "lower", "upper", "prior_mean", "prior_sd", "initial"}
+_PARAMETER_KEYS = {"free", "per_wheel", "lower", "upper", "prior_mean", "prior_sd", "initial", "uncertainty"}
 
 
 def _parameters(where, table: dict) -> dict:
@@ -314,8 +232,12 @@ def _parameters(where, table: dict) -> dict:
             if key in sub:
                 vals[key] = _number(where, t, key, sub[key], positive=not signed and key != "lower",
                                     nonnegative=not signed and key == "lower")
-        if "prior_sd" in sub:
-            vals["prior_sd"] = _number(where, t, "prior_sd", sub["prior_sd"], positive=True)
+        for key in ("prior_sd", "uncertainty"):
+            if key in sub:
+                vals[key] = _number(where, t, key, sub[key], positive=True)
+        if "uncertainty" in vals and free:
+            raise where.error(t, "uncertainty", "no 'uncertainty' for a free parameter (give a prior: "
+                              "prior_mean and prior_sd)", vals["uncertainty"])
         if ("prior_mean" in vals) != ("prior_sd" in vals):
             missing = "prior_sd" if "prior_mean" in vals else "prior_mean"
             raise where.error(t, missing, "a value (prior_mean and prior_sd go together)", None)
@@ -365,6 +287,8 @@ def _method(where, table: dict) -> MethodSpec:
         kw["loss"] = _choice(where, t, "loss", table["loss"], LOSSES)
     if "covariance" in table:
         kw["covariance"] = _choice(where, t, "covariance", table["covariance"], COVARIANCE_METHODS)
+    if "friction_speed" in table:
+        kw["friction_speed"] = _choice(where, t, "friction_speed", table["friction_speed"], FRICTION_SPEEDS)
     if "kinematic_window" in table:
         value = float(_number(where, t, "kinematic_window", table["kinematic_window"], nonnegative=True))
         if 0 < value < 0.02:
@@ -372,7 +296,7 @@ def _method(where, table: dict) -> MethodSpec:
         kw["kinematic_window"] = value
     for key, low, high in (("covariance_block", 0.05, 600.0), ("dynamic_window", 0.02, 60.0),
                            ("huber_threshold", 0.5, 100.0), ("offset_search", 0.0, 5.0),
-                           ("identifiable_threshold", 1e-6, 10.0)):
+                           ("identifiable_threshold", 1e-6, 10.0), ("friction_baseline", 0.0, 1.0)):
         if key in table:
             kw[key] = float(_number(where, t, key, table[key], low=low, high=high))
     if "tolerance" in table:
@@ -392,12 +316,14 @@ def _method(where, table: dict) -> MethodSpec:
 _TOP_KEYS = {"description", "truth", "robot", "parameters", "log", "torque", "noise", "method"}
 
 
-def load_spec(path_or_dict) -> FitSpec:
+def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
     """Read and check a fit spec.
 
     Arguments:
         path_or_dict: a path to a TOML file, or a dict with the same tables (paths in it,
             like ``truth``, are taken relative to the current folder).
+        notes: a list that gets a sentence for each deprecated key of [robot] (``wheels``:
+            write ``n_wheels``); None: a FutureWarning instead.
 
     Returns:
         a :class:`FitSpec`.
@@ -425,7 +351,7 @@ def load_spec(path_or_dict) -> FitSpec:
             raise SpecError(f"fit spec {source}: {key}: unknown key (expected one of {', '.join(sorted(_TOP_KEYS))})")
     if "robot" not in raw:
         raise where.error("", "[robot]", "a table (it is required)", None)
-    robot = _robot(where, _table(where, "", "robot", raw["robot"]))
+    robot = _robot(where, _table(where, "", "robot", raw["robot"]), notes)
     parameters = _parameters(where, _table(where, "", "parameters", raw.get("parameters", {})))
     mapping = dict(_table(where, "", "log", raw.get("log", {})))
     torque = _torque(where, _table(where, "", "torque", raw.get("torque", {})), robot.n_wheels)

@@ -1,113 +1,183 @@
-"""Uncertainty and identifiability at the optimum: sandwich (Newey–West HAC) or Gauss–Newton
-covariance, a block bootstrap of the scores, and the information matrix's unexcited directions.
+"""Uncertainty at the optimum, in the graph: sandwich (Newey–West), bootstrap or Gauss–Newton
+covariance, and the information matrix's unexcited directions.
 
 With whitened residuals r (each stream divided by its estimated noise) and Jacobian J, the
-Gauss–Newton information is H = JᵀJ. It is the covariance's inverse only when the residuals are
-independent; filtered signals, overlapping windows and model error correlate them in time, and
-then (measured in DESIGN.md) s²H⁻¹ is far too optimistic. The sandwich H⁻¹ S H⁻¹ uses the
-scores s_k = J_kᵀ r_k of each block or window k, in time order, with the Newey–West estimate
-S = Γ₀ + Σ_{l=1}^{L} (1 − l/(L+1)) (Γ_l + Γ_lᵀ), Γ_l = Σ_k s_k s_{k+l}ᵀ, per stream.
+Gauss–Newton information is H = JᵀJ. It is the covariance's inverse only when the residuals
+are independent; filtered signals, overlapping windows and model error correlate them in time,
+and then s²H⁻¹ is far too optimistic (on a mecanum robot by 25 %, measured). The sandwich
+H⁻¹ S H⁻¹ uses the scores s_k = J_kᵀ r_k of each chunk k of a stream (rows summed together:
+a few seconds of pose samples, or one dynamic window), in time order, with the Newey–West
+estimate S = Γ₀ + Σ_{l=1}^{L} w_l (Γ_l + Γ_lᵀ), Γ_l = Σ_k s_k s_{k+l}ᵀ, per stream (w_l = 1 up to
+the lag at which a stream's rows are known to overlap, then Bartlett's taper). Each chunk's
+score is taken as if the chunk had been left out of the fit, (I − A_k H⁻¹)⁻¹ s_k with A_k its
+information (the cluster jackknife, CR3): at the optimum the scores sum to zero, and their
+spread understates the noise by the share of the information each chunk carries.
+
+Everything works on the full θ (P entries) with a free mask: fixed entries get no covariance.
 """
 
 from __future__ import annotations
 
-import math
+import jax
+import jax.numpy as jnp
 
-import numpy as np
+from omnijax.identify import linalg
+from omnijax.identify.streams import REGISTRY
 
-__all__ = ["newey_west", "auto_lag", "sandwich", "block_bootstrap", "unexcited_directions"]
-
-
-def auto_lag(n: int) -> int:
-    """Newey–West's bandwidth rule ⌊4 (n/100)^(2/9)⌋ for n scores (at least 1)."""
-    return max(1, int(math.floor(4.0 * (max(n, 1) / 100.0) ** (2.0 / 9.0))))
+__all__ = ["masked_inverse", "newey_west", "covariance", "identifiability"]
 
 
-def newey_west(scores: np.ndarray, lag: int, flat: int = 0) -> np.ndarray:
-    """S (P, P) from time-ordered scores (K, P): Γ₀ + Σ_l w_l (Γ_l + Γ_lᵀ).
 
-    Weights w_l = 1 up to lag ``flat`` (the lags at which the residual windows are known to
-    overlap: their correlation, positive or negative, is all counted), then Bartlett's
-    1 − (l − flat)/(lag − flat + 1) up to ``lag``. A Bartlett taper over lags whose correlation
-    is negative (derivative filters of a noisy signal) overstates S. The result is projected
-    onto the positive semi-definite matrices.
+def masked_inverse(h, free):
+    """H⁻¹ (P, P) on the free entries (Jacobi-scaled pseudo-inverse), zeros elsewhere."""
+    both = free[:, None] & free[None, :]
+    scale = jnp.where(free, 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(h), 1e-300)), 0.0)
+    scaled = jnp.where(both, h, 0.0) * jnp.outer(scale, scale) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    inverse = linalg.pinv_hermitian(scaled, rtol=1e-13) * jnp.outer(scale, scale)
+    return jnp.where(both, inverse, 0.0)
+
+
+def newey_west(scores, lag, flat: int, max_lag: int):
+    """S (P, P) from time-ordered scores (C, P): Γ₀ + Σ_l w_l (Γ_l + Γ_lᵀ).
+
+    Weights w_l = 1 up to ``flat`` (lags at which the rows overlap: their correlation, positive
+    or negative, is all counted), then Bartlett's 1 − (l − flat)/(top − flat + 1) up to
+    top = max(lag, flat); ``lag`` may be traced, ``max_lag`` bounds it statically. With a flat
+    part the result is projected onto the positive semi-definite matrices.
     """
-    s = np.asarray(scores, float)
-    out = s.T @ s
-    top = max(lag, flat)
-    for l in range(1, min(top, len(s) - 1) + 1):
-        gamma = s[l:].T @ s[:-l]
-        weight = 1.0 if l <= flat else 1.0 - (l - flat) / (top - flat + 1.0)
-        out += weight * (gamma + gamma.T)
+    out = scores.T @ scores
+    top = jnp.maximum(lag, flat)
+    for l in range(1, min(max(max_lag, flat), scores.shape[0] - 1) + 1):
+        gamma = scores[l:].T @ scores[:-l]
+        taper = 1.0 - (l - flat) / (top - flat + 1.0)
+        weight = jnp.where(l <= flat, 1.0, jnp.where(l <= top, taper, 0.0))
+        out = out + weight * (gamma + gamma.T)
     if flat:
-        values, vectors = np.linalg.eigh(0.5 * (out + out.T))
-        out = (vectors * np.maximum(values, 0.0)) @ vectors.T
+        values, vectors = linalg.eigh(out)
+        out = (vectors * jnp.maximum(values, 0.0)) @ vectors.T
     return out
 
 
-def _inverse(h: np.ndarray) -> np.ndarray:
-    scale = np.sqrt(np.maximum(np.diag(h), 1e-300))
-    return np.linalg.pinv(h / np.outer(scale, scale), rcond=1e-13) / np.outer(scale, scale)
+def _leave_one_out(scores, blocks, h, free):
+    """Scores (C, P) of each chunk as if it had been left out: (I − A_k H⁻¹)⁻¹ s_k = H (H − A_k)⁻¹ s_k
+    on the free entries (H − A_k, the information of the other chunks, is symmetric positive
+    definite, so each is one Cholesky solve)."""
+    both = free[:, None] & free[None, :]
+    h_free = jnp.where(both, h, 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    others = h_free[None] - jnp.where(both, blocks, 0.0)
+    solved = linalg.cholesky_solve(others, jnp.where(free, scores, 0.0))
+    return jnp.where(free, solved @ h_free.T, scores)
 
 
-def sandwich(information: np.ndarray, score_streams, lags, extra_information=None, flats=None) -> np.ndarray:
-    """H⁻¹ S H⁻¹ (P, P), S the sum of the streams' Newey–West estimates (+ prior information)."""
-    flats = flats or [0] * len(score_streams)
-    meat = sum(newey_west(s, lag, flat) for s, lag, flat in zip(score_streams, lags, flats) if len(s))
-    if extra_information is not None:
-        meat = meat + extra_information
-    bread = _inverse(information)
-    return bread @ meat @ bread
+def _bootstrap(h_inverse, streams, samples: int, seed: int):
+    """Covariance of one-step estimates H⁻¹ Σ s* over moving-block resamples of each stream's scores."""
+    key = jax.random.PRNGKey(seed)
+    p = h_inverse.shape[0]
+    draws = jnp.zeros((samples, p), h_inverse.dtype)
+    for index, (scores, lag, count) in enumerate(streams):
+        c = scores.shape[0]
+        block = jnp.clip(2 * lag + 1, 1, jnp.maximum(count, 1)).astype(int)
+        n_blocks_max = c  # static bound on the blocks one resample needs
+        n_blocks = jnp.ceil(count / block).astype(int)
+        csum = jnp.concatenate([jnp.zeros((1, p), scores.dtype), jnp.cumsum(scores, axis=0)])
+        u = jax.random.uniform(jax.random.fold_in(key, index), (samples, n_blocks_max))
+        starts = jnp.floor(u * jnp.maximum(count - block + 1, 1)).astype(int)
+        used = jnp.arange(n_blocks_max) < n_blocks
+        sums = jnp.sum(jnp.where(used[None, :, None], csum[starts + block] - csum[starts], 0.0), axis=1)
+        all_blocks = csum[jnp.arange(c) + jnp.minimum(block, c - jnp.arange(c))] - csum[jnp.arange(c)]
+        inside = jnp.arange(c) <= count - block
+        mean_block = jnp.sum(jnp.where(inside[:, None], all_blocks, 0.0), axis=0) / jnp.maximum(jnp.sum(inside), 1)
+        draws = draws + (sums - mean_block * n_blocks) * (count / jnp.maximum(n_blocks * block, 1))
+    steps = draws @ h_inverse.T
+    centred = steps - steps.mean(axis=0)
+    return centred.T @ centred / (samples - 1)
 
 
-def block_bootstrap(information: np.ndarray, score_streams, block: int, samples: int, seed: int) -> np.ndarray:
-    """Covariance (P, P) of one-step Gauss–Newton estimates H⁻¹ Σ s* over moving-block resamples.
+def covariance(problem, terms, free):
+    """Covariance of θ (P, P) at the optimum on the free entries, and the information H (P, P).
 
-    Each stream's time-ordered scores are resampled in blocks of ``block`` consecutive scores
-    (with replacement), which keeps their correlation within a block.
-    """
-    rng = np.random.default_rng(seed)
-    bread = _inverse(information)
-    p = information.shape[0]
-    draws = np.zeros((samples, p))
-    for s in score_streams:
-        k = len(s)
-        if k == 0:
-            continue
-        b = max(1, min(block, k))
-        n_blocks = int(math.ceil(k / b))
-        csum = np.concatenate([np.zeros((1, p)), np.cumsum(s, axis=0)])
-        starts = rng.integers(0, k - b + 1, size=(samples, n_blocks))
-        sums = (csum[starts + b] - csum[starts]).sum(axis=1)  # (samples, P)
-        # Centre: the bootstrap distribution of the sum around its mean over all blocks.
-        mean_block = (csum[b:] - csum[:-b]).mean(axis=0) * n_blocks
-        draws += (sums - mean_block) * (k / (n_blocks * b))
-    steps = draws @ bread.T
-    return np.cov(steps, rowvar=False).reshape(p, p)
-
-
-def unexcited_directions(information: np.ndarray, scale: np.ndarray, threshold: float):
-    """Directions of the scaled information S H S the data pin down worse than ``threshold``.
+    Computed in Jacobi-scaled coordinates (each free entry divided by √H_ii, so the information
+    has a unit diagonal): entries whose information differs by tens of orders of magnitude — a
+    parameter the log barely sees next to one it pins — then share one well-conditioned
+    algebra, and each entry's variance is its marginal one, with every direction's uncertainty
+    in it (nothing is conditioned on a value the data do not fix).
 
     Arguments:
-        information: H (P, P) in θ units.
-        scale: (P,) the size of one unit of each θ entry that counts as "large" (1 for log-space
-            parameters, so a direction's standard error is relative).
-        threshold: a direction whose standard error 1/√λ exceeds it counts as unexcited.
+        problem: the ``FitProblem``.
+        terms: ``objective.linearize``'s per-stream terms at the optimum, with chunk information.
+        free: (P,) bool.
+    """
+    config = problem.config
+    streams = [name for name in config.streams if name in terms]
+    h = sum((terms[name]["information"].sum(axis=0) for name in streams), 0.0)
+    both = free[:, None] & free[None, :]
+    d = jnp.where(free, 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(h), 1e-300)), 0.0)
+    scaled_h = jnp.where(both, h * jnp.outer(d, d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    inverse = jnp.where(both, linalg.pinv_hermitian(scaled_h, rtol=1e-13), 0.0)
+    if config.covariance == "gauss_newton":
+        return inverse * jnp.outer(d, d), h
+    p = h.shape[0]
+    meat = jnp.zeros((p, p), h.dtype)
+    boot = []
+    for name in streams:
+        entry, data = REGISTRY[name], problem.streams[name]
+        scores = terms[name]["scores"] * d
+        blocks = terms[name]["information"] * jnp.outer(d, d)
+        if entry.meat == "information":
+            meat = meat + blocks.sum(axis=0)
+            continue
+        adjusted = _leave_one_out(scores, blocks, scaled_h, free)
+        lag, flat = entry.lags(config, data)
+        if config.covariance == "bootstrap":
+            boot.append((adjusted, lag, jnp.sum(data["valid"] > 0)))
+            continue
+        max_lag = config.hac_lag if config.hac_lag is not None else _static_lag_bound(data)
+        meat = meat + newey_west(adjusted, lag, flat, max_lag)
+    if config.covariance == "bootstrap":
+        cov = _bootstrap(inverse, boot, config.bootstrap_samples, config.seed) + inverse @ meat @ inverse
+    else:
+        cov = inverse @ meat @ inverse
+    cov = 0.5 * (cov + cov.T)
+    return jnp.where(both, cov, 0.0) * jnp.outer(d, d), h
+
+
+def _static_lag_bound(data) -> int:
+    """The largest Newey–West lag a stream of this many chunks can get (its rule at the bucket size)."""
+    import math
+
+    n = data["chunks"].shape[0]
+    return max(1, int(math.floor(4.0 * (max(n, 1) / 100.0) ** (2.0 / 9.0))))
+
+
+def identifiability(h, free, scale, threshold):
+    """The scaled information's eigen-directions and which free entries they leave unpinned.
+
+    The information is scaled by each entry's ``scale`` (1 for log entries: relative; a typical
+    magnitude for linear ones), so an eigenvalue λ says the direction's standard error is
+    1/√λ in those units. A direction with 1/√λ > ``threshold`` is unexcited; an entry of it
+    with v_i² / λ > threshold² (its variance along the direction, in scale units) is
+    unidentified.
 
     Returns:
-        (eigenvalues (P,), eigenvectors (P, P) columns, unexcited mask (P,), condition number,
-        per-parameter variance from unexcited directions (P,)).
+        dict: ``eigenvalues`` (P,), ``eigenvectors`` (P, P) columns, ``free_direction`` (P,)
+        bool (the direction lies in the free subspace), ``unexcited`` (P,) bool,
+        ``unidentified`` (P,) bool per entry, ``condition`` () and ``rank`` () of the free part.
     """
-    scaled = information * np.outer(scale, scale)
-    scaled = 0.5 * (scaled + scaled.T)
-    values, vectors = np.linalg.eigh(scaled)
-    values = np.maximum(values, 0.0)
-    unexcited = values < 1.0 / threshold**2
-    top = float(np.max(values)) if values.size else 0.0
-    bottom = float(np.min(values)) if values.size else 0.0
-    condition = top / bottom if bottom > 0 else math.inf
-    with np.errstate(divide="ignore"):
-        inv = np.where(unexcited, 1.0 / np.maximum(values, 1e-300), 0.0)
-    spread = (vectors**2) @ inv
-    return values, vectors, unexcited, condition, spread
+    both = free[:, None] & free[None, :]
+    scaled = jnp.where(both, h * jnp.outer(scale, scale), 0.0)
+    # Fixed entries get an eigenvalue above every free one (not a huge number, which would ruin
+    # the precision of the small eigenvalues): they are told apart by where their vectors live.
+    above = 2.0 * jnp.trace(scaled) + 1.0
+    scaled = 0.5 * (scaled + scaled.T) + jnp.diag(jnp.where(free, 0.0, above))
+    values, vectors = linalg.eigh(scaled)
+    values = jnp.maximum(values, 0.0)
+    in_free = jnp.sum(jnp.where(free[:, None], 0.0, vectors**2), axis=0) < 0.5
+    unexcited = in_free & (values < 1.0 / threshold**2)
+    spread = vectors**2 / jnp.maximum(values, 1e-300)[None, :]
+    involved = (jnp.abs(vectors) > 1e-6) & (spread > threshold**2) & unexcited[None, :] & free[:, None]
+    top = jnp.max(jnp.where(in_free, values, 0.0))
+    bottom = jnp.min(jnp.where(in_free, values, jnp.inf))
+    rank = jnp.sum(in_free & (values > 1e-12 * jnp.maximum(top, 1e-300)))
+    return {"eigenvalues": values, "eigenvectors": vectors, "free_direction": in_free, "unexcited": unexcited,
+            "unidentified": jnp.any(involved, axis=1), "condition": jnp.where(bottom > 0, top / bottom, jnp.inf),
+            "rank": rank}

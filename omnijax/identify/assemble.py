@@ -1,0 +1,239 @@
+"""From the arrays of :func:`~omnijax.identify.fitting.fit_core` to a :class:`FitResult` (host, numpy).
+
+Shared by ``fit`` and ``fit_many`` (which hands in one log's slice of its batched outputs):
+the estimates in physical units with their standard errors, the covariance widened by the
+stated uncertainty of fixed parameters, the identifiability verdicts in plain words, the
+residual statistics per channel, the validation, and the plot series (``fitting.series_stage``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, series_stage
+from omnijax.identify.parameters import LOG, TABLE
+from omnijax.identify.problem import Prepared
+from omnijax.identify.solver import CONVERGED_STATUS, STATUS
+from omnijax.identify.streams import REGISTRY
+
+__all__ = ["assemble", "LOW_ROTATION", "BOUND_TOLERANCE"]
+
+LOW_ROTATION = 0.05  # rad/s: below this yaw rate (95th percentile) a log "has no rotation"
+BOUND_TOLERANCE = 1e-9  # of an entry's scale: an estimate this close to a bound sits on it
+
+
+def _excitation(log, robot) -> tuple[float, float]:
+    """(95th percentile of |yaw rate|, of |speed|) of the wheel-derived body twist."""
+    from omnijax.identify.dynamic import wheel_speed_signal
+    from omnijax.kinematics import wheel_jacobian
+
+    twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(np.asarray(wheel_jacobian(robot), float)).T
+    return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
+
+
+def _direction_words(names, present, yaw_rate) -> str:
+    """A plain-words reason for a direction of the information that the data do not pin down."""
+    bases = [n.split("[")[0] for n in names]
+    if "inertia" in bases and yaw_rate < LOW_ROTATION:
+        return (f"inertia: the log has almost no rotation (|φ̇| < {LOW_ROTATION} rad/s in 95 % of it, "
+                f"{yaw_rate:.3f} rad/s); J cannot be identified and is not reported")
+    if "time_offset" in bases:
+        return "time_offset: the log's motion is too smooth or too short to tell the clocks apart"
+    combo = " and ".join(names[:4])
+    if yaw_rate < LOW_ROTATION and "mass" in bases:
+        return (f"{combo}: without rotation the wheels' spin inertia and the mass act alike on the "
+                "motion; they cannot be told apart (fix one of them, with its uncertainty)")
+    return f"{combo}: the log does not excite this combination enough to identify it; not reported"
+
+
+def _bounds_hit(x, problem, free) -> list[str | None]:
+    tol = BOUND_TOLERANCE * np.asarray(problem.scale)
+    lower = np.isfinite(problem.lower) & (x <= problem.lower + tol)
+    upper = np.isfinite(problem.upper) & (x >= problem.upper - tol)
+    return ["lower" if lo and f else "upper" if hi and f else None for lo, hi, f in zip(lower, upper, free)]
+
+
+def _label(problem, outputs) -> str:
+    method = problem.config.covariance
+    if method == "gauss_newton":
+        return "Gauss–Newton (JᵀJ)⁻¹ with estimated noise"
+    if method == "bootstrap":
+        return f"moving-block bootstrap of the leave-one-block-out scores, {problem.config.bootstrap_samples} samples"
+    parts = []
+    for name, (lag, flat) in outputs["lags"].items():
+        if REGISTRY[name].meat != "scores":
+            continue
+        parts.append(f"{int(lag)}{f' (flat to {int(flat)})' if int(flat) else ''} ({name})")
+    return "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(parts)
+
+
+def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None = None):
+    """The FitResult of one fit (``outputs``: numpy arrays of one problem's ``fit_core``)."""
+    from omnijax.identify.parameters import robot_of
+    from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate, StreamResidual
+
+    problem = prepared.problem
+    config, layout = problem.config, problem.config.layout
+    t0 = time.perf_counter()
+    names, owners = layout.scalar_names(), layout.owners()
+    kinds = layout.transforms()
+    x = np.asarray(outputs["x"], float)
+    physical = np.where(kinds == LOG, np.exp(x), x)
+    initial = np.asarray(prepared.initial, float)
+    free = np.asarray(problem.free, bool)
+    joint_free = np.asarray(outputs["joint_free"], bool)
+    robot, extras = robot_of(problem.robot, layout, x)
+    robot = _as_numpy(robot)
+    yaw_rate, _ = _excitation(log, robot)
+
+    # --- identifiability: unexcited directions, and the scale without an absolute reference
+    warnings: list[str] = []
+    unidentified_info: list[dict] = []
+    unidentified = np.asarray(outputs["unidentified"], bool) & joint_free
+    scale_flag = scale_mask(problem) & joint_free
+    if scale_flag.any() and np.any(scale_flag & layout.mask(["wheel_radius"])):
+        weights = np.array([SCALE_DIRECTION.get(o, 0.0) for o in owners]) * scale_flag
+        norm = float(np.linalg.norm(weights)) or 1.0
+        unidentified_info.append({"eigenvalue": 0.0, "direction": {
+            names[i]: float(weights[i] / norm) for i in np.nonzero(weights)[0]}})
+        warnings.append("the log has no tracked pose: wheel radii, mass, inertia and friction can only be found "
+                        "up to a common scale (r–M–J ambiguity); add a pose track or fix the wheel radii")
+    values, vectors = np.asarray(outputs["eigenvalues"]), np.asarray(outputs["eigenvectors"])
+    for j in np.nonzero(np.asarray(outputs["unexcited"], bool))[0]:
+        v = vectors[:, j]
+        hit = [i for i in range(len(v)) if unidentified[i] and abs(v[i]) > 1e-6 and not scale_flag[i]
+               and v[i] ** 2 / max(values[j], 1e-300) > float(problem.threshold)**2]
+        if not hit:
+            continue
+        direction = {names[i]: float(v[i]) for i in range(len(v)) if abs(v[i]) > 1e-3 and joint_free[i]}
+        unidentified_info.append({"eigenvalue": float(values[j]), "direction": direction})
+        ranked = [k for k, w in sorted(direction.items(), key=lambda kv: -abs(kv[1])) if abs(w) > 0.2]
+        ranked += [names[i] for i in hit if names[i] not in ranked]
+        text = _direction_words(ranked, config.streams, yaw_rate)
+        if text not in warnings:
+            warnings.append(text)
+    weak = np.asarray(outputs["weak"], bool) & joint_free
+    for i in np.nonzero(weak)[0]:
+        text = _direction_words([names[i]], config.streams, yaw_rate)
+        if text.endswith("not reported") and "excite this combination" in text:
+            text = (f"{names[i]}: its standard error exceeds {float(problem.threshold):g} of its scale "
+                    "(the log barely excites it); not reported")
+        if text not in warnings:
+            warnings.append(text)
+    identifiable = ~free | (joint_free & ~unidentified)
+    final = free & joint_free & ~unidentified
+    idx = np.nonzero(final)[0]
+
+    # --- covariance in physical units, widened by the stated uncertainty of fixed parameters
+    cov_internal = np.asarray(outputs["covariance"], float)[np.ix_(idx, idx)]
+    derivative = np.where(kinds == LOG, physical, 1.0)
+    se_before = np.sqrt(np.maximum(np.diag(cov_internal), 0.0)) if len(idx) else np.zeros(0)
+    dependencies = []
+    sensitivity = np.asarray(outputs["sensitivity"], float)
+    for j, owner in enumerate(owners):
+        u = spec.parameters[owner].uncertainty if owner in spec.parameters else None
+        if u is None or free[j]:
+            continue
+        u_internal = u / physical[j] if kinds[j] == LOG else u
+        column = sensitivity[idx, j] * u_internal
+        cov_internal = cov_internal + np.outer(column, column)
+        shifts = {names[i]: float(column[k] / se_before[k]) for k, i in enumerate(idx)
+                  if se_before[k] > 0 and abs(column[k]) > 0.1 * se_before[k]}
+        dependencies.append({"fixed": names[j], "value": float(physical[j]), "uncertainty": float(u), "shifts": shifts})
+        if shifts:
+            top = ", ".join(f"{k} by {abs(v):.1f} s.e." for k, v in sorted(shifts.items(), key=lambda kv: -abs(kv[1]))[:4])
+            warnings.append(f"{names[j]} is fixed at {physical[j]:.4g} ± {u:.2g} {TABLE[owner].unit}: the estimates "
+                            f"that depend on it move with it ({top} per its uncertainty); their standard errors include it")
+    cov = cov_internal * np.outer(derivative[idx], derivative[idx]) if len(idx) else np.zeros((0, 0))
+    se_full = np.full(len(x), np.nan)
+    if len(idx):
+        se_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
+    corr = cov / np.outer(sd, sd) if len(idx) else cov
+    condition = float(outputs["condition"]) if len(idx) else math.inf
+    rank = int(outputs["rank"]) if len(idx) else 0
+
+    # --- the estimates
+    bounds = _bounds_hit(x, problem, final)
+    params = []
+    for i, name in enumerate(names):
+        owner = owners[i]
+        if free[i] and not joint_free[i]:
+            needs = sorted({e.needs for e in REGISTRY.values() if owner in e.depends_on and channels_of(e, config)})
+            warnings.append(f"{name}: the log has no {' or '.join(needs) or 'data'} to fit it: not estimated, "
+                            "and not reported")
+        if bounds[i] is not None:
+            side = problem.lower[i] if bounds[i] == "lower" else problem.upper[i]
+            bound_value = math.exp(side) if kinds[i] == LOG else side
+            warnings.append(f"{name} is at its {bounds[i]} bound ({bound_value:.4g} {TABLE[owner].unit}): the data "
+                            f"put it there or beyond; its standard error is that of an estimate free to cross it")
+        value = float(initial[i]) if (not free[i] or not joint_free[i]) else float(physical[i])
+        params.append(ParameterEstimate(
+            name=name, value=value, standard_error=float(se_full[i]) if final[i] else None,
+            initial=float(initial[i]), free=bool(free[i]), identifiable=bool(identifiable[i]),
+            unit=TABLE[owner].unit, bound=bounds[i]))
+
+    # --- residual statistics, per channel
+    stats, series = [], {}
+    for name in config.streams:
+        entry = REGISTRY[name]
+        block = outputs["statistics"][name]
+        raw, valid = np.asarray(block["raw"]), np.asarray(block["valid"]) > 0
+        for channel, numbers in zip(channels_of(entry, config), block["channels"]):
+            lag1 = tuple(float(v) for v in np.atleast_1d(numbers["lag1"]))
+            sigma = float(numbers["sigma"])
+            stats.append(StreamResidual(
+                name=channel.name, unit=channel.unit, count=int(numbers["count"]), rms=float(numbers["rms"]),
+                mean=float(numbers["mean"]), noise_estimate=sigma,
+                noise_assumed=None if bool(numbers["estimated"]) else sigma,
+                lag1_autocorrelation=float(np.mean(lag1)) if lag1 else 0.0, lag1_per_axis=lag1))
+            series[f"residual/{channel.name}"] = raw[valid][:, list(channel.components)].reshape(-1) / sigma
+    joints = log.joints
+    from omnijax.identify.dynamic import _torque_scale, wheel_speed_signal
+
+    pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
+    series.update(series_stage(robot, float(extras.get("time_offset", 0.0)),
+                               {"time": joints.time, "speed": wheel_speed_signal(joints),
+                                "torque": np.asarray(joints.effort, float) * _torque_scale(spec, robot.n_wheels)},
+                               pose))
+
+    # --- validation
+    validation = None
+    held = outputs.get("validation")
+    if held is not None:
+        lo, split, hi = (float(v) for v in np.asarray(held["span"]))
+        streams = {}
+        for name, channels in held["predictions"].items():
+            for channel, numbers in zip(channels_of(REGISTRY[name], config), channels):
+                if int(numbers["count"]) > 0:
+                    streams[channel.name] = {"rms": float(numbers["rms"]), "noise_floor": float(numbers["floor"]),
+                                             "unit": channel.unit}
+        validation = {"fit_span_s": [lo, split], "predict_span_s": [split, hi], "streams": streams}
+
+    status = int(outputs["status"])
+    titles = ", ".join(REGISTRY[name].title for name in config.streams if channels_of(REGISTRY[name], config))
+    method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
+              f"odometry segments ({spec.method.kinematic_window or 'whole'} s); streams: {titles}; "
+              f"Levenberg–Marquardt, {'Huber' if spec.method.loss == 'huber' else 'least squares'}")
+    message = STATUS[status] + "".join(f"; {note}" for note in prepared.notes)
+    timings = dict(timings)
+    timings["assemble"] = time.perf_counter() - t0
+    if t_start is not None:
+        timings["total"] = time.perf_counter() - t_start
+    return FitResult(
+        parameters=tuple(params), robot=robot, free_names=tuple(names[i] for i in idx),
+        covariance=cov, correlation=corr, covariance_method=_label(problem, outputs), residuals=tuple(stats),
+        identifiability=Identifiability(rank=rank, n_free=int((free & joint_free).sum()), condition_number=condition,
+                                        unidentified=tuple(unidentified_info), warnings=tuple(warnings),
+                                        dependencies=tuple(dependencies)),
+        converged=status in CONVERGED_STATUS, iterations=int(outputs["iterations"]), cost=float(outputs["cost"]),
+        message=message, method=method, validation=validation, timings=timings, series=series)
+
+
+def _as_numpy(robot):
+    import jax
+
+    return jax.tree.map(lambda a: np.asarray(a), robot)

@@ -1,0 +1,213 @@
+"""The kinematic stream: wheel odometry against the tracked pose (pins r_i and the clock offset).
+
+The pose samples are cut into *segments*: stretches over which the wheel stream is
+continuous (a gap in the joint states ends one), further cut into ``kinematic_window``
+seconds if that is set (0, the default: no cut). The wheel angles are resampled onto the
+pose clock with the clock offset δ (joint clock minus pose clock, as ``omnijax.signals.resample``
+defines it; cubic, differentiable in δ), their increments mapped to body-frame increments by
+the least-squares twist estimator K⁺(r) (``omnijax.kinematics.twist_estimator``) and
+integrated along exact arcs (``omnijax.kinematics.integrate_twist``) into a path P_j.
+
+Each segment's start pose is a nuisance, eliminated in closed form (variable projection):
+its heading φ₀ is the mean of φ_j − P_φ,j over the segment, its position the mean of
+q_j − R(φ₀) P_j. The residuals are q_j − (c + R(φ₀) P_j) and φ_j − (φ₀ + P_φ,j). A gap costs
+only its own data: the path jumps across it, and the next segment's own start absorbs the jump.
+
+The wheel angles are the regressor and the noisy pose the response, so pose noise does not
+bias r_i (no errors in variables, unlike differentiating the pose); long segments use many
+samples per nuisance, which is what makes the radii precise.
+
+Noise: white per axis, σ_xy on x and y, σ_φ on φ, estimated from the residuals with the
+segments' nuisances counted (n − 1 degrees of freedom per segment and coordinate).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from omnijax.frames import rotate_components
+from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register, segment_mean
+from omnijax.kinematics import integrate_twist, twist_estimator
+from omnijax.signals import resample
+
+__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps"]
+
+COVERAGE_MARGIN_S = 0.02  # s kept clear of the wheel stream's ends and gaps: room for the offset to move
+MIN_SEGMENT_SAMPLES = 3  # a segment with fewer valid samples carries no information beyond its start pose
+DEFAULT_POSE_NOISE = 1e-3  # m and rad: the first weighting, before the noise is estimated
+
+
+def wheel_gaps(wheel_time: np.ndarray) -> np.ndarray:
+    """Indices g where the joint stream has a gap between samples g and g + 1 (over 3 median intervals)."""
+    dt = float(np.median(np.diff(wheel_time)))
+    return np.nonzero(np.diff(wheel_time) > 3.0 * dt)[0]
+
+
+def wheel_angle_signal(joints) -> tuple[np.ndarray, bool]:
+    """(T, N) rad: the logged wheel angles, or the speeds integrated (trapezoid) where angles are missing.
+
+    Returns the angles and whether they were integrated.
+    """
+    angle = np.asarray(joints.position, float)
+    if np.all(np.isfinite(angle)):
+        return angle, False
+    speed = np.asarray(joints.velocity, float)
+    t = np.asarray(joints.time, float)
+    steps = 0.5 * (speed[1:] + speed[:-1]) * np.diff(t)[:, None]
+    return np.concatenate([np.zeros((1, angle.shape[1])), np.cumsum(steps, axis=0)]), True
+
+
+def _segments(pose_time, wheel_time, offset_guess, window):
+    """(valid (K,) bool, segment key (K,) int): coverage by the wheel stream and the segment of each sample."""
+    wheel_t = pose_time + offset_guess
+    valid = (wheel_t >= wheel_time[0] + COVERAGE_MARGIN_S) & (wheel_t <= wheel_time[-1] - COVERAGE_MARGIN_S)
+    gaps = wheel_gaps(wheel_time)
+    for g in gaps:
+        # Interpolating wheel angles across a gap would invent motion.
+        valid &= ~((wheel_t >= wheel_time[g] - COVERAGE_MARGIN_S) & (wheel_t <= wheel_time[g + 1] + COVERAGE_MARGIN_S))
+    after_gap = np.searchsorted(wheel_time[gaps], wheel_t) if len(gaps) else np.zeros(len(pose_time), int)
+    key = after_gap.astype(np.int64)
+    if window > 0:
+        key = key * (int((pose_time[-1] - pose_time[0]) / window) + 2) + np.floor((pose_time - pose_time[0]) / window).astype(np.int64)
+    return valid, key
+
+
+def _consecutive_ids(key: np.ndarray) -> np.ndarray:
+    """Keys that are non-decreasing in time mapped to 0, 1, 2, ... in order."""
+    return np.concatenate([[0], np.cumsum(np.diff(key) != 0)]).astype(np.int32) if len(key) else key.astype(np.int32)
+
+
+def _prepare(context: PrepareContext):
+    log, spec = context.log, context.spec
+    if log.pose is None or len(log.pose.time) < MIN_SEGMENT_SAMPLES or log.joints is None:
+        return None
+    pose_time = np.asarray(log.pose.time, float)
+    pose = np.asarray(log.pose.pose, float)
+    joints = log.joints
+    wheel_time = np.asarray(joints.time, float)
+    angle, integrated = wheel_angle_signal(joints)
+    if integrated:
+        context.notes.append("wheel angles missing: integrated the wheel speeds instead")
+    valid, key = _segments(pose_time, wheel_time, context.offset_guess, spec.method.kinematic_window)
+    segment = _consecutive_ids(key)
+    n_segments = int(segment[-1]) + 1
+    counts = np.bincount(segment, weights=valid, minlength=n_segments)
+    valid &= counts[segment] >= MIN_SEGMENT_SAMPLES
+    if valid.sum() < MIN_SEGMENT_SAMPLES:
+        return None
+    # Covariance chunks: covariance_block seconds of samples, never across a segment's start.
+    start = np.array([pose_time[segment == s][0] for s in range(n_segments)])
+    within = np.floor((pose_time - start[segment]) / spec.method.covariance_block).astype(np.int64)
+    chunk = _consecutive_ids(segment.astype(np.int64) * (int(within.max()) + 1) + within)
+    n_chunks = int(chunk[-1]) + 1
+
+    k = bucket(len(pose_time))
+    t = bucket(len(wheel_time))
+    valid = valid.astype(float)
+    data = {
+        "time": pad_rows(pose_time, k, "linear"),
+        "pose": pad_rows(pose, k),
+        "valid": pad_rows(valid, k, "zeros"),
+        "weight": pad_rows(valid, k, "zeros"),
+        "segment": pad_rows(segment, k),  # padded rows join the last segment with weight 0
+        "segments": np.zeros(bucket(n_segments)),
+        "chunk": pad_rows(chunk, k),
+        "chunks": np.zeros(bucket(n_chunks)),
+        "wheel_time": pad_rows(wheel_time, t, "linear"),
+        "wheel_angle": pad_rows(angle, t, "linear"),
+    }
+    return data
+
+
+def _nuisance_weight(data):
+    """The weights the segments' start poses are fitted with: the fit's, or — for a segment the
+    fit does not use at all (held out by the validation) — all its valid samples, so that its
+    shape, not its placement, is what is predicted."""
+    import jax
+
+    weight, valid, segment = data["weight"], data["valid"], data["segment"]
+    n = data["segments"].shape[0]
+    used = jax.ops.segment_sum(weight, segment, num_segments=n)
+    return jnp.where(used[segment] > 0, weight, valid)
+
+
+def _residuals(data, point):
+    offset = point.extras["time_offset"]
+    angles = resample(data["wheel_time"], data["wheel_angle"], data["time"], offset=offset, method="cubic")
+    estimator = twist_estimator(point.robot)  # (3, N)
+    increments = jnp.diff(angles, axis=0) @ estimator.T
+    path = integrate_twist(jnp.zeros(3, angles.dtype), increments)  # (K, 3)
+    import jax
+
+    w = _nuisance_weight(data)
+    segment = data["segment"]
+    count = jax.ops.segment_sum(w, segment, num_segments=data["segments"].shape[0])
+    q = data["pose"]
+    phi0 = segment_mean(q[:, 2] - path[:, 2], w, segment, count)
+    px, py = rotate_components(phi0, path[:, 0], path[:, 1])
+    ex, ey = q[:, 0] - px, q[:, 1] - py
+    cx = segment_mean(ex, w, segment, count)
+    cy = segment_mean(ey, w, segment, count)
+    return jnp.stack([ex - cx, ey - cy, q[:, 2] - path[:, 2] - phi0], axis=-1)
+
+
+def _whiten(raw, noise):
+    sigma = jnp.stack([noise["position"], noise["position"], noise["heading"]])
+    return raw / sigma
+
+
+def _estimate_noise(raw, data, noise):
+    import jax
+
+    weight, segment = data["weight"], data["segment"]
+    count = jax.ops.segment_sum(weight, segment, num_segments=data["segments"].shape[0])
+    dof = jnp.maximum(jnp.sum(jnp.maximum(count - 1.0, 0.0)), 1.0)
+    position = jnp.sqrt(jnp.sum(weight[:, None] * raw[:, :2] ** 2) / (2.0 * dof))
+    heading = jnp.sqrt(jnp.sum(weight * raw[:, 2] ** 2) / dof)
+    tiny = 1e-12  # m, rad: a noise-free log keeps a finite weight
+    estimate = noise["estimate"]
+    return dict(noise,
+                position=jnp.where(estimate[0], jnp.maximum(position, tiny), noise["position"]),
+                heading=jnp.where(estimate[1], jnp.maximum(heading, tiny), noise["heading"]))
+
+
+def _initial_noise(context, data) -> dict:
+    """The noise before the fit: the spec's values, else a guess to be re-estimated."""
+    given = (context.spec.noise.pose_position, context.spec.noise.pose_heading)
+    return {
+        "position": np.float64(given[0] or DEFAULT_POSE_NOISE),
+        "heading": np.float64(given[1] or DEFAULT_POSE_NOISE),
+        "estimate": np.array([given[0] is None, given[1] is None]),
+    }
+
+
+def _lags(config, data):
+    # Chunks of covariance_block seconds are independent when the pose noise is white, and
+    # correlated only at their edges when it is filtered: lag 0. Adding lags to few chunks
+    # whose scores sum to ~0 biases the meat low (by ~2L/K; measured 10 % on 15 chunks).
+    lag = config.hac_lag if config.hac_lag is not None else 0
+    return lag, 0
+
+
+KINEMATIC = register(Stream(
+    name="kinematic",
+    title="kinematic odometry (wheel angles against the tracked pose)",
+    needs="tracked pose",
+    channels=(Channel("pose_position", "m", (0, 1)), Channel("pose_heading", "rad", (2,))),
+    owns=("wheel_radius", "time_offset"),
+    depends_on=("wheel_radius", "time_offset"),
+    order=0,
+    prepare=_prepare,
+    residuals=_residuals,
+    whiten=_whiten,
+    estimate_noise=_estimate_noise,
+    initial_noise=_initial_noise,
+    lags=_lags,
+    channel_noise=lambda noise: ((noise["position"], noise["estimate"][0]), (noise["heading"], noise["estimate"][1])),
+    absolute_scale=True,
+    padding={"time": "linear", "pose": "edge", "segment": "edge", "chunk": "edge", "wheel_time": "linear",
+             "wheel_angle": "linear"},
+))

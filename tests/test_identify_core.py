@@ -1,0 +1,211 @@
+"""The fit's pure core: the in-graph solver on problems with known minima, the dynamic stream
+against noise-free motion from ``omnijax.simulate``, a stream added by one registry entry,
+parameters whose truth is 0, fixed values with a stated uncertainty, and shared compiled code
+for logs of similar length.
+
+Simulated logs are 10 s of the 3-wheel robot of ``test_identify_fit`` with its spec: the same
+shapes, so the compiled stages are shared with that module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omnijax import omni, simulate, synthetic, wheel_speeds_world
+from omnijax.identify import fit, fitting, load_spec, objective, register, unregister
+from omnijax.identify.kinematic import KINEMATIC
+from omnijax.identify.problem import build_problem
+from omnijax.identify.solver import CONVERGED_STATUS, levenberg_marquardt
+from omnijax.identify.streams import Channel
+from omnijax.logs.types import JointStates, Log, PoseTrack
+
+SIM_ROBOT = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": [0.05, 0.0504, 0.0497],
+             "mass": 12.0, "inertia": 0.215, "rolling_friction": 1e-3, "wheel_inertia": 2e-4}
+ROBOT_GUESS = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 11.0,
+               "inertia": 0.25, "rolling_friction": 0.002, "wheel_inertia": 1e-4}
+# A unit test must not fail by chance: 3.5 standard errors is a 1-in-2000 miss per parameter.
+Z_LIMIT = 3.5
+
+
+def _sim_log(seed, duration=10.0, **robot):
+    spec = {"duration_s": duration, "robot": dict(SIM_ROBOT, **robot), "clock": {"offset_s": 0.004},
+            "drive": {"spin_rate_rad_s": 0.8}}
+    return synthetic.make_log(spec, seed)
+
+
+# --------------------------------------------------------------------------------- the solver
+
+
+def _solve(residual, x0, free=None, lower=None, upper=None, calls=None):
+    x0 = jnp.asarray(x0, jnp.float64)
+    p = x0.shape[0]
+    free = jnp.ones(p, bool) if free is None else jnp.asarray(free)
+    lower = jnp.full(p, -jnp.inf) if lower is None else jnp.asarray(lower, jnp.float64)
+    upper = jnp.full(p, jnp.inf) if upper is None else jnp.asarray(upper, jnp.float64)
+
+    def linearize(x):
+        if calls is not None:
+            jax.debug.callback(lambda: calls.append("jacobian"))
+        r, jac = residual(x), jax.jacfwd(residual)(x)
+        return 0.5 * r @ r, jac.T @ jac, jac.T @ r, r
+
+    def cost(x):
+        r = residual(x)
+        return 0.5 * r @ r
+
+    run = jax.jit(lambda x0: levenberg_marquardt(linearize, cost, x0, free, lower, upper, jnp.ones(p),
+                                                 max_iterations=100, tolerance=1e-14))
+    return run(x0)
+
+
+def rosenbrock(x):
+    return jnp.stack([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+
+def test_solver_finds_the_minimum_of_rosenbrock():
+    with jax.enable_x64(True):
+        solution = _solve(rosenbrock, [-1.2, 1.0])
+    assert int(solution.status) in CONVERGED_STATUS
+    np.testing.assert_allclose(solution.x, [1.0, 1.0], atol=1e-7)
+    # The loop ends having linearised at the point it returns: aux is the residual there.
+    np.testing.assert_allclose(solution.aux, rosenbrock(solution.x), atol=1e-12)
+
+
+def test_solver_respects_bounds_and_the_free_mask():
+    with jax.enable_x64(True):
+        # x0 ≤ 0.5: the constrained minimum of Rosenbrock on that edge is x = (0.5, 0.25).
+        bounded = _solve(rosenbrock, [-1.2, 1.0], upper=[0.5, jnp.inf])
+        # x1 held at 2: the minimum over x0 of 100 (2 − x0²)² + (1 − x0)².
+        held = _solve(rosenbrock, [0.5, 2.0], free=[True, False])
+    np.testing.assert_allclose(bounded.x, [0.5, 0.25], atol=1e-7)
+    assert float(held.x[1]) == 2.0
+    grid = np.linspace(1.0, 2.0, 200001)
+    best = grid[np.argmin(100 * (2 - grid**2) ** 2 + (1 - grid) ** 2)]
+    assert float(held.x[0]) == pytest.approx(best, abs=1e-5)
+
+
+def test_solver_takes_jacobians_at_accepted_points_only():
+    calls = []
+    with jax.enable_x64(True):
+        solution = _solve(rosenbrock, [-1.2, 1.0], calls=calls)
+        jax.block_until_ready(solution.x)
+    # One Jacobian at the start and one after every accepted step, none at rejected trials.
+    assert len(calls) == int(solution.iterations) + 1
+
+
+# ------------------------------------------------------------------------- the dynamic stream
+
+
+def test_dynamic_residual_vanishes_at_the_truth_on_noise_free_motion():
+    """The impulse wrench balance of ``omnijax.dynamics`` holds on ``omnijax.simulate``'s own motion."""
+    with jax.enable_x64(True):
+        robot = omni(3, [0.05, 0.0504, 0.0497], 0.2, 12.0, inertia=0.215, rolling_friction=1e-3,
+                     wheel_inertia=2e-4, viscous_friction=1e-3, dtype=jnp.float64)
+        dt = 1e-3
+        t = np.arange(6000) * dt
+        # Smooth torques, sampled finely: the impulse integrals (trapezoid on the samples) are then
+        # exact to O(dt²) of a torque that the rollout holds constant over each step.
+        torques = 0.3 * np.stack([np.sin(1.3 * t), np.sin(0.7 * t + 1.0), np.cos(0.9 * t)], axis=-1)
+        poses, rates = simulate(robot, jnp.zeros(3), jnp.zeros(3), jnp.asarray(torques), dt)
+        speeds = np.asarray(wheel_speeds_world(robot, poses, rates))
+        angles = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (speeds[1:] + speeds[:-1]) * dt, axis=0)])
+        log = Log(joints=JointStates(time=t, position=angles, velocity=speeds, effort=torques,
+                                     names=("a", "b", "c")),
+                  pose=PoseTrack(time=t, pose=np.asarray(poses)))
+        spec = load_spec({"robot": dict(SIM_ROBOT, viscous_friction=1e-3),
+                          "parameters": {"time_offset": {"free": False}, "viscous_friction": {"free": True}},
+                          "method": {"friction_speed": "measured"}})
+        problem = build_problem(log, spec).problem
+        residual = np.asarray(jax.jit(lambda p, x: objective.raw_residuals(p, "dynamic", x))(problem, problem.x0))
+        valid = problem.streams["dynamic"]["valid"] > 0
+        wrench = problem.streams["dynamic"]["torque"][valid] / 0.05  # N·s, the scale of the balance's terms
+    # The torque is held over each 1 ms step and sampled at its start: an O(dt) phase error of the
+    # integrands, 1e-3 of the wrench scale; anything else (a wrong sign, a missing term) is O(1).
+    assert np.max(np.abs(residual[valid])) < 2e-3 * np.max(np.abs(wrench))
+    kinematic = np.asarray(jax.jit(lambda p, x: objective.raw_residuals(p, "kinematic", x))(problem, problem.x0))
+    # The odometry takes each sample interval as an arc of constant twist, the angles integrate
+    # the speeds by the trapezoid rule: O(dt²) per step, 8e-6 m over these 6 s at 1 ms — a hundred
+    # times below any tracker's noise.
+    assert np.max(np.abs(kinematic[problem.streams["kinematic"]["valid"] > 0])) < 2e-5  # m, rad
+
+
+# ------------------------------------------------------------------------------ the registry
+
+
+def test_a_new_stream_is_one_registry_entry():
+    """A second pose stream (the same poses at other weights) needs nothing outside its definition."""
+    log, truth = _sim_log(21)
+    copy = dataclasses.replace(
+        KINEMATIC, name="pose_copy", title="the tracked pose again", order=5, owns=(),
+        channels=(Channel("copy_position", "m", (0, 1)), Channel("copy_heading", "rad", (2,))),
+        initial_noise=lambda context, data: {"position": np.float64(4e-3), "heading": np.float64(4e-3),
+                                             "estimate": np.array([True, True])})
+    spec = load_spec({"robot": ROBOT_GUESS})
+    alone = fit(log, spec)
+    register(copy)
+    try:
+        both = fit(log, spec)
+    finally:
+        unregister("pose_copy")
+    names = [s.name for s in both.residuals]
+    assert {"copy_position", "copy_heading", "pose_position", "pose_heading"} <= set(names)
+    assert "the tracked pose again" in both.method
+    # The same data counted twice as if independent: every radius's standard error shrinks by about
+    # √2, somewhat more where the jackknife's leverage correction shrinks with the doubled information.
+    for i in range(3):
+        ratio = alone.parameter(f"wheel_radius[{i}]").standard_error / both.parameter(f"wheel_radius[{i}]").standard_error
+        assert 1.2 < ratio < 2.0, (i, ratio)
+
+
+# ----------------------------------------------------------------- honest weak parameters
+
+
+@pytest.fixture(scope="module")
+def zero_spin_inertia():
+    return _sim_log(22, wheel_inertia=0.0)
+
+
+def test_a_zero_truth_is_estimated_near_zero_not_anchored(zero_spin_inertia):
+    log, truth = zero_spin_inertia
+    result = fit(log, load_spec({"robot": ROBOT_GUESS}))
+    spin = result.parameter("wheel_inertia")
+    assert spin.identifiable and spin.standard_error is not None
+    assert spin.value >= 0.0 and spin.value < Z_LIMIT * spin.standard_error
+    if spin.value == 0.0:
+        assert spin.bound == "lower"
+        assert any("wheel_inertia is at its lower bound" in w for w in result.identifiability.warnings)
+    for name in ("mass", "inertia", "rolling_friction"):
+        p = result.parameter(name)
+        assert abs(p.value - truth["robot"][name]) < Z_LIMIT * p.standard_error, p
+
+
+def test_a_fixed_value_with_an_uncertainty_widens_what_depends_on_it(zero_spin_inertia):
+    log, _ = zero_spin_inertia
+    exact = fit(log, load_spec({"robot": dict(ROBOT_GUESS, wheel_inertia=0.0),
+                                "parameters": {"wheel_inertia": {"free": False}}}))
+    stated = fit(log, load_spec({"robot": dict(ROBOT_GUESS, wheel_inertia=0.0),
+                                 "parameters": {"wheel_inertia": {"free": False, "uncertainty": 5e-5}}}))
+    for name in ("mass", "inertia"):
+        assert stated.parameter(name).value == pytest.approx(exact.parameter(name).value, rel=1e-9)
+        assert stated.parameter(name).standard_error > 1.05 * exact.parameter(name).standard_error, name
+    (dependency,) = stated.identifiability.dependencies
+    assert dependency["fixed"] == "wheel_inertia" and dependency["uncertainty"] == 5e-5
+    assert "mass" in dependency["shifts"]
+    assert any(w.startswith("wheel_inertia is fixed at 0 ± 5e-05") for w in stated.identifiability.warnings)
+    assert not exact.identifiability.dependencies
+
+
+def test_logs_of_similar_length_share_the_compiled_fit():
+    long, _ = _sim_log(23, duration=10.0)
+    short, _ = _sim_log(24, duration=9.6)  # the same bucket of padded sizes
+    spec = load_spec({"robot": ROBOT_GUESS})
+    fit(long, spec)
+    compiled = fitting.stage_program._cache_size()
+    result = fit(short, spec)
+    assert fitting.stage_program._cache_size() == compiled
+    assert result.converged
