@@ -118,17 +118,27 @@ def prefix_sum(values, axis: int = -1) -> jax.Array:
                                       default=lambda v: jnp.cumsum(v, axis=axis))
 
 
-def integrate_twist(pose0, increments) -> jax.Array:
+def integrate_twist(pose0, increments, headings=None) -> jax.Array:
     """Poses (..., T + 1, 3) from a start pose (..., 3) and body-frame increments (..., T, 3).
 
     Each increment ν_k Δt_k is taken as a constant twist over its step (exact arc, ``se2_exp``);
     heading is a cumulative sum, so the whole path is computed without a sequential loop.
+
+    Arguments:
+        pose0: (..., 3) the start pose.
+        increments: (..., T, 3) body-frame increments (Δx_b, Δy_b, Δφ).
+        headings: optional (..., T + 1) the headings φ₀ + Σ Δφ when the caller has them
+            without a sum (wheel odometry: the yaw increments telescope, so φ_j − φ₀ is the
+            yaw row of K⁺ applied to θ_j − θ₀), which saves one prefix sum.
     """
     pose0 = jnp.asarray(pose0)
-    dphi = increments[..., 2]
-    heading = pose0[..., None, 2] + jnp.concatenate(
-        [jnp.zeros_like(dphi[..., :1]), prefix_sum(dphi, axis=-1)], axis=-1
-    )
+    if headings is None:
+        dphi = increments[..., 2]
+        heading = pose0[..., None, 2] + jnp.concatenate(
+            [jnp.zeros_like(dphi[..., :1]), prefix_sum(dphi, axis=-1)], axis=-1
+        )
+    else:
+        heading = jnp.asarray(headings)
     step_world = rotate(heading[..., :-1], se2_exp(increments))
     position = pose0[..., None, :2] + jnp.concatenate(
         [jnp.zeros_like(step_world[..., :1, :2]), prefix_sum(step_world[..., :2], axis=-2)], axis=-2

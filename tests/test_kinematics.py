@@ -127,3 +127,31 @@ def test_kinematics_broadcast_over_leading_axes_and_vmap_over_robots():
     assert batched.shape == (3, 2, 7, 4)
     for k, robot in enumerate(robots):
         np.testing.assert_allclose(batched[k], oj.wheel_speeds(robot, twists), atol=EXACT)
+
+
+def test_prefix_sum_equals_numpy_cumsum_on_any_axis():
+    # the CPU scan and the built-in cumulative sum: the same sums, one order (a running total)
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(4, 50, 3))
+    for axis in (0, 1, -1):
+        np.testing.assert_allclose(oj.kinematics.prefix_sum(values, axis=axis), np.cumsum(values, axis=axis),
+                                   rtol=0, atol=EXACT)
+    eager = oj.kinematics.prefix_sum(values, axis=1)
+    np.testing.assert_array_equal(jax.jit(lambda v: oj.kinematics.prefix_sum(v, axis=1))(values), eager)
+    # its gradient is the reversed running sum of the cotangent
+    grad = jax.grad(lambda v: jnp.sum(oj.kinematics.prefix_sum(v, axis=1) * np.arange(50.0)[:, None]))(values)
+    np.testing.assert_allclose(grad[0, :, 0], np.cumsum(np.arange(50.0)[::-1])[::-1], atol=EXACT)
+
+
+def test_integrate_twist_with_given_headings_equals_the_summed_ones():
+    rng = np.random.default_rng(8)
+    increments = rng.normal(0, 0.05, (2, 40, 3))
+    pose0 = np.array([[1.0, -2.0, 0.4], [0.0, 0.5, -3.0]])
+    headings = pose0[:, None, 2] + np.concatenate([np.zeros((2, 1)), np.cumsum(increments[..., 2], -1)], -1)
+    summed = oj.kinematics.integrate_twist(pose0, increments)
+    given = oj.kinematics.integrate_twist(pose0, increments, headings=headings)
+    np.testing.assert_allclose(given, summed, atol=EXACT)
+    np.testing.assert_allclose(summed[:, :, 2], headings, atol=EXACT)
+    # a straight step of length 1 at heading φ moves (cos φ, sin φ)
+    one = oj.kinematics.integrate_twist(np.array([0.0, 0.0, 0.7]), np.array([[1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(one[-1], [np.cos(0.7), np.sin(0.7), 0.7], atol=EXACT)

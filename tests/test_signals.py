@@ -115,6 +115,41 @@ def test_resample_rejects_bad_input():
         signals.resample(t, t, t, offset=np.zeros(2))
 
 
+def test_interval_lookup_finds_the_same_intervals_as_a_binary_search(rng):
+    # bursts and gaps: cells must be refined until none holds more than LOOKUP_PROBES samples
+    t = np.concatenate([_nonuniform_times(rng, 80), 2.0 + np.cumsum(rng.uniform(1e-4, 2e-4, 30)),
+                        3.0 + _nonuniform_times(rng, 40)])
+    lookup = signals.interval_lookup(t)
+    per_cell = np.bincount(np.floor((t - t[0]) * lookup["inverse_cell"]).astype(int))
+    assert per_cell.max() <= signals.LOOKUP_PROBES
+    tq = np.concatenate([rng.uniform(t[0] - 0.5, t[-1] + 0.5, 400), t, t[:-1] + 1e-9])  # on and beside samples
+    x = rng.normal(size=(t.size, 2))
+    for method in ("linear", "cubic"):
+        plain = np.asarray(signals.resample(t, x, tq, method=method))
+        fast = np.asarray(signals.resample(t, x, tq, method=method, lookup=lookup))
+        np.testing.assert_array_equal(fast, plain)
+    i_want = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, t.size - 2)
+    np.testing.assert_array_equal(np.asarray(signals._interval(jnp.asarray(t), jnp.asarray(tq), lookup)), i_want)
+
+
+def test_given_tangents_equal_the_computed_ones(rng):
+    t = _nonuniform_times(rng)
+    x = rng.normal(size=(t.size, 3))
+    tq = rng.uniform(t[0], t[-1], 30)
+    tangents = signals.hermite_tangents(t, x)
+    np.testing.assert_allclose(tangents, np.gradient(x, t, axis=0), atol=ROUNDOFF)
+    # computed apart or inside the resampling kernel: the same formula, fused differently
+    np.testing.assert_allclose(np.asarray(signals.resample(t, x, tq, method="cubic", tangents=tangents)),
+                               np.asarray(signals.resample(t, x, tq, method="cubic")), rtol=0, atol=ROUNDOFF)
+
+
+def test_interval_lookup_rejects_bad_times():
+    with pytest.raises(InputError, match="t_src.*T >= 2"):
+        signals.interval_lookup(np.array([1.0]))
+    with pytest.raises(InputError, match="strictly increasing"):
+        signals.interval_lookup(np.array([0.0, 1.0, 1.0, 2.0]))
+
+
 # ---------------------------------------------------------------- Savitzky-Golay
 
 
