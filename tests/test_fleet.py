@@ -41,6 +41,12 @@ TIE_SE_RTOL = 1e-4
 # The sharded batch runs one log per device where the local batch ran three on one device: XLA
 # may vectorise the batched reductions differently, so sums are reassociated (agreement to
 # rounding in the estimates, 1e-9 in the standard errors, measured 6e-10).
+# Along a weakly determined direction the optimum itself is fixed by the gradient only to
+# rounding times the information's condition number (~1e9 here for J_w against M): a padded
+# log's other summation order moved J_w by 7e-8 of itself, 4e-7 of its standard error. So a
+# value must also agree to this fraction of its standard error, far below any statistical
+# meaning, whichever of the two bounds is wider.
+SE_FRACTION = 1e-5
 SHARDED_RTOL = 1e-10
 SHARDED_SE_RTOL = 1e-8
 SECONDS, SHORT_SECONDS = 8.0, 6.0
@@ -106,7 +112,8 @@ def assert_same(batched, single):
     assert [p.name for p in batched.parameters] == [p.name for p in single.parameters]
     for b, s in zip(batched.parameters, single.parameters):
         assert (b.free, b.identifiable, b.unit, b.initial) == (s.free, s.identifiable, s.unit, s.initial), b.name
-        assert b.value == pytest.approx(s.value, rel=value_rtol, abs=1e-15), b.name
+        weak = SE_FRACTION * (s.standard_error or 0.0)
+        assert b.value == pytest.approx(s.value, rel=value_rtol, abs=max(1e-15, weak)), b.name
         if s.standard_error is None:
             assert b.standard_error is None, b.name
         else:
@@ -129,8 +136,10 @@ def assert_same(batched, single):
     assert bi.condition_number == pytest.approx(si.condition_number, rel=se_rtol)
     for b, s in zip(batched.residuals, single.residuals, strict=True):
         assert (b.name, b.unit, b.count, b.noise_assumed) == (s.name, s.unit, s.count, s.noise_assumed)
-        for key in ("rms", "mean", "noise_estimate", "lag1_autocorrelation"):
+        for key in ("rms", "noise_estimate", "lag1_autocorrelation"):
             assert getattr(b, key) == pytest.approx(getattr(s, key), rel=se_rtol, abs=1e-12), (b.name, key)
+        # a mean near 0 is a cancellation of residuals of size rms: compare it on that scale
+        assert b.mean == pytest.approx(s.mean, abs=se_rtol * s.rms), b.name
     assert (batched.validation is None) == (single.validation is None)
     if single.validation is not None:
         np.testing.assert_allclose(batched.validation["fit_span_s"], single.validation["fit_span_s"], rtol=1e-12)
@@ -250,7 +259,8 @@ def test_sharded_over_four_devices_equals_one_device(fleet, sharded_run):
         local = local.to_dict()
         for a, b in zip(sharded["parameters"], local["parameters"], strict=True):
             assert a["name"] == b["name"]
-            assert a["value"] == pytest.approx(b["value"], rel=SHARDED_RTOL), a["name"]
+            weak = SE_FRACTION * (b["standard_error"] or 0.0)  # as in assert_same
+            assert a["value"] == pytest.approx(b["value"], rel=SHARDED_RTOL, abs=weak), a["name"]
             if b["standard_error"] is not None:
                 assert a["standard_error"] == pytest.approx(b["standard_error"], rel=SHARDED_SE_RTOL), a["name"]
         scale = np.max(np.abs(local["covariance"]))

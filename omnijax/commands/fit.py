@@ -340,6 +340,14 @@ def enable_compile_cache() -> str | None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     except (OSError, AttributeError):  # unwritable home, or a JAX without these options: no cache
         return None
+    try:
+        # Beside it, the fit's traced programs (omnijax.identify.programs): a warm run then skips
+        # tracing the fit's Python as well as compiling it.
+        from omnijax.identify import programs
+
+        programs.enable(Path(current).parent / "programs")
+    except OSError:
+        pass
     return current
 
 
@@ -468,7 +476,7 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         from omnijax.identify.plots import write_plots
 
         names = getattr(log.joints, "names", None) if log.joints is not None else None
-        written = write_plots(result, out_dir, joint_names=names)
+        written = write_plots(result, out_dir, joint_names=names, parallel=True)
     timings["plots_s"] = time.perf_counter() - t
     progress.stage("writing report")
     t = time.perf_counter()

@@ -229,7 +229,8 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
         identifiability=Identifiability(rank=rank, n_free=int((free & joint_free).sum()), condition_number=condition,
                                         unidentified=tuple(unidentified_info), warnings=tuple(warnings),
                                         dependencies=tuple(dependencies)),
-        converged=status in CONVERGED_STATUS, iterations=int(outputs["iterations"]), cost=float(outputs["cost"]),
+        converged=status in CONVERGED_STATUS, iterations=int(sum(int(i) for i in outputs["joint_iterations"])),
+        cost=float(outputs["cost"]),
         message=message, method=method, validation=validation, timings=timings, series=series)
 
 

@@ -227,16 +227,19 @@ def _prepare(context: PrepareContext):
 def _residuals(data, point):
     robot = point.robot
     if "friction_samples" in data:  # the friction width is free: recompute the smooth sign's moment
-        sign = jnp.einsum("wj,wjn->wn", data["friction_weights"],
-                          smooth_sign(data["friction_samples"], robot.friction_width))
+        sign = jnp.sum(data["friction_weights"][..., None] * smooth_sign(data["friction_samples"], robot.friction_width),
+                       axis=1)
     else:
         sign = data["friction"]
     friction = friction_torque(robot, sign, data["speed"])
     wrench = torque_wrench(robot, data["torque"] - friction + robot.wheel_inertia * data["dspeed"])
     estimator = twist_estimator(robot)  # K⁺ (3, N)
-    twist_rate = -data["dspeed"] @ estimator.T  # ∫ψ ν̇ = −∫ψ' ν
-    second = jnp.einsum("in,wnm,jm->wij", estimator, data["second"], estimator)  # ∫ψ ν νᵀ
-    inertial = (twist_rate + coriolis_of_second_moment(second)) @ mass_matrix(robot).T
+    twist_rate = -linalg.rows_times(data["dspeed"], estimator)  # ∫ψ ν̇ = −∫ψ' ν
+    # ∫ψ ν νᵀ = K⁺ (∫ψ ω ωᵀ) K⁺ᵀ; the Coriolis term needs its yaw row only.
+    yaw_row = linalg.rows_times(jnp.swapaxes(data["second"], -1, -2), estimator[2:])[..., 0]  # (W, N)
+    second = jnp.zeros(data["second"].shape[:-2] + (3, 3), yaw_row.dtype).at[..., 2, :].set(
+        linalg.rows_times(yaw_row, estimator))
+    inertial = (twist_rate + coriolis_of_second_moment(second)) * jnp.diagonal(mass_matrix(robot))
     return wrench - inertial
 
 

@@ -21,14 +21,15 @@ down is estimated within its bounds and reported without a number.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.identify import objective, uncertainty
+from omnijax.identify import objective, programs, uncertainty
 from omnijax.identify.parameters import LOG
 from omnijax.identify.problem import FitProblem, build_problem
 from omnijax.identify.solver import levenberg_marquardt
@@ -38,10 +39,16 @@ __all__ = ["fit", "fit_core", "Stages", "DEFAULT_STAGES", "stage_program", "fini
            "series_stage", "joint_mask", "scale_mask", "channels_of", "JOINT", "SCALE_DIRECTION"]
 
 JOINT = "joint"
+# XLA:CPU's classic fusion emitters: the fit's programs compile in 60–70 % of the time the
+# default (MLIR) emitters take, and run as fast (measured on the 10-minute log: the stage
+# program 7.4 against 10.7 s to compile, 1.0 against 1.2 s to run). A debug option of this one
+# compilation, not global configuration; backends other than the CPU do not read it.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+compiled = functools.partial(jax.jit, compiler_options=COMPILER_OPTIONS)
 
 
 def _use(problem: FitProblem, names) -> dict:
-    return {name: jnp.asarray(name in names) for name in problem.config.streams}
+    return {name: np.bool_(name in names) for name in problem.config.streams}
 
 
 # ----------------------------------------------------------------------------------- stages
@@ -49,8 +56,7 @@ def _use(problem: FitProblem, names) -> dict:
 WARM_STEPS = 4  # Gauss–Newton steps in physical values before a stage's damped steps (where a stream asks)
 
 
-@jax.jit
-def stage_program(problem: FitProblem, x, use, free, warm, max_iterations, blocks):
+def stage_program_impl(problem: FitProblem, x, use, free, warm, max_iterations, blocks):
     """One stage: Levenberg–Marquardt from θ (P,) over the ``free`` entries on the streams in ``use``
     (after a warm start on the ``warm`` entries), then every used stream's noise re-estimated at
     the optimum. ``blocks``: also the per-chunk information at the optimum (for the covariance).
@@ -111,8 +117,7 @@ def _statistics(problem: FitProblem, terms) -> dict:
     return out
 
 
-@jax.jit
-def finish_program(problem: FitProblem, x, free, scale_ambiguous, terms) -> dict:
+def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) -> dict:
     """Identifiability, covariance, sensitivities, lags and residual statistics at the optimum.
 
     ``scale_ambiguous`` (P,) marks the entries of the r–M–J scale direction when no stream fixes
@@ -149,8 +154,7 @@ def finish_program(problem: FitProblem, x, free, scale_ambiguous, terms) -> dict
                 statistics=_statistics(problem, terms), **ident)
 
 
-@jax.jit
-def validation_weights(problem: FitProblem, fraction) -> tuple:
+def validation_weights_impl(problem: FitProblem, fraction) -> tuple:
     """(span (3,) [first, split, last] s, {stream: its weights for fitting the part before the split})."""
     lo, hi = jnp.inf, -jnp.inf
     for name in problem.config.streams:
@@ -168,10 +172,11 @@ def validation_weights(problem: FitProblem, fraction) -> tuple:
     return jnp.stack([lo, split, hi]), weights
 
 
-@jax.jit
-def prediction_program(problem: FitProblem, terms, split) -> dict:
-    """Per stream and channel: rms of the residuals on the valid rows at or after ``split``
-    (predicted: the fit saw only the rows before), their count, and the noise floor."""
+def prediction_program_impl(problem: FitProblem, terms, span) -> dict:
+    """Per stream and channel: rms of the residuals on the valid rows at or after the split
+    (``span`` (3,) [first, split, last] s: predicted, the fit saw only the rows before), their
+    count, and the noise floor."""
+    split = span[1]
     out = {}
     for name in problem.config.streams:
         entry, data = REGISTRY[name], problem.streams[name]
@@ -227,9 +232,10 @@ class Stages:
     validation_weights: Callable = None
     prediction_program: Callable = None
     batched: bool = False
+    host_free: Any = None  # batched: the stack's free masks (B, P) on the host
 
 
-def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None) -> dict:
+def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, put=None) -> dict:
     """Every stage of the fit on one problem (module docstring); a pure function of the problem.
 
     Arguments:
@@ -237,66 +243,79 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None) -
         progress: optional callable progress(stage, step, total, cost), called between stages
             (it reads the stage's results: the most iterations and the summed cost of a stack).
         stages: the stage functions (default: this module's, for one problem).
+        put: how a host array with the problem's leading shape (the free masks) is placed for
+            the stages (default: as it is; a fleet shards it like the problem).
 
     Returns:
-        a dict of arrays: ``x`` (P,) the estimate, ``cost``, ``iterations`` and ``status`` of
-        the joint solves, ``stages`` {stage: (iterations, cost, status)}, ``noise`` (the final
-        noise models), ``joint_free``, the outputs of :func:`finish_program`, and
-        ``validation`` (or None).
+        a dict of arrays: ``x`` (P,) the estimate, ``cost`` and ``status`` of the last joint
+        solve, ``joint_iterations`` (the iterations of each joint solve), ``stages`` {stage:
+        (iterations, cost, status)}, ``noise`` (the final noise models), ``joint_free``, the
+        outputs of :func:`finish_program`, and ``validation`` (or None).
+
+    The glue between the stages is host arithmetic on the spec's masks: every operation on a
+    device array outside a compiled stage would be a compiled program of its own (each one a
+    lowering and a cache read, 40 ms apiece measured).
     """
     program = stages or DEFAULT_STAGES
+    put = put or (lambda a: a)
     config, layout = problem.config, problem.config.layout
-    x = jnp.asarray(problem.x0)
-    free = jnp.asarray(problem.free)
-    nowhere = jnp.zeros_like(free)
-    limit = jnp.asarray(config.max_iterations)
+    free = np.asarray(problem.free) if not stages or not stages.batched else stages.host_free
+    nowhere = np.zeros_like(free)
+    limit = np.int32(config.max_iterations)
     record = {}
 
     def run(stage, problem, x, use, mask, warm=nowhere, max_iterations=limit, blocks=False):
-        solution, noise = program.stage_program(problem, x, use, mask, warm, max_iterations, jnp.asarray(blocks))
+        solution, noise = program.stage_program(problem, x, use, put(mask), put(warm), max_iterations, np.bool_(blocks))
         if stage is not None:
             record[stage] = (solution.iterations, solution.cost, solution.status)
             if progress is not None:
-                progress(stage, int(jnp.max(solution.iterations)), config.max_iterations,
-                         float(jnp.sum(solution.cost)))
+                progress(stage, int(np.max(solution.iterations)), config.max_iterations,
+                         float(np.sum(solution.cost)))
         return solution, noise
 
+    x = problem.x0
     for name in config.streams:
         entry = REGISTRY[name]
         if not entry.owns:
             continue
-        mask = free & jnp.asarray(layout.mask(entry.owns))
+        mask = free & layout.mask(entry.owns)
         solution, noise = run(name, problem, x, _use(problem, {name}), mask, warm=mask if entry.warm_start else nowhere)
         x = solution.x
         problem = problem.replace(noise=noise)
-    joint_free = free & jnp.asarray(joint_mask(problem))
+    joint_free = free & joint_mask(problem)
     use = _use(problem, config.streams)
-    iterations = 0
+    joint_iterations = []
     for _ in range(2):  # the second time with the noise estimated at the first optimum
         solution, noise = run(JOINT, problem, x, use, joint_free)
         x = solution.x
-        iterations = iterations + solution.iterations
+        joint_iterations.append(solution.iterations)
         problem = problem.replace(noise=noise)
     if progress is not None:
-        progress("covariance", 0, None, float(jnp.sum(solution.cost)))
-    final, _ = run(None, problem, x, use, joint_free, max_iterations=jnp.asarray(0), blocks=True)
-    outputs = dict(x=x, cost=solution.cost, iterations=iterations, status=solution.status, stages=record,
-                   noise=problem.noise, joint_free=joint_free,
-                   **program.finish_program(problem, x, joint_free, jnp.asarray(scale_mask(problem)), final.aux))
+        progress("covariance", 0, None, float(np.sum(solution.cost)))
+    final, _ = run(None, problem, x, use, joint_free, max_iterations=np.int32(0), blocks=True)
+    outputs = dict(x=x, cost=solution.cost, joint_iterations=tuple(joint_iterations), status=solution.status,
+                   stages=record, noise=problem.noise, joint_free=joint_free,
+                   **program.finish_program(problem, x, put(joint_free), scale_mask(problem), final.aux))
     outputs["validation"] = None
     if config.validation_fraction > 0:
         if progress is not None:
             progress("validation", 0, None, None)
-        span, weights = program.validation_weights(problem, jnp.asarray(config.validation_fraction))
+        span, weights = program.validation_weights(problem, np.float64(config.validation_fraction))
         early = problem.replace(streams={name: dict(data, weight=weights[name])
                                          for name, data in problem.streams.items()})
         held, noise = run(None, early, x, use, joint_free)
         early = early.replace(noise=noise)
-        outputs["validation"] = dict(span=span, predictions=program.prediction_program(early, held.aux, span[..., 1]),
+        outputs["validation"] = dict(span=span, predictions=program.prediction_program(early, held.aux, span),
                                      iterations=held.iterations, status=held.status)
     return outputs
 
 
+# The stages as compiled programs (through the traced-program cache of ``programs``, a plain
+# jit unless it is enabled); their *_impl bodies are what a fleet maps over a stack.
+stage_program = programs.cached("stage", stage_program_impl, COMPILER_OPTIONS)
+finish_program = programs.cached("finish", finish_program_impl, COMPILER_OPTIONS)
+validation_weights = programs.cached("validation_weights", validation_weights_impl, COMPILER_OPTIONS)
+prediction_program = programs.cached("prediction", prediction_program_impl, COMPILER_OPTIONS)
 DEFAULT_STAGES = Stages(stage_program=stage_program, finish_program=finish_program,
                         validation_weights=validation_weights, prediction_program=prediction_program)
 
@@ -378,7 +397,23 @@ def _series_impl(robot, offset, joints, dt_w, window, pose, pose_window):
     return speed_model, torque_model
 
 
-_series = jax.jit(_series_impl, static_argnames=("window", "pose_window"))
+def _series(robot, offset, joints, dt_w, window, pose, pose_window):
+    return _SERIES[(window, pose_window)](robot, offset, joints, dt_w, pose)
+
+
+class _SeriesPrograms(dict):
+    """One cached program per (window, pose window) pair: the windows are static sizes."""
+
+    def __missing__(self, windows):
+        window, pose_window = windows
+        program = programs.cached(f"series-{window}-{pose_window}", lambda robot, offset, joints, dt_w, pose:
+                                  _series_impl(robot, offset, joints, dt_w, window, pose, pose_window),
+                                  COMPILER_OPTIONS)
+        self[windows] = program
+        return program
+
+
+_SERIES = _SeriesPrograms()
 
 
 # ----------------------------------------------------------------------------------- fit
@@ -409,7 +444,9 @@ def fit(log, spec, *, progress=None, streams=None):
         prepared = build_problem(log, spec, streams=streams)
         timings = {"prepare": time.perf_counter() - t_start}
         t0 = time.perf_counter()
-        outputs = fit_core(prepared.problem, progress)
+        # On the device once (committed): every stage then gets the same kind of input.
+        problem = jax.device_put(prepared.problem, jax.devices()[0])
+        outputs = fit_core(problem, progress)
         outputs = jax.tree.map(np.asarray, outputs)
         timings["solve"] = time.perf_counter() - t0
         return assemble(prepared, outputs, log, spec, timings, t_start)

@@ -74,13 +74,13 @@ def batched_stages(mesh) -> fitting.Stages:
         local = jax.vmap(fn, in_axes=tuple(0 if b else None for b in batched_args))
         specs = tuple(axis if b else PartitionSpec() for b in batched_args)
         return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=axis, check_vma=False),
-                       compiler_options={"xla_cpu_multi_thread_eigen": False})
+                       compiler_options=fitting.COMPILER_OPTIONS)
 
     return fitting.Stages(
-        stage_program=batched(fitting.stage_program, (True, True, False, True, True, False, False)),
-        finish_program=batched(fitting.finish_program, (True, True, True, False, True)),
-        validation_weights=batched(fitting.validation_weights, (True, False)),
-        prediction_program=batched(fitting.prediction_program, (True, True, True)),
+        stage_program=batched(fitting.stage_program_impl, (True, True, False, True, True, False, False)),
+        finish_program=batched(fitting.finish_program_impl, (True, True, True, False, True)),
+        validation_weights=batched(fitting.validation_weights_impl, (True, False)),
+        prediction_program=batched(fitting.prediction_program_impl, (True, True, True)),
         batched=True,
     )
 
@@ -148,7 +148,9 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
             info.groups.append(list(members))
             stacked = _stack([prepared[i].problem for i in members])
             stacked, count = sharding.pad_to_multiple(stacked, info.devices)
-            outputs = fitting.fit_core(sharding.shard_batch(stacked, mesh), progress, stages=stages)
+            run = dataclasses.replace(stages, host_free=np.asarray(stacked.free))
+            outputs = fitting.fit_core(sharding.shard_batch(stacked, mesh), progress, stages=run,
+                                       put=lambda a: sharding.shard_batch(a, mesh))
             outputs = jax.tree.map(np.asarray, sharding.gather(outputs))
             for row, i in enumerate(members):
                 t1 = time.perf_counter()

@@ -31,7 +31,7 @@ import numpy as np
 from omnijax.frames import rotate_components
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register, segment_mean
 from omnijax.kinematics import integrate_twist, twist_estimator
-from omnijax.signals import resample
+from omnijax.signals import interval_lookup, resample
 
 __all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps"]
 
@@ -119,6 +119,12 @@ def _prepare(context: PrepareContext):
         "wheel_time": pad_rows(wheel_time, t, "linear"),
         "wheel_angle": pad_rows(angle, t, "linear"),
     }
+    # Computed once: the cubic's slopes at the wheel samples, and the table that finds each pose
+    # sample's wheel interval without a binary search (signals.interval_lookup).
+    data["wheel_slope"] = np.gradient(data["wheel_angle"], data["wheel_time"], axis=0)
+    lookup = interval_lookup(data["wheel_time"])
+    data["lookup"] = {"index": pad_rows(lookup["index"], bucket(len(lookup["index"]))),
+                      "origin": lookup["origin"], "inverse_cell": lookup["inverse_cell"]}
     return data
 
 
@@ -135,12 +141,18 @@ def _nuisance_weight(data):
 
 
 def _residuals(data, point):
-    offset = point.extras["time_offset"]
-    angles = resample(data["wheel_time"], data["wheel_angle"], data["time"], offset=offset, method="cubic")
-    estimator = twist_estimator(point.robot)  # (3, N)
-    increments = jnp.diff(angles, axis=0) @ estimator.T
-    path = integrate_twist(jnp.zeros(3, angles.dtype), increments)  # (K, 3)
     import jax
+
+    offset = point.extras["time_offset"]
+    angles = resample(data["wheel_time"], data["wheel_angle"], data["time"], offset=offset, method="cubic",
+                      tangents=data["wheel_slope"], lookup=data["lookup"])
+    estimator = twist_estimator(point.robot)  # (3, N)
+    # A dot here (not linalg.rows_times): under the Jacobian's batch of tangents it is the faster
+    # form, measured 71 against 84 ms on the 10-minute log.
+    increments = jnp.diff(angles, axis=0) @ estimator.T
+    # The yaw increments telescope: the heading needs no running sum.
+    headings = (angles - angles[0]) @ estimator[2]
+    path = integrate_twist(jnp.zeros(3, angles.dtype), increments, headings=headings)  # (K, 3)
 
     w = _nuisance_weight(data)
     segment = data["segment"]
@@ -209,5 +221,5 @@ KINEMATIC = register(Stream(
     channel_noise=lambda noise: ((noise["position"], noise["estimate"][0]), (noise["heading"], noise["estimate"][1])),
     absolute_scale=True,
     padding={"time": "linear", "pose": "edge", "segment": "edge", "chunk": "edge", "wheel_time": "linear",
-             "wheel_angle": "linear"},
+             "wheel_angle": "linear", "wheel_slope": "edge", "lookup": "edge"},
 ))

@@ -18,6 +18,8 @@ information (for the covariance) — so a compiled fit holds one copy of the Jac
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.extend
 import jax.numpy as jnp
@@ -94,23 +96,36 @@ def zeros_like_shapes(shapes):
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
-def _each(problem, use, compute):
-    """{name: compute(name)} over the present streams, each under ``lax.cond`` on ``use[name]``
-    (zeros of the same structure when it is off); each stream's Python traced once."""
+def _each(problem, use, compute, *args):
+    """{name: compute(problem, name, *args)} over the present streams, each under ``lax.cond`` on
+    ``use[name]`` (zeros of the same structure when it is off).
+
+    ``compute`` is a nested ``jax.jit`` with ``name`` static: its trace is cached, so the shapes
+    (``eval_shape``) and the branch reuse one trace — tracing is a large share of a fit's start-up.
+    """
     out = {}
     for name in problem.config.streams:
-        run, shapes = trace_once(lambda n=name: compute(n))
-        out[name] = jax.lax.cond(use[name], run, lambda shapes=shapes: zeros_like_shapes(shapes))
+        one = functools.partial(compute, name=name)
+        shapes = jax.eval_shape(one, problem, *args)
+        out[name] = jax.lax.cond(use[name], lambda one=one: one(problem, *args),
+                                 lambda shapes=shapes: zeros_like_shapes(shapes))
     return out
 
 
+@functools.partial(jax.jit, static_argnames="name")
+def _stream_cost(problem, x, *, name: str):
+    return 0.5 * jnp.sum(whitened(problem, name, x) ** 2)
+
+
+@jax.jit
 def cost(problem, x, use):
     """½ Σ r² over the streams in ``use`` at θ (P,) (Huber's ½ Σ ρ under that loss)."""
-    parts = _each(problem, use, lambda name: 0.5 * jnp.sum(whitened(problem, name, x) ** 2))
+    parts = _each(problem, use, _stream_cost, x)
     return sum(parts.values(), jnp.zeros((), x.dtype))
 
 
-def _stream_terms(problem, name: str, x, blocks):
+@functools.partial(jax.jit, static_argnames="name")
+def _stream_terms(problem, x, blocks, *, name: str):
     """One stream's terms at θ: Gauss–Newton (cost, H, g), raw residuals, chunk scores and information."""
     entry, data = REGISTRY[name], problem.streams[name]
     columns = stream_columns(problem, name)
@@ -130,12 +145,15 @@ def _stream_terms(problem, name: str, x, blocks):
     h = jnp.zeros((p, p), x.dtype).at[np.ix_(columns, columns)].set(jac_mapped.T @ jac_mapped)
     g = jnp.zeros(p, x.dtype).at[columns].set(jac_mapped.T @ mapped.reshape(-1))
     n_chunks = data["chunks"].shape[0]
-    sub_scores = jax.ops.segment_sum(jnp.einsum("kd,kdp->kp", irls * white, jac), data["chunk"],
-                                     num_segments=n_chunks)
+    # Products spelled out: XLA:CPU runs these small-contraction einsums as slow library calls.
+    weighted = irls * white
+    row_scores = sum(weighted[:, d, None] * jac[:, d] for d in range(jac.shape[1]))  # (K, p_s)
+    sub_scores = jax.ops.segment_sum(row_scores, data["chunk"], num_segments=n_chunks)
     scores = jnp.zeros((n_chunks, p), x.dtype).at[:, columns].set(sub_scores)
 
     def information():
-        sub = jax.ops.segment_sum(jnp.einsum("kdp,kd,kdq->kpq", jac, irls, jac), data["chunk"], num_segments=n_chunks)
+        rows = sum(jac[:, d, :, None] * (irls[:, d, None] * jac[:, d])[:, None, :] for d in range(jac.shape[1]))
+        sub = jax.ops.segment_sum(rows, data["chunk"], num_segments=n_chunks)
         return jnp.zeros((n_chunks, p, p), x.dtype).at[:, columns[:, None], columns[None, :]].set(sub)
 
     chunk_information = jax.lax.cond(blocks, information, lambda: jnp.zeros((n_chunks, p, p), x.dtype))
@@ -143,6 +161,7 @@ def _stream_terms(problem, name: str, x, blocks):
             "information": chunk_information}
 
 
+@jax.jit
 def linearize(problem, x, use, blocks=False):
     """(cost, H = JᵀJ (P, P), g = Jᵀr (P,), terms) at θ over the streams in ``use``.
 
@@ -150,6 +169,6 @@ def linearize(problem, x, use, blocks=False):
     (C, P, P)}}: the per-chunk scores (with Huber's IRLS weights) and, where ``blocks`` is set
     (it may be traced), the per-chunk information, for the sandwich covariance.
     """
-    terms = _each(problem, use, lambda name: _stream_terms(problem, name, x, blocks))
+    terms = _each(problem, use, _stream_terms, x, jnp.asarray(blocks))
     total = [sum((t[k] for t in terms.values()), jnp.zeros((), x.dtype)) for k in ("cost", "h", "g")]
     return total[0], total[1], total[2], terms

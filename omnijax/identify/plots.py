@@ -211,7 +211,55 @@ def plot_correlation(path, names, correlation) -> Path | None:
     return Path(path)
 
 
-def write_plots(result, out_dir, *, joint_names=None) -> list[Path]:
+def _jobs(result, out_dir: Path, joint_names) -> list:
+    """The plots of a result as (callable, kwargs) pairs, in file order."""
+    series = result.series or {}
+    jobs = []
+    time = series.get("time")
+    if time is not None:
+        if "wheel_speed_measured" in series and "wheel_speed_model" in series:
+            jobs.append((plot_series, dict(path=out_dir / "wheel_speeds.png", time=time,
+                                           measured=series["wheel_speed_measured"], model=series["wheel_speed_model"],
+                                           quantity="wheel speed", unit="rad/s", names=joint_names)))
+        if "torque_measured" in series and "torque_model" in series:
+            jobs.append((plot_series, dict(path=out_dir / "torques.png", time=time, measured=series["torque_measured"],
+                                           model=series["torque_model"], quantity="wheel torque", unit="N·m",
+                                           names=joint_names)))
+    residuals = {k.split("/", 1)[1]: v for k, v in series.items() if k.startswith("residual/")}
+    jobs.append((plot_residuals, dict(path=out_dir / "residuals.png", residuals=residuals, streams=result.residuals)))
+    jobs.append((plot_validation, dict(path=out_dir / "validation.png", validation=result.validation)))
+    jobs.append((plot_correlation, dict(path=out_dir / "correlation.png", names=result.free_names,
+                                        correlation=result.correlation)))
+    return jobs
+
+
+def _forked(jobs) -> int | None:
+    """Run ``jobs`` in a forked child (POSIX); its pid, or None where there is no fork.
+
+    The child draws with matplotlib and numpy only, never with JAX (whose threads a fork does
+    not copy), and ends with ``os._exit``. JAX warns about any fork; that warning is silenced
+    here for this one.
+    """
+    import os
+    import warnings
+
+    if not hasattr(os, "fork"):
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        pid = os.fork()
+    if pid == 0:  # the child
+        status = 0
+        try:
+            for function, kwargs in jobs:
+                function(**kwargs)
+        except BaseException:  # noqa: BLE001 - the parent redraws what the child could not
+            status = 1
+        os._exit(status)
+    return pid
+
+
+def write_plots(result, out_dir, *, joint_names=None, parallel: bool = False) -> list[Path]:
     """Write the PNG plots of ``result`` into ``out_dir`` and return the files written.
 
     Files: wheel_speeds.png and torques.png (measured vs model per wheel over time),
@@ -224,23 +272,24 @@ def write_plots(result, out_dir, *, joint_names=None) -> list[Path]:
             ``correlation``).
         out_dir: folder to write into (created).
         joint_names: N joint names for the panel titles.
+        parallel: draw the two time-series plots in a forked process while this one draws the
+            others (POSIX; matplotlib is single-threaded, and on two cores this halves the 3–4 s
+            the five plots of a 10-minute log take). ``omnijax fit`` sets it.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    series = result.series or {}
-    written: list[Path | None] = []
-    time = series.get("time")
-    if time is not None:
-        if "wheel_speed_measured" in series and "wheel_speed_model" in series:
-            written.append(plot_series(out_dir / "wheel_speeds.png", time, series["wheel_speed_measured"],
-                                       series["wheel_speed_model"], quantity="wheel speed", unit="rad/s",
-                                       names=joint_names))
-        if "torque_measured" in series and "torque_model" in series:
-            written.append(plot_series(out_dir / "torques.png", time, series["torque_measured"],
-                                       series["torque_model"], quantity="wheel torque", unit="N·m",
-                                       names=joint_names))
-    residuals = {k.split("/", 1)[1]: v for k, v in series.items() if k.startswith("residual/")}
-    written.append(plot_residuals(out_dir / "residuals.png", residuals, result.residuals))
-    written.append(plot_validation(out_dir / "validation.png", result.validation))
-    written.append(plot_correlation(out_dir / "correlation.png", result.free_names, result.correlation))
-    return [p for p in written if p is not None]
+    jobs = _jobs(result, out_dir, joint_names)
+    child = [job for job in jobs if job[0] is plot_series] if parallel else []
+    mine = [job for job in jobs if job not in child] if child else jobs
+    pid = _forked(child) if child else None
+    if pid is None:
+        mine = jobs
+    written = {id(job): function(**kwargs) for job in mine for function, kwargs in [job]}
+    if pid is not None:
+        import os
+
+        _, status = os.waitpid(pid, 0)
+        for job in child:
+            path = Path(job[1]["path"])
+            written[id(job)] = path if status == 0 and path.is_file() else job[0](**job[1])
+    return [written[id(job)] for job in jobs if written.get(id(job)) is not None]

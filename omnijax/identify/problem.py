@@ -21,8 +21,7 @@ from omnijax.errors import InputError
 from omnijax.identify import dynamic, kinematic, prior  # noqa: F401  (they register the built-in streams)
 from omnijax.identify.parameters import LOG, NONNEGATIVE, TABLE, Layout
 from omnijax.identify.streams import REGISTRY, PrepareContext
-from omnijax.kinematics import wheel_jacobian
-from omnijax.robot import Robot
+from omnijax.robot import Robot, geometry_numpy
 
 __all__ = ["FitConfig", "FitProblem", "Prepared", "build_problem", "pad_problem", "check_log_matches_spec",
            "offset_guess", "layout_of"]
@@ -128,8 +127,8 @@ def offset_guess(log, robot, search: float) -> float:
     tw = np.asarray(log.joints.time, float)
     tp = np.asarray(log.pose.time, float)
     pose = np.asarray(log.pose.pose, float)
-    k = np.asarray(wheel_jacobian(robot), float)
-    twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(k).T
+    a, rho = geometry_numpy(robot)  # numpy: an eager jax op would be a compiled program of its own
+    twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(a.T / rho[:, None]).T
     dt = float(np.median(np.diff(tp)))
     h = max(1, int(round(0.025 / dt)))
     if len(tp) <= 2 * h + 10:
@@ -141,7 +140,20 @@ def offset_guess(log, robot, search: float) -> float:
     keep = slice(None, None, max(1, len(tc) // 4000))
     tc, body = tc[keep], body[keep]
     step = min(0.002, search / 50)
-    deltas = np.arange(-search, search + step / 2, step)
+    # Coarse to fine: the match varies on the scale of the motion's bandwidth (~0.1 s), so a grid
+    # 5× coarser finds the basin and the fine grid around it the minimum (62 candidates, not 251).
+    coarse = np.arange(-search, search + 2.5 * step, 5 * step)
+    best = coarse[int(np.argmin(_offset_costs(tc, body, tw, twist, coarse)))]
+    fine = np.arange(best - 5 * step, best + 5.5 * step, step)
+    fine = fine[np.abs(fine) <= search + 1e-12]
+    costs = _offset_costs(tc, body, tw, twist, fine)
+    if not np.any(np.isfinite(costs)):
+        return 0.0
+    return float(fine[int(np.argmin(costs))])
+
+
+def _offset_costs(tc, body, tw, twist, deltas):
+    """The mismatch of the wheel and pose twists (normalised per component) at each candidate offset."""
     query = tc[None, :] + deltas[:, None]
     inside = (query > tw[0]) & (query < tw[-1])
     count = inside.sum(axis=1)
@@ -160,10 +172,7 @@ def offset_guess(log, robot, search: float) -> float:
         model -= body[None, :, i]
         model *= model
         total += np.einsum("dn,dn->d", model, inside) / (var[:, i] + 1e-12)
-    cost = np.where(count >= 10, total / (3 * n[:, 0]), np.inf)
-    if not np.any(np.isfinite(cost)):
-        return 0.0
-    return float(deltas[int(np.argmin(cost))])
+    return np.where(count >= 10, total / (3 * n[:, 0]), np.inf)
 
 
 def _initial_values(spec, layout: Layout, offset: float) -> np.ndarray:

@@ -101,7 +101,7 @@ def load_truth(path) -> dict[str, float]:
                          f"object, got {got}")
     flat = flatten_parameters(table)
     # synthetic's truth.json keeps the clock offset apart: joint clock minus pose clock, the
-    # sign of the fit's time_offset (omnijax.identify.residuals, omnijax.signals.resample).
+    # sign of the fit's time_offset (omnijax.identify.kinematic, omnijax.signals.resample).
     offset = body.get("clock_offset_s")
     if "time_offset" not in flat and isinstance(offset, (int, float)) and not isinstance(offset, bool):
         flat["time_offset"] = float(offset)
@@ -277,8 +277,8 @@ def format_warnings(result) -> list[str]:
         combo = " ".join(f"{w:+.2f}·{name}" for name, w in top)
         lines.append(
             f"the data do not constrain the combination {combo} (information eigenvalue "
-            f"{direction.get('eigenvalue', float('nan')):.2g}); those of them marked NOT IDENTIFIABLE are held "
-            f"at their initial values and not reported"
+            f"{direction.get('eigenvalue', float('nan')):.2g}); those of them marked NOT IDENTIFIABLE are "
+            f"estimated within their bounds but not reported, and the others' errors include this direction"
         )
     if ident.rank < ident.n_free and not lines:
         lines.append(

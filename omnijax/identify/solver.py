@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from omnijax.identify import linalg
-from omnijax.identify.objective import trace_once, zeros_like_shapes
+from omnijax.identify.objective import zeros_like_shapes
 
 __all__ = ["Solution", "levenberg_marquardt", "STATUS", "CONVERGED_STATUS", "RUNNING", "CONVERGED", "GRADIENT",
            "STALLED", "LIMIT", "NOTHING_FREE", "NON_FINITE"]
@@ -117,9 +117,9 @@ def levenberg_marquardt(linearize, cost, x0, free, lower, upper, scale, *, max_i
     warm = jnp.zeros_like(free) if warm is None else warm & free
     warm_left0 = jnp.where(jnp.any(warm), warm_steps, 0)
     nothing_free = ~jnp.any(free)
-    # Traced once: the loop's carry needs the shape of linearize's aux before its body is built.
-    linearize, shapes = trace_once(linearize, x0)
-    zeros_aux = zeros_like_shapes(shapes[3])
+    # The loop's carry needs the shape of linearize's aux before its body is built (a jitted
+    # linearize traces once for both).
+    zeros_aux = zeros_like_shapes(jax.eval_shape(linearize, x0)[3])
 
     def body(state):
         x, c_before, moved, stepped, lam, iteration, warm_left, _, _, _ = state

@@ -1,0 +1,146 @@
+"""A disk cache of the fit's traced programs, so that a later process skips Python tracing.
+
+JAX's persistent compilation cache (which ``omnijax fit`` switches on) stores compiled code,
+but finds it by the *lowered* program: every process still traces the fit's Python into a
+jaxpr and lowers it to StableHLO before the cache can answer — for the stage program of a
+10-minute log 2–3 s on this project's 2-core machine, more than running it. This cache keeps
+the lowered program itself (``jax.export``, serialised) under a key of everything it was traced
+from: the stage's name, the abstract inputs (pytree structure with the static fit config,
+shapes, dtypes), the backend, the versions of JAX and omnijax and a digest of omnijax's own
+source. A later process deserialises it (milliseconds), and its compilation is then a hit of
+the persistent compilation cache.
+
+It is off unless :func:`enable` is called (``omnijax fit`` does, beside the compilation cache;
+nothing happens at import). Only unbatched programs on one device go through it; a fleet fit
+traces once for all its logs anyway. Any failure to read or write an entry falls back to
+tracing: the cache can make a fit faster, never different.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+from pathlib import Path
+
+import jax
+import numpy as np
+
+__all__ = ["enable", "disable", "enabled", "cached", "source_digest"]
+
+_STATE = {"directory": None}
+_MEMORY: dict = {}
+
+
+def enable(directory) -> Path:
+    """Keep traced programs in ``directory`` (created) from now on in this process; returns it."""
+    path = Path(directory)
+    path.mkdir(parents=True, exist_ok=True)
+    _STATE["directory"] = path
+    return path
+
+
+def disable() -> None:
+    """Stop using the disk cache in this process (programs traced here stay in memory)."""
+    _STATE["directory"] = None
+
+
+def enabled() -> bool:
+    """Whether :func:`enable` was called (and :func:`disable` not since)."""
+    return _STATE["directory"] is not None
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """A digest of omnijax's Python source: a program traced from other code is another program."""
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.sha256()
+    for file in sorted(root.rglob("*.py")):
+        digest.update(str(file.relative_to(root)).encode())
+        digest.update(file.read_bytes())
+    return digest.hexdigest()[:24]
+
+
+def _key(name: str, leaves, tree) -> str:
+    from omnijax import __version__
+
+    digest = hashlib.sha256()
+    parts = (name, repr(tree), jax.__version__, __version__, source_digest(), jax.default_backend())
+    for part in parts:
+        digest.update(str(part).encode())
+    for leaf in leaves:
+        digest.update(f"{np.shape(leaf)}{leaf.dtype}".encode())
+    return digest.hexdigest()[:32]
+
+
+def cached(name: str, impl, compiler_options=None):
+    """A callable equal to ``jax.jit(impl, compiler_options=...)`` that loads its lowered program from
+    the disk cache when :func:`enable` was called (``name`` identifies the program in the key)."""
+    jitted = jax.jit(impl, compiler_options=compiler_options)
+
+    def call(*args):
+        if not enabled():
+            return jitted(*args)
+        leaves, tree = jax.tree.flatten(args)
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            return jitted(*args)  # inside someone's trace (jit, grad, vmap): compose as a jit does
+        # Every input committed to one device: host arrays and committed device arrays lower to
+        # different argument mappings, so a mix would compile the same program twice.
+        device = jax.devices()[0]
+        leaves = [leaf if isinstance(leaf, jax.Array) and leaf.committed else jax.device_put(leaf, device)
+                  for leaf in leaves]
+        key = _key(name, leaves, tree)
+        program = _MEMORY.get(key) or _load(key, compiler_options) or _export(key, impl, leaves, tree, compiler_options)
+        if program is None:
+            return jitted(*args)
+        _MEMORY[key] = program
+        function, out_tree = program
+        return jax.tree.unflatten(out_tree, function(*leaves))
+
+    call.jitted = jitted
+    call.__name__ = name
+    call.__doc__ = impl.__doc__
+    return call
+
+
+def _paths(key: str) -> tuple[Path, Path]:
+    directory = _STATE["directory"]
+    return directory / f"{key}.jaxexport", directory / f"{key}.tree"
+
+
+def _load(key: str, compiler_options):
+    program_path, tree_path = _paths(key)
+    try:
+        exported = jax.export.deserialize(bytearray(program_path.read_bytes()))
+        out_tree = pickle.loads(tree_path.read_bytes())
+    except Exception:  # noqa: BLE001 — a damaged entry (flatbuffers raises struct.error, IndexError, ...) is a miss
+        return None
+    return jax.jit(exported.call, compiler_options=compiler_options), out_tree
+
+
+def _export(key: str, impl, leaves, tree, compiler_options):
+    structure = []
+
+    def flat(*flat_leaves):
+        out = impl(*jax.tree.unflatten(tree, flat_leaves))
+        structure.append(jax.tree.structure(out))  # recorded while tracing: no second trace
+        return jax.tree.leaves(out)
+
+    try:
+        specs = [jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype) for leaf in leaves]
+        exported = jax.export.export(jax.jit(flat, compiler_options=compiler_options))(*specs)
+        out_tree = structure[0]
+        blob = exported.serialize()
+    except ImportError:  # no flatbuffers: trace as usual
+        return None
+    program_path, tree_path = _paths(key)
+    try:
+        # Written under temporary names and renamed: a reader never sees half an entry.
+        for path, data in ((program_path, bytes(blob)), (tree_path, pickle.dumps(out_tree))):
+            temporary = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
+            temporary.write_bytes(data)
+            os.replace(temporary, path)
+    except OSError:
+        pass
+    return jax.jit(exported.call, compiler_options=compiler_options), out_tree

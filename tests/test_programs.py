@@ -1,0 +1,83 @@
+"""The disk cache of traced programs (``omnijax.identify.programs``): a program read back from the
+cache computes what the traced one does, a different input structure is a different entry, and a
+damaged entry falls back to tracing."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omnijax.identify import programs
+
+
+def _impl(data, x):
+    """A small program with a pytree input, a static structure and two outputs."""
+    residual = data["a"] @ x - data["b"]
+    return {"cost": 0.5 * residual @ residual, "gradient": data["a"].T @ residual}
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setattr(programs, "_MEMORY", {})
+    programs.enable(tmp_path / "programs")
+    yield tmp_path / "programs"
+    programs.disable()
+
+
+def _inputs(rows=5, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"a": rng.normal(size=(rows, 3)), "b": rng.normal(size=rows)}, rng.normal(size=3)
+
+
+def test_off_by_default_and_equal_to_jit_when_on(cache, monkeypatch):
+    call = programs.cached("test_program", _impl)
+    data, x = _inputs()
+    programs.disable()
+    assert not programs.enabled()
+    plain = call(data, x)
+    assert not cache.exists() or not any(cache.iterdir())  # nothing written while off
+    programs.enable(cache)
+    first = call(data, x)
+    written = sorted(p.suffix for p in cache.iterdir())
+    assert written == [".jaxexport", ".tree"]
+    # a fresh process: nothing in memory, and tracing forbidden, so the entry must be read back
+    monkeypatch.setattr(programs, "_MEMORY", {})
+    monkeypatch.setattr(programs, "_export", lambda *args: pytest.fail("traced again despite the cache"))
+    again = call(data, x)
+    for out in (first, again):
+        assert out.keys() == plain.keys()
+        for key in plain:
+            np.testing.assert_array_equal(np.asarray(out[key]), np.asarray(plain[key]))
+
+
+def test_another_shape_is_another_entry(cache):
+    call = programs.cached("test_program", _impl)
+    call(*_inputs(rows=5))
+    call(*_inputs(rows=7))
+    assert len(list(cache.glob("*.jaxexport"))) == 2
+    other = programs.cached("other_program", _impl)  # the name is part of the key
+    other(*_inputs(rows=5))
+    assert len(list(cache.glob("*.jaxexport"))) == 3
+
+
+def test_a_damaged_entry_is_traced_again(cache, monkeypatch):
+    call = programs.cached("test_program", _impl)
+    data, x = _inputs()
+    want = call(data, x)
+    (entry,) = cache.glob("*.jaxexport")
+    entry.write_bytes(entry.read_bytes()[:40])  # truncated, as by a full disk
+    monkeypatch.setattr(programs, "_MEMORY", {})
+    got = call(data, x)
+    np.testing.assert_array_equal(np.asarray(got["gradient"]), np.asarray(want["gradient"]))
+    assert entry.stat().st_size > 40  # rewritten whole
+
+
+def test_the_cached_program_differentiates_and_jits_like_the_impl(cache):
+    call = programs.cached("test_program", _impl)
+    data, x = _inputs()
+    call(data, x)
+    # under an outer jit the call traces through the loaded program
+    inside = jax.jit(lambda x: call(data, x)["cost"])(x)
+    np.testing.assert_allclose(inside, _impl(data, jnp.asarray(x))["cost"], rtol=1e-15)
