@@ -205,7 +205,7 @@ def test_logs_of_similar_length_share_the_compiled_fit():
     short, _ = _sim_log(24, duration=9.6)  # the same bucket of padded sizes
     spec = load_spec({"robot": ROBOT_GUESS})
     fit(long, spec)
-    compiled = fitting.stage_program.jitted._cache_size()
+    compiled = fitting.stage_program.cache_size()
     result = fit(short, spec)
-    assert fitting.stage_program.jitted._cache_size() == compiled
+    assert fitting.stage_program.cache_size() == compiled
     assert result.converged

@@ -121,12 +121,12 @@ def test_covariance_sanity(short):
 
 def test_frozen_parameters_stay_fixed_and_no_recompilation(short):
     log, spec, _, _ = short
-    before = fitting.stage_program.jitted._cache_size()
+    before = fitting.stage_program.cache_size()
     frozen = dataclasses.replace(spec, parameters=dict(spec.parameters, mass=dataclasses.replace(
         spec.parameters["mass"], free=False)))
     result = fit(log, frozen)
     # Same log shape and parameter layout: the compiled stages are reused (the free mask is data).
-    assert fitting.stage_program.jitted._cache_size() == before
+    assert fitting.stage_program.cache_size() == before
     mass = result.parameter("mass")
     assert not mass.free and mass.standard_error is None
     assert mass.value == mass.initial == float(spec.robot.mass)

@@ -81,3 +81,37 @@ def test_the_cached_program_differentiates_and_jits_like_the_impl(cache):
     # under an outer jit the call traces through the loaded program
     inside = jax.jit(lambda x: call(data, x)["cost"])(x)
     np.testing.assert_allclose(inside, _impl(data, jnp.asarray(x))["cost"], rtol=1e-15)
+
+
+@pytest.mark.parametrize("disk", [False, True], ids=["memory", "disk"])
+def test_compiled_ahead_in_another_thread_is_the_program_the_call_runs(tmp_path, monkeypatch, disk):
+    monkeypatch.setattr(programs, "_MEMORY", {})
+    monkeypatch.setattr(programs, "_AHEAD", {})
+    if disk:
+        programs.enable(tmp_path / "programs")
+    try:
+        call = programs.cached("test_ahead", _impl)
+        data, x = _inputs(rows=6, seed=3)
+        # abstract inputs, as a fit has them before the program that produces them has run
+        spec = jax.ShapeDtypeStruct(x.shape, x.dtype)
+        with jax.enable_x64(True):
+            shapes, compile_it = call.ahead(data, spec)
+            assert shapes["gradient"].shape == (3,) and shapes["gradient"].dtype == np.float64
+            programs.in_background(compile_it).result()  # the thread keeps the caller's 64-bit mode
+            assert call.cache_size() == 1
+            monkeypatch.setattr(call.jitted, "lower", lambda *a: pytest.fail("compiled again"))
+            got = call(data, x)
+            assert call.cache_size() == 1  # the call ran the program compiled ahead, not a new one
+        want = _impl(data, x)
+        np.testing.assert_allclose(np.asarray(got["cost"]), want["cost"], rtol=1e-14)
+        np.testing.assert_allclose(np.asarray(got["gradient"]), want["gradient"], rtol=1e-14)
+    finally:
+        programs.disable()
+
+
+def test_a_failure_in_the_background_is_handed_to_whoever_waits():
+    def broken():
+        raise RuntimeError("no")
+
+    with pytest.raises(RuntimeError, match="no"):
+        programs.in_background(broken).result()

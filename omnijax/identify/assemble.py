@@ -191,14 +191,7 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
                 noise_assumed=None if bool(numbers["estimated"]) else sigma,
                 lag1_autocorrelation=float(np.mean(lag1)) if lag1 else 0.0, lag1_per_axis=lag1))
             series[f"residual/{channel.name}"] = raw[valid][:, list(channel.components)].reshape(-1) / sigma
-    joints = log.joints
-    from omnijax.identify.dynamic import _torque_scale, wheel_speed_signal
-
-    pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
-    series.update(series_stage(robot, float(extras.get("time_offset", 0.0)),
-                               {"time": joints.time, "speed": wheel_speed_signal(joints),
-                                "torque": np.asarray(joints.effort, float) * _torque_scale(spec, robot.n_wheels)},
-                               pose))
+    series.update(series_stage(robot, float(extras.get("time_offset", 0.0)), *series_inputs(log, spec, robot.n_wheels)))
 
     # --- validation
     validation = None
@@ -232,6 +225,16 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
         converged=status in CONVERGED_STATUS, iterations=int(sum(int(i) for i in outputs["joint_iterations"])),
         cost=float(outputs["cost"]),
         message=message, method=method, validation=validation, timings=timings, series=series)
+
+
+def series_inputs(log, spec, n_wheels: int) -> tuple[dict, dict | None]:
+    """The measured streams the plot series compare with the model: (joints, pose) for ``series_stage``."""
+    from omnijax.identify.dynamic import _torque_scale, wheel_speed_signal
+
+    joints = log.joints
+    pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
+    return ({"time": joints.time, "speed": wheel_speed_signal(joints),
+             "torque": np.asarray(joints.effort, float) * _torque_scale(spec, n_wheels)}, pose)
 
 
 def _as_numpy(robot):

@@ -235,7 +235,7 @@ class Stages:
     host_free: Any = None  # batched: the stack's free masks (B, P) on the host
 
 
-def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, put=None) -> dict:
+def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, put=None, also_ahead=None) -> dict:
     """Every stage of the fit on one problem (module docstring); a pure function of the problem.
 
     Arguments:
@@ -245,6 +245,8 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
         stages: the stage functions (default: this module's, for one problem).
         put: how a host array with the problem's leading shape (the free masks) is placed for
             the stages (default: as it is; a fleet shards it like the problem).
+        also_ahead: optional callable returning a ``compile`` thunk (or None), run in the
+            thread that compiles the later stages ahead (``fit`` passes the plot series').
 
     Returns:
         a dict of arrays: ``x`` (P,) the estimate, ``cost`` and ``status`` of the last joint
@@ -274,6 +276,8 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
         return solution, noise
 
     x = problem.x0
+    if not program.batched and hasattr(program.stage_program, "ahead"):
+        _compile_ahead(program, problem, free, also_ahead)
     for name in config.streams:
         entry = REGISTRY[name]
         if not entry.owns:
@@ -308,6 +312,38 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
         outputs["validation"] = dict(span=span, predictions=program.prediction_program(early, held.aux, span),
                                      iterations=held.iterations, status=held.status)
     return outputs
+
+
+def _compile_ahead(program: Stages, problem: FitProblem, free, also_ahead=None) -> None:
+    """Compile the stage program here and, meanwhile, in a second thread the programs that follow it.
+
+    A cold fit compiles the stage program (~10 s on the 10-minute log, 2 cores) and then the
+    finish program (~4 s); XLA compiles one program on one core, so the second core compiles
+    the finish, validation and prediction programs while the first compiles (and then runs)
+    the stages. Their inputs' shapes are known before any of them runs: the stage program's
+    outputs come from its lowering. Any failure here only means the call compiles as usual.
+    """
+    config = problem.config
+    use = _use(problem, config.streams)
+    first = program.stage_program.ahead(problem, problem.x0, use, free, free, np.int32(0), np.bool_(False))
+    if first is None:
+        return
+    (solution, _), compile_stage = first
+    x = jax.ShapeDtypeStruct(problem.x0.shape, problem.x0.dtype)
+
+    def the_rest() -> None:
+        _, compile_finish = program.finish_program.ahead(problem, x, free, scale_mask(problem), solution.aux)
+        compile_finish()
+        if config.validation_fraction > 0:
+            (span, _), compile_weights = program.validation_weights.ahead(problem, np.float64(config.validation_fraction))
+            compile_weights()
+            program.prediction_program.ahead(problem, solution.aux, span)[1]()
+        compile_also = also_ahead() if also_ahead is not None else None
+        if compile_also is not None:
+            compile_also()
+
+    programs.in_background(the_rest)
+    compile_stage()
 
 
 # The stages as compiled programs (through the traced-program cache of ``programs``, a plain
@@ -345,6 +381,23 @@ def series_stage(robot, offset, joints, pose):
         dict of numpy arrays: time, wheel_speed_measured, wheel_speed_model, torque_measured,
         torque_model (T, N), NaN where the model has no data.
     """
+    program, inputs, n_t = _series_inputs(joints, pose)
+    speed_model, torque_model = program(robot, np.float64(offset), *inputs)
+    return {"time": np.asarray(joints["time"], float), "wheel_speed_measured": np.asarray(joints["speed"], float),
+            "wheel_speed_model": np.asarray(speed_model)[:n_t], "torque_measured": np.asarray(joints["torque"], float),
+            "torque_model": np.asarray(torque_model)[:n_t]}
+
+
+def series_ahead(robot, joints, pose):
+    """:func:`series_stage`'s program traced for these inputs (``robot`` may be abstract); its
+    ``compile`` (see ``programs.cached``'s ``ahead``), or None."""
+    program, inputs, _ = _series_inputs(joints, pose)
+    ahead = program.ahead(robot, jax.ShapeDtypeStruct((), np.float64), *inputs)
+    return None if ahead is None else ahead[1]
+
+
+def _series_inputs(joints, pose):
+    """(the series program for these windows, its inputs after robot and offset, the row count)."""
     from omnijax.identify.streams import bucket, pad_rows
 
     t = np.asarray(joints["time"], float)
@@ -361,12 +414,9 @@ def series_stage(robot, offset, joints, pose):
                          end=np.float64(tp[-1]), dt=np.float64(np.median(np.diff(tp))),
                          window=_window(float(np.median(np.diff(tp)))))
     window = _window(dt_w) if n_t > _window(dt_w) else 0
-    speed_model, torque_model = _series(robot, jnp.asarray(offset), args, np.float64(dt_w), window,
-                                        None if pose_args is None else {k: v for k, v in pose_args.items() if k != "window"},
-                                        0 if pose_args is None else pose_args["window"])
-    return {"time": t, "wheel_speed_measured": np.asarray(joints["speed"], float),
-            "wheel_speed_model": np.asarray(speed_model)[:n_t], "torque_measured": np.asarray(joints["torque"], float),
-            "torque_model": np.asarray(torque_model)[:n_t]}
+    program = _SERIES[(window, 0 if pose_args is None else pose_args["window"])]
+    pose_inputs = None if pose_args is None else {k: v for k, v in pose_args.items() if k != "window"}
+    return program, (args, np.float64(dt_w), pose_inputs), n_t
 
 
 def _series_impl(robot, offset, joints, dt_w, window, pose, pose_window):
@@ -397,10 +447,6 @@ def _series_impl(robot, offset, joints, dt_w, window, pose, pose_window):
     return speed_model, torque_model
 
 
-def _series(robot, offset, joints, dt_w, window, pose, pose_window):
-    return _SERIES[(window, pose_window)](robot, offset, joints, dt_w, pose)
-
-
 class _SeriesPrograms(dict):
     """One cached program per (window, pose window) pair: the windows are static sizes."""
 
@@ -417,6 +463,17 @@ _SERIES = _SeriesPrograms()
 
 
 # ----------------------------------------------------------------------------------- fit
+
+
+def _series_ahead(prepared, log, spec):
+    """The plot series' program for this fit, traced on the fitted robot's shapes; its compile thunk."""
+    from omnijax.identify.assemble import series_inputs
+    from omnijax.identify.parameters import robot_of
+
+    problem = prepared.problem
+    robot = jax.eval_shape(lambda x: robot_of(problem.robot, problem.config.layout, x)[0],
+                           jax.ShapeDtypeStruct(np.shape(problem.x0), np.float64))
+    return series_ahead(robot, *series_inputs(log, spec, problem.robot.n_wheels))
 
 
 def fit(log, spec, *, progress=None, streams=None):
@@ -446,7 +503,7 @@ def fit(log, spec, *, progress=None, streams=None):
         t0 = time.perf_counter()
         # On the device once (committed): every stage then gets the same kind of input.
         problem = jax.device_put(prepared.problem, jax.devices()[0])
-        outputs = fit_core(problem, progress)
+        outputs = fit_core(problem, progress, also_ahead=functools.partial(_series_ahead, prepared, log, spec))
         outputs = jax.tree.map(np.asarray, outputs)
         timings["solve"] = time.perf_counter() - t0
         return assemble(prepared, outputs, log, spec, timings, t_start)

@@ -18,6 +18,7 @@ tracing: the cache can make a fit faster, never different.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import hashlib
 import os
@@ -25,12 +26,12 @@ import pickle
 from pathlib import Path
 
 import jax
-import numpy as np
 
-__all__ = ["enable", "disable", "enabled", "cached", "source_digest"]
+__all__ = ["enable", "disable", "enabled", "cached", "source_digest", "in_background"]
 
 _STATE = {"directory": None}
 _MEMORY: dict = {}
+_AHEAD: dict = {}  # key -> Future of a program compiled ahead of its call (see ``ahead``)
 
 
 def enable(directory) -> Path:
@@ -70,7 +71,7 @@ def _key(name: str, leaves, tree) -> str:
     for part in parts:
         digest.update(str(part).encode())
     for leaf in leaves:
-        digest.update(f"{np.shape(leaf)}{leaf.dtype}".encode())
+        digest.update(f"{tuple(leaf.shape)}{leaf.dtype}".encode())
     return digest.hexdigest()[:32]
 
 
@@ -78,27 +79,88 @@ def cached(name: str, impl, compiler_options=None):
     """A callable equal to ``jax.jit(impl, compiler_options=...)`` that loads its lowered program from
     the disk cache when :func:`enable` was called (``name`` identifies the program in the key)."""
     jitted = jax.jit(impl, compiler_options=compiler_options)
+    keys: set = set()
 
-    def call(*args):
-        if not enabled():
-            return jitted(*args)
+    def resolve(args):
+        """(key, committed leaves, (function of the leaves, out tree) or None); None under a trace."""
         leaves, tree = jax.tree.flatten(args)
         if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
-            return jitted(*args)  # inside someone's trace (jit, grad, vmap): compose as a jit does
+            return None  # inside someone's trace (jit, grad, vmap): compose as a jit does
         # Every input committed to one device: host arrays and committed device arrays lower to
         # different argument mappings, so a mix would compile the same program twice.
         device = jax.devices()[0]
-        leaves = [leaf if isinstance(leaf, jax.Array) and leaf.committed else jax.device_put(leaf, device)
-                  for leaf in leaves]
+        leaves = [leaf if isinstance(leaf, (jax.Array, jax.ShapeDtypeStruct)) and getattr(leaf, "committed", True)
+                  else jax.device_put(leaf, device) for leaf in leaves]
         key = _key(name, leaves, tree)
+        keys.add(key)
+        if not enabled():
+            return key, leaves, None
         program = _MEMORY.get(key) or _load(key, compiler_options) or _export(key, impl, leaves, tree, compiler_options)
+        if program is not None:
+            _MEMORY[key] = program
+        return key, leaves, program
+
+    def call(*args):
+        resolved = resolve(args)
+        if resolved is None:
+            return jitted(*args)
+        key, leaves, program = resolved
+        ahead = _AHEAD.get(key)
+        compiled = ahead.result() if ahead is not None else None  # waits for a compilation under way
+        if compiled is not None:
+            try:
+                return compiled(args, leaves)
+            except (TypeError, ValueError):  # an input the ahead-of-time program was not made for
+                pass
         if program is None:
             return jitted(*args)
-        _MEMORY[key] = program
         function, out_tree = program
         return jax.tree.unflatten(out_tree, function(*leaves))
 
+    def ahead(*args):
+        """Trace and lower now for inputs like ``args`` (arrays or ``jax.ShapeDtypeStruct``s).
+
+        Returns (the outputs' ``ShapeDtypeStruct``s, ``compile``): ``compile()`` compiles the
+        program (any thread: XLA releases the GIL while it compiles), and the next call with such
+        inputs runs that executable, waiting for it if it is still being compiled. None under a
+        trace. Two threads can thus compile two of the fit's programs at once.
+        """
+        resolved = resolve(args)
+        if resolved is None:
+            return None
+        key, leaves, program = resolved
+        if program is None:
+            lowered = jitted.lower(*args)
+            out_shapes = lowered.out_info
+            run = lambda args, leaves, compiled=None: compiled(*args)  # noqa: E731
+        else:
+            function, out_tree = program
+            lowered = function.lower(*leaves)
+            out_shapes = jax.tree.unflatten(out_tree, jax.tree.leaves(lowered.out_info))
+            run = lambda args, leaves, compiled=None: jax.tree.unflatten(out_tree, compiled(*leaves))  # noqa: E731
+        if key in _AHEAD:  # compiled (or being compiled) already
+            return out_shapes, lambda: None
+        future = concurrent.futures.Future()
+        _AHEAD[key] = future
+
+        def compile_it() -> None:
+            try:
+                executable = lowered.compile()
+            except Exception:  # noqa: BLE001 — the call then compiles as it would have
+                future.set_result(None)
+                return
+            future.set_result(functools.partial(run, compiled=executable))
+
+        return out_shapes, compile_it
+
+    def cache_size() -> int:
+        """How many programs this callable has compiled: one per distinct key of its inputs (pytree
+        structure with the static config, shapes, dtypes), by ``jax.jit`` or ahead of time."""
+        return len(keys)
+
     call.jitted = jitted
+    call.ahead = ahead
+    call.cache_size = cache_size
     call.__name__ = name
     call.__doc__ = impl.__doc__
     return call
@@ -128,7 +190,7 @@ def _export(key: str, impl, leaves, tree, compiler_options):
         return jax.tree.leaves(out)
 
     try:
-        specs = [jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype) for leaf in leaves]
+        specs = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype) for leaf in leaves]
         exported = jax.export.export(jax.jit(flat, compiler_options=compiler_options))(*specs)
         out_tree = structure[0]
         blob = exported.serialize()
@@ -144,3 +206,25 @@ def _export(key: str, impl, leaves, tree, compiler_options):
     except OSError:
         pass
     return jax.jit(exported.call, compiler_options=compiler_options), out_tree
+
+
+def in_background(work) -> concurrent.futures.Future:
+    """Run ``work()`` in a daemon thread with this thread's 64-bit mode; its Future.
+
+    JAX's ``enable_x64`` is thread-local: a thread started inside ``jax.enable_x64(True)`` would
+    trace in 32 bits, so the mode is carried over.
+    """
+    import threading
+
+    future: concurrent.futures.Future = concurrent.futures.Future()
+    x64 = bool(jax.config.jax_enable_x64)
+
+    def target() -> None:
+        try:
+            with jax.enable_x64(x64):
+                future.set_result(work())
+        except BaseException as error:  # noqa: BLE001 — handed to whoever waits
+            future.set_exception(error)
+
+    threading.Thread(target=target, daemon=True, name="omnijax-compile").start()
+    return future
