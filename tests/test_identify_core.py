@@ -20,7 +20,7 @@ from omnijax import omni, simulate, synthetic, wheel_speeds_world
 from omnijax.identify import fit, fitting, load_spec, objective, register, unregister
 from omnijax.identify.kinematic import KINEMATIC
 from omnijax.identify.problem import build_problem
-from omnijax.identify.solver import CONVERGED_STATUS, levenberg_marquardt
+from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, levenberg_marquardt
 from omnijax.identify.streams import Channel
 from omnijax.logs.types import JointStates, Log, PoseTrack
 
@@ -96,6 +96,48 @@ def test_solver_takes_jacobians_at_accepted_points_only():
         jax.block_until_ready(solution.x)
     # One Jacobian at the start and one after every accepted step, none at rejected trials.
     assert len(calls) == int(solution.iterations) + 1
+
+
+def test_vmapped_solver_equals_each_solve_and_a_stopped_problem_does_not_try_steps():
+    """Under vmap the solver's conds become selects for the whole batch: a problem that has
+    stopped must neither move nor keep the batch in the damped-step loop (each try is a cost
+    evaluation). The stopped one here starts where the cost is not finite, so none of its steps
+    could ever be accepted: before the fix it held the batch for 12 tries per iteration."""
+    starts = np.array([[np.nan, 1.0], [-1.2, 1.0]])
+    p = starts.shape[1]
+    evaluations = []
+
+    def linearize(x):
+        r, jac = rosenbrock(x), jax.jacfwd(rosenbrock)(x)
+        return 0.5 * r @ r, jac.T @ jac, jac.T @ r, r
+
+    def cost(x):
+        jax.debug.callback(lambda x: evaluations.append(np.shape(x)), x)
+        r = rosenbrock(x)
+        return 0.5 * r @ r
+
+    def solve(x0):
+        return levenberg_marquardt(linearize, cost, x0, jnp.ones(p, bool), jnp.full(p, -jnp.inf),
+                                   jnp.full(p, jnp.inf), jnp.ones(p), max_iterations=100, tolerance=1e-14)
+
+    with jax.enable_x64(True):
+        batch = jax.jit(jax.vmap(solve))(jnp.asarray(starts))
+        jax.block_until_ready(batch.x)
+        # a callback under vmap is called per row or once with the rows: count batched calls
+        batched_tries = sum(shape[0] if len(shape) == 2 else 1 for shape in evaluations) / len(starts)
+        singles = []
+        for x0 in starts:
+            evaluations.clear()
+            singles.append(jax.block_until_ready(jax.jit(solve)(jnp.asarray(x0))))
+        moving_tries = len(evaluations)  # the second problem's, alone
+    for row, single in enumerate(singles):
+        np.testing.assert_allclose(batch.x[row], single.x, rtol=0, atol=1e-12)  # NaN == NaN here
+        assert int(batch.iterations[row]) == int(single.iterations)
+        assert int(batch.status[row]) == int(single.status)
+    assert int(singles[0].status) == NON_FINITE and int(singles[1].iterations) > 5
+    # The batch tries no more steps than the moving problem takes alone (the stopped one's tries
+    # cost nothing then).
+    assert batched_tries <= moving_tries
 
 
 # ------------------------------------------------------------------------- the dynamic stream

@@ -5,7 +5,7 @@ Minimises ½‖r(x)‖² over the free entries of x within box bounds, given ``l
 (accepted) point, tests for convergence there, then tries damped steps (H + λ diag H) δ = −g
 with growing λ — each try one residual evaluation — until one lowers the cost. So the
 Jacobian is taken at accepted points only (also under ``vmap``, where the tries run until
-every problem of the batch has accepted one), the loop always ends having linearised at the
+every problem of the batch still stepping has accepted one), the loop always ends having linearised at the
 point it returns (``aux`` belongs to it), and the graph holds one copy of each function.
 
 Bounds: a step is projected onto the box, and an entry on a bound whose gradient points out
@@ -148,8 +148,14 @@ def levenberg_marquardt(linearize, cost, x0, free, lower, upper, scale, *, max_i
                 accepted = jnp.isfinite(trial_cost) & (trial_cost <= c)
                 return jnp.where(accepted, lam, lam * 6.0), tries + 1, accepted, trial
 
+            # A problem that is not taking damped steps (stopped, or in its warm start) starts with
+            # its tries used up: under vmap both branches of the conds around this run for the
+            # whole batch, and a stopped problem's steps, never accepted, would otherwise hold
+            # the batch in this loop for MAX_TRIES cost evaluations per iteration.
+            idle = (status != RUNNING) | ((warm_left > 0) & (physical is not None))
+            tries0 = jnp.where(idle, MAX_TRIES, 0).astype(jnp.int32)
             lam1, _, accepted, trial = jax.lax.while_loop(
-                untried, attempt, (lam, jnp.zeros((), jnp.int32), jnp.zeros((), bool), x))
+                untried, attempt, (lam, tries0, jnp.zeros((), bool), x))
             return jnp.maximum(lam1 / 5.0, 1e-12), accepted, trial
 
         def step():
