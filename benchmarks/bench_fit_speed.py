@@ -1,25 +1,28 @@
-"""Benchmark: `omnijax fit` end to end on a 10-minute, 100 Hz log (target < 10 s), with a breakdown.
+"""Benchmark: the fit's speed — `omnijax fit` end to end, its solve stages against scipy, and its growth with log length.
 
-In one run, on one generated log (a 3-wheel omni robot like the sample ``data/omni3.mcap``,
-simulated by :mod:`omnijax.synthetic` and written with :func:`omnijax.logs.write_log`):
+In one run, on logs generated once (a 3-wheel omni robot like ``data/omni3.mcap``, simulated by
+:mod:`omnijax.synthetic` and written with :func:`omnijax.logs.write_log`, kept in ``--work``):
 
-1. **end to end**: ``omnijax fit LOG --spec SPEC --out DIR --quiet`` as a subprocess (the
-   console script; a fresh interpreter each time, so import, MCAP decoding, JIT compilation,
-   fit, covariance, validation, report and plots all count), wall clock and CPU time: first
-   with an empty persistent compilation cache (a machine's first run: everything compiles),
-   then ``--repeats`` - 1 times with the cache that run filled (every later run);
-2. **breakdown**: the same steps in a fresh interpreter, each timed: import, read, fit (with
-   the fit's own stage timings: compile, solve, covariance, ...), a second fit on the same log
-   (warm: no compilation), report, plots;
-3. **baseline**: ``scipy.optimize.least_squares`` on the same residuals written in numpy
-   (``omnijax.identify``'s numpy formulation, from the same starting point), timed in the same
-   run, so the solver's share can be compared with a conventional numpy/scipy fit.
+1. **end to end**: ``omnijax fit LOG --spec SPEC --out DIR --quiet`` as a subprocess (a fresh
+   interpreter each time: import, MCAP decoding, tracing, compilation, fit, covariance,
+   validation, report and plots all count), wall clock: first with empty caches (a machine's
+   first run), then ``--repeats`` − 1 times with the caches that run filled.
+2. **breakdown**: the same steps in a fresh interpreter, each timed (import, read, problem,
+   each stage of the fit, assembly, plots).
+3. **solvers on the same residuals**, in one process, everything compiled beforehand:
+   omnijax's in-graph stages (``fitting.fit_core``: kinematic, dynamic, joint × 2 with the noise
+   re-estimated, final linearisation) against ``scipy.optimize.least_squares`` given the same
+   information — the same staged procedure from the same start, the same whitened residuals
+   and Jacobians (omnijax's own jitted ones, called from numpy), the noise re-estimated between
+   stages by the same function: scipy is handed no weight it did not estimate itself. Also
+   ``optimistix.LevenbergMarquardt`` on the joint stage (its first solve), when installed: the
+   alternative the solver's design was measured against.
+4. **growth**: fit_core's run time on logs of 10, 30 and 60 minutes (``--lengths``).
 
-Prints a table (stderr) and the JSON results (stdout), and writes the JSON to
-benchmarks/results/bench_fit_speed.json. The generated log is kept in ``--work`` (default: a
-folder in the system temp dir) and reused when it is there.
+Prints a table (stderr) and the JSON (stdout), and writes benchmarks/results/bench_fit_speed.json.
 
-    /tmp/venv/bin/python benchmarks/bench_fit_speed.py [--minutes 10] [--rate 100] [--repeats 3]
+    python benchmarks/bench_fit_speed.py                  # 10-minute log; growth over 10, 30, 60 min
+    python benchmarks/bench_fit_speed.py --quick          # 2-minute log, no growth series (≤ 2 min)
 """
 
 from __future__ import annotations
@@ -39,14 +42,15 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "bench_fit_speed.json"
-TARGET_S = 10.0  # issue 4: a 10-minute 100 Hz log, end to end, on this machine
+TARGET_COLD_S, TARGET_WARM_S = 5.0, 3.0  # `omnijax fit`, 10-minute log, idle 2-core machine
+TARGET_SCIPY_RATIO = 2.0  # the solve stages at least this much faster than scipy on the same residuals
 SAMPLE_SPEC = ROOT / "fitting" / "omni3.toml"
 SAMPLE_TRUTH = ROOT / "data" / "omni3.truth.json"
 SEED = 20240611
 
 
 # ---------------------------------------------------------------------------------------------
-# The log
+# Logs
 # ---------------------------------------------------------------------------------------------
 
 def make_bench_log(work: Path, minutes: float, rate: float) -> tuple[Path, Path]:
@@ -58,20 +62,16 @@ def make_bench_log(work: Path, minutes: float, rate: float) -> tuple[Path, Path]
         from omnijax import synthetic
         from omnijax.logs import write_log
 
-        # The sample's own simulation spec (kept in its truth.json), longer and at ``rate``.
-        spec = dict(json.loads(SAMPLE_TRUTH.read_text())["spec"])
+        spec = dict(json.loads(SAMPLE_TRUTH.read_text())["spec"])  # the sample's simulation, longer
         spec["duration_s"] = 60.0 * minutes
         spec["rates"] = {"joint_hz": rate, "pose_hz": rate}
         spec.pop("seed", None)
         log, truth = synthetic.make_log(spec, SEED)
         write_log(log_path, log)
         truth_path.write_text(json.dumps(truth, indent=1) + "\n")
-    # The sample's fit spec as it is now (rewritten every run, so the benchmark follows it),
-    # pointed at this log's truth (same robot, so the same parameters).
-    text = SAMPLE_SPEC.read_text()
-    lines = [f'truth = "{truth_path.name}"' if line.strip().startswith("truth") else line for line in text.splitlines()]
-    if not any(line.startswith("truth") for line in lines):
-        lines.insert(0, f'truth = "{truth_path.name}"')
+    # The sample's fit spec as it is now (rewritten every run), pointed at this log's truth.
+    lines = [f'truth = "{truth_path.name}"' if line.strip().startswith("truth") else line
+             for line in SAMPLE_SPEC.read_text().splitlines()]
     spec_path.write_text("\n".join(lines) + "\n")
     return log_path, spec_path
 
@@ -81,7 +81,6 @@ def make_bench_log(work: Path, minutes: float, rate: float) -> tuple[Path, Path]
 # ---------------------------------------------------------------------------------------------
 
 def omnijax_command() -> list[str]:
-    """The console script beside this interpreter, else ``python -m omnijax.cli``."""
     script = Path(sys.executable).with_name("omnijax")
     if script.is_file():
         return [str(script)]
@@ -90,49 +89,42 @@ def omnijax_command() -> list[str]:
 
 
 def end_to_end(log: Path, spec: Path, out: Path, repeats: int) -> dict:
-    """Wall and CPU time of ``omnijax fit`` as a subprocess: once with an empty compilation cache
-    (a machine's first run), then ``repeats`` - 1 times with the cache that run filled."""
-    cache = out.parent / (out.name + "-compile-cache")
+    cache = out.parent / (out.name + "-cache")
     shutil.rmtree(cache, ignore_errors=True)
     env = dict(os.environ, OMNIJAX_CACHE_DIR=str(cache))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     cmd = omnijax_command() + ["fit", str(log), "--spec", str(spec), "--out", str(out), "--quiet"]
     runs = []
     for k in range(max(repeats, 2)):
-        before = os.times()
         t = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t
-        after = os.times()
         report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
-        runs.append({"cache": "cold" if k == 0 else "warm", "wall_s": wall,
-                     "cpu_s": (after.children_user - before.children_user) + (after.children_system - before.children_system),
-                     "exit_status": proc.returncode, "timings": report.get("timings", {}),
-                     "load_average_1min": os.getloadavg()[0], "stderr_tail": proc.stderr[-600:]})
+        runs.append({"cache": "cold" if k == 0 else "warm", "wall_s": wall, "exit_status": proc.returncode,
+                     "timings": report.get("timings", {}), "load_average_1min": os.getloadavg()[0],
+                     "stderr_tail": proc.stderr[-400:]})
         if proc.returncode not in (0, 1):
             break
-    cold = [r["wall_s"] for r in runs if r["cache"] == "cold"]
     warm = sorted(r["wall_s"] for r in runs if r["cache"] == "warm")
-    return {"command": " ".join(cmd), "runs": runs, "cold_s": cold[0] if cold else None,
-            "warm_best_s": warm[0] if warm else None, "warm_median_s": warm[len(warm) // 2] if warm else None,
-            "best_s": min(cold + warm), "report": str(out / "report.json")}
+    return {"command": " ".join(cmd), "runs": runs, "cold_s": runs[0]["wall_s"],
+            "warm_best_s": warm[0] if warm else None, "warm_median_s": warm[len(warm) // 2] if warm else None}
 
 
 # ---------------------------------------------------------------------------------------------
-# 2. Breakdown (run in a fresh interpreter: `--breakdown LOG SPEC OUT`)
+# 2. Breakdown (fresh interpreter: `--breakdown LOG SPEC OUT`)
 # ---------------------------------------------------------------------------------------------
 
 def breakdown(log_path: str, spec_path: str, out: str) -> dict:
-    """Each step of ``omnijax fit`` timed in this (fresh) interpreter."""
     timings: dict = {}
     t = time.perf_counter()
-    import jax  # noqa: F401  (timed apart: the largest share of the import)
+    import jax
 
     timings["import_jax_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    from omnijax.identify import fit, load_spec
-    from omnijax.identify import report as reporting
+    from omnijax.identify import fitting, load_spec
+    from omnijax.identify.assemble import assemble
     from omnijax.identify.plots import write_plots
+    from omnijax.identify.problem import build_problem
     from omnijax.logs import read_log
 
     timings["import_omnijax_s"] = time.perf_counter() - t
@@ -140,202 +132,213 @@ def breakdown(log_path: str, spec_path: str, out: str) -> dict:
     spec = load_spec(spec_path)
     log = read_log(log_path, spec.mapping)
     timings["read_s"] = time.perf_counter() - t
+    with jax.enable_x64(True):
+        t = time.perf_counter()
+        prepared = build_problem(log, spec)
+        timings["problem_s"] = time.perf_counter() - t
+        problem = jax.device_put(prepared.problem, jax.devices()[0])
+        for label in ("first (traces, compiles)", "warm"):
+            stages, last = {}, [time.perf_counter()]
+
+            def progress(stage, *_):
+                now = time.perf_counter()
+                stages[stage] = stages.get(stage, 0.0) + now - last[0]
+                last[0] = now
+
+            t = time.perf_counter()
+            outputs = jax.tree.map(np.asarray, fitting.fit_core(problem, progress))
+            stages["covariance + validation"] = time.perf_counter() - last[0]
+            timings[f"fit_core {label}_s"] = time.perf_counter() - t
+            timings[f"stages {label}_s"] = stages
+        t = time.perf_counter()
+        result = assemble(prepared, outputs, log, spec, {}, None)
+        timings["assemble_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    result = fit(log, spec)
-    timings["fit_s"] = time.perf_counter() - t
-    timings["fit_stages_s"] = dict(result.timings)
-    t = time.perf_counter()
-    again = fit(log, spec)
-    timings["fit_warm_s"] = time.perf_counter() - t
-    timings["fit_warm_stages_s"] = dict(again.timings)
-    t = time.perf_counter()
-    written = write_plots(result, out)
+    write_plots(result, out, parallel=True)
     timings["plots_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    truth = reporting.load_truth(spec.truth) if spec.truth else None
-    body = reporting.build_report(result, spec=spec, log_path=log_path, truth=truth, plots=[p.name for p in written])
-    reporting.write_report(body, Path(out) / "report.json")
-    text = reporting.format_summary(result, truth)
-    timings["report_s"] = time.perf_counter() - t
-    samples = int(log.joints.time.size) if log.joints is not None else 0
-    return {"timings": timings, "converged": bool(result.converged), "iterations": int(result.iterations),
-            "joint_samples": samples, "pose_samples": int(log.pose.time.size) if log.pose is not None else 0,
-            "estimates": {p.name: p.value for p in result.parameters if p.free},
-            "table": text}
+    return {"timings": timings, "converged": bool(result.converged),
+            "estimates": {p.name: p.value for p in result.parameters if p.free}}
 
 
 # ---------------------------------------------------------------------------------------------
-# 3. scipy.optimize.least_squares on the numpy residuals
+# 3. Solvers on the same residuals
 # ---------------------------------------------------------------------------------------------
-# The residuals of omnijax.identify.residuals.residuals (its module docstring documents the
-# formulation: kinematic odometry blocks with the block start eliminated, impulse-form wrench
-# balance on host-precomputed moments), written again here in numpy from that description, on
-# the same host-prepared arrays (Problem.data.arrays) and with the same whitening
-# (Problem.whitened). The benchmark checks the mirror against omnijax's jitted residuals.
 
-def _np_se2_exp(inc):
-    dx, dy, dphi = inc[..., 0], inc[..., 1], inc[..., 2]
-    small = np.abs(dphi) < 1e-4
-    safe = np.where(small, 1.0, dphi)
-    sinc = np.where(small, 1.0 - dphi**2 / 6.0, np.sin(safe) / safe)
-    cosc = np.where(small, dphi / 2.0 - dphi**3 / 24.0, (1.0 - np.cos(safe)) / safe)
-    return np.stack([sinc * dx - cosc * dy, cosc * dx + sinc * dy, dphi], axis=-1)
-
-
-def _np_integrate(increments):
-    """Poses (B, m, 3) from the origin and body increments (B, m-1, 3), exact arcs."""
-    dphi = increments[..., 2]
-    heading = np.concatenate([np.zeros_like(dphi[..., :1]), np.cumsum(dphi, axis=-1)], axis=-1)
-    step = _np_se2_exp(increments)
-    c, s_ = np.cos(heading[..., :-1]), np.sin(heading[..., :-1])
-    wx, wy = c * step[..., 0] - s_ * step[..., 1], s_ * step[..., 0] + c * step[..., 1]
-    zeros = np.zeros_like(wx[..., :1])
-    x = np.concatenate([zeros, np.cumsum(wx, axis=-1)], axis=-1)
-    y = np.concatenate([zeros, np.cumsum(wy, axis=-1)], axis=-1)
-    return np.stack([x, y, heading], axis=-1)
-
-
-class NumpyResiduals:
-    """omnijax's identification residuals in numpy, precomputing what does not depend on θ."""
-
-    def __init__(self, problem):
-        a = problem.data.arrays
-        self.a = a
-        self.layout = problem.layout
-        self.problem = problem
-        t, x = a["wheel_time"], a["wheel_angle"]
-        self.slopes = np.gradient(x, t, axis=0)  # the cubic Hermite tangents (3-point)
-        self.n = problem.layout.n_wheels
-
-    def _physical(self, theta):
-        out = {}
-        for (name, size, kind), sl in zip(self.layout.entries, self.layout.slices().values()):
-            v = theta[sl]
-            out[name] = np.exp(v) if kind == "log" else v
-        return out
-
-    def raw(self, theta):
-        a, n = self.a, self.n
-        p = self._physical(theta)
-        geo = a["geometry"]
-        radius = np.broadcast_to(p["wheel_radius"], (n,))
-        beta = geo["wheel_angle"] + geo["roller_angle"]
-        rho = radius * np.cos(geo["roller_angle"])
-        pos = geo["wheel_position"]
-        lever = pos[:, 0] * np.cos(beta) + pos[:, 1] * np.sin(beta)
-        amat = np.stack([-np.sin(beta), np.cos(beta), lever])
-        k = amat.T / rho[:, None]
-        k_pinv = np.linalg.solve(k.T @ k, k.T)
-        offset = float(p["time_offset"][0])
-        # kinematic
-        kin_t = a["kin_time"]
-        nb, m = kin_t.shape
-        ts, xs = a["wheel_time"], a["wheel_angle"]
-        tq = kin_t.reshape(-1) + offset
-        i = np.clip(np.searchsorted(ts, tq, side="right") - 1, 0, len(ts) - 2)
-        h = ts[i + 1] - ts[i]
-        s = np.clip((tq - ts[i]) / h, 0.0, 1.0)[:, None]
-        s2, s3 = s * s, s * s * s
-        ang = ((2 * s3 - 3 * s2 + 1) * xs[i] + (s3 - 2 * s2 + s) * h[:, None] * self.slopes[i]
-               + (-2 * s3 + 3 * s2) * xs[i + 1] + (s3 - s2) * h[:, None] * self.slopes[i + 1])
-        ang = ang.reshape(nb, m, n)
-        path = _np_integrate(np.diff(ang, axis=1) @ k_pinv.T)
-        w = a["kin_mask"]
-        count = np.maximum(w.sum(axis=1), 1.0)
-        q = a["kin_pose"]
-        phi0 = np.sum(w * (q[..., 2] - path[..., 2]), axis=1) / count
-        c, sn = np.cos(phi0)[:, None], np.sin(phi0)[:, None]
-        ex = q[..., 0] - (c * path[..., 0] - sn * path[..., 1])
-        ey = q[..., 1] - (sn * path[..., 0] + c * path[..., 1])
-        cx, cy = np.sum(w * ex, axis=1) / count, np.sum(w * ey, axis=1) / count
-        kin = np.stack([ex - cx[:, None], ey - cy[:, None], q[..., 2] - path[..., 2] - phi0[:, None]], axis=-1)
-        kin = kin * w[..., None]
-        # dynamic (impulse form on the precomputed moments)
-        mass, inertia = float(p["mass"][0]), float(p["inertia"][0])
-        rolling = mass * 9.80665 * np.broadcast_to(p["rolling_friction"], (n,)) / n
-        ground = (a["dyn_torque"] - rolling * a["dyn_friction"]
-                  - np.broadcast_to(p["viscous_friction"], (n,)) * a["dyn_speed"]
-                  + np.broadcast_to(p["wheel_inertia"], (n,)) * a["dyn_dspeed"]) / rho
-        wrench = ground @ amat.T
-        dtwist = a["dyn_dspeed"] @ k_pinv.T
-        second = np.einsum("in,wnm,jm->wij", k_pinv, a["dyn_second"], k_pinv)
-        coriolis = np.stack([-second[:, 2, 1], second[:, 2, 0], np.zeros(len(second))], axis=-1)
-        body = np.array([mass, mass, inertia]) * (-dtwist + coriolis)
-        dyn = (wrench - body) * a["dyn_mask"][:, None]
-        return kin, dyn
-
-    def whitened(self, x):
-        """Whitened residuals (M,) at the free internal parameters x (F,), as Problem.residuals_numpy."""
-        pb = self.problem
-        theta = pb.fixed_theta.copy()
-        theta[pb.free] = x
-        kin, dyn = self.raw(theta)
-        s = np.array([pb.sigma_xy, pb.sigma_xy, pb.sigma_phi])
-        kin_w = kin / s * (pb.row_kin * pb.use["kin"])[:, None, None]
-        inv = np.linalg.inv(np.linalg.cholesky(pb.dyn_cov))
-        dyn_w = dyn @ inv.T * (pb.row_dyn * pb.use["dyn"])[:, None]
-        return np.concatenate([kin_w.reshape(-1), dyn_w.reshape(-1)])
-
-
-def scipy_baseline(log_path: Path, spec_path: Path, report_path: Path) -> dict:
-    """least_squares on numpy residuals (and on omnijax's jitted ones), same data, start and weights.
-
-    Start: omnijax's initial θ (the spec's robot, the clock offset from its cross-correlation).
-    Weights: the noise omnijax estimated at its optimum (from report.json's estimates), so both
-    solvers minimise the same objective as omnijax's final joint stage.
-    """
+def solvers(log_path: Path, spec_path: Path) -> dict:
+    """omnijax's stages against scipy's least_squares (and optimistix) on the same residuals."""
     import jax
+    import jax.numpy as jnp
     from scipy.optimize import least_squares
 
-    from omnijax.identify import load_spec, transforms
-    from omnijax.identify.fitting import Problem, _offset_guess
+    from omnijax.identify import fitting, load_spec, objective
+    from omnijax.identify.problem import build_problem
+    from omnijax.identify.streams import REGISTRY
     from omnijax.logs import read_log
 
     out: dict = {}
+    spec = load_spec(spec_path)
+    log = read_log(log_path, spec.mapping)
     with jax.enable_x64(True):
+        problem = jax.device_put(build_problem(log, spec).problem, jax.devices()[0])
+        config, layout = problem.config, problem.config.layout
+        names = layout.scalar_names()
+
+        # omnijax: the stages, compiled by a first call, then timed.
+        jax.block_until_ready(fitting.fit_core(problem))
+        best, best_solve = np.inf, np.inf
+        for _ in range(3):
+            marks = {}
+            t = time.perf_counter()
+            result = jax.tree.map(np.asarray, fitting.fit_core(
+                problem, lambda stage, *_: marks.setdefault(stage, time.perf_counter())))
+            best = min(best, time.perf_counter() - t)
+            best_solve = min(best_solve, marks["covariance"] - t)
+        out["omnijax_stages_s"] = best  # every stage: the solves, covariance and validation
+        out["omnijax_solve_stages_s"] = best_solve  # the solves alone, as scipy's part below
+        out["omnijax_estimate"] = dict(zip(names, layout.to_physical(result["x"]).tolist()))
+
+        # The same residuals for scipy: omnijax's whitened residual vector and its Jacobian.
+        def vector(problem, x, use):
+            return jnp.concatenate([jnp.where(use[n], objective.whitened(problem, n, x, transform=False), 0.0).reshape(-1)
+                                    for n in config.streams])
+
+        vector_jit = jax.jit(vector)
+        jacobian_jit = jax.jit(jax.jacfwd(vector, argnums=1))
+
+        @jax.jit
+        def noise_at(problem, x, use):
+            return {n: jax.tree.map(lambda new, old: jnp.where(use[n], new, old),
+                                    REGISTRY[n].estimate_noise(objective.raw_residuals(problem, n, x),
+                                                               problem.streams[n], problem.noise[n]),
+                                    problem.noise[n]) for n in config.streams}
+
+        free = np.asarray(problem.free)
+        kinds = layout.transforms()
+        lower, upper = np.asarray(problem.lower), np.asarray(problem.upper)
+
+        def staged(problem, count):
+            x = np.array(problem.x0, float)
+            evaluations = 0
+            plan = [({n}, free & layout.mask(REGISTRY[n].owns)) for n in config.streams if REGISTRY[n].owns]
+            plan += [(set(config.streams), free & fitting.joint_mask(problem))] * 2
+            for streams, mask in plan:
+                use = {n: np.bool_(n in streams) for n in config.streams}
+                idx = np.nonzero(mask)[0]
+
+                def fun(sub, use=use, idx=idx):
+                    y = x.copy()
+                    y[idx] = sub
+                    return np.asarray(vector_jit(problem, y, use))
+
+                def jac(sub, use=use, idx=idx):
+                    y = x.copy()
+                    y[idx] = sub
+                    return np.asarray(jacobian_jit(problem, y, use))[:, idx]
+
+                solution = least_squares(fun, x[idx], jac=jac, method="trf", x_scale="jac",
+                                         bounds=(lower[idx], upper[idx]))
+                evaluations += solution.nfev
+                x[idx] = solution.x
+                problem = problem.replace(noise=noise_at(problem, x, use))
+            count.append(evaluations)
+            return x
+
+        staged(problem, [])  # compiles the residual and Jacobian functions
+        count: list = []
+        t = time.perf_counter()
+        x_scipy = staged(problem, count)
+        out["scipy_staged_s"] = time.perf_counter() - t
+        out["scipy_evaluations"] = count[0]
+        out["scipy_estimate"] = dict(zip(names, np.where(kinds == "log", np.exp(x_scipy), x_scipy).tolist()))
+        out["omnijax_over_scipy_speedup"] = out["scipy_staged_s"] / out["omnijax_solve_stages_s"]
+
+        try:
+            import optimistix as optx
+        except ImportError:
+            out["optimistix"] = "not installed"
+        else:
+            use = {n: np.bool_(True) for n in config.streams}
+            idx = np.nonzero(free & fitting.joint_mask(problem))[0]
+            x_start = np.array(problem.x0, float)
+
+            def residual(sub, args):
+                return vector(problem, jnp.asarray(x_start).at[idx].set(sub), use)
+
+            solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+            def solve(y0):
+                sol = optx.least_squares(residual, solver, y0, max_steps=200, throw=False)
+                return sol.value, sol.stats["num_steps"]
+
+            run = jax.jit(solve)
+            jax.block_until_ready(run(jnp.asarray(x_start[idx])))
+            t = time.perf_counter()
+            value, steps = jax.block_until_ready(run(jnp.asarray(x_start[idx])))
+            out["optimistix_joint_from_start_s"] = time.perf_counter() - t
+            out["optimistix_steps"] = int(steps)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Growth with log length
+# ---------------------------------------------------------------------------------------------
+
+def growth(work: Path, lengths, rate: float) -> list[dict]:
+    import jax
+
+    from omnijax.identify import fitting, load_spec
+    from omnijax.identify.problem import build_problem
+    from omnijax.logs import read_log
+
+    rows = []
+    for minutes in lengths:
+        log_path, spec_path = make_bench_log(work, minutes, rate)
         spec = load_spec(spec_path)
         log = read_log(log_path, spec.mapping)
-        t = time.perf_counter()
-        ts = spec.parameters["time_offset"]
-        guess = _offset_guess(log, spec.robot, spec.method.offset_search) if ts.free else ts.initial
-        problem = Problem(log, spec, guess)
-        out["prepare_s"] = time.perf_counter() - t
-        fitted = {p["name"]: p["value"] for p in json.loads(report_path.read_text())["parameters"]}
-        theta_fit = problem.theta0.copy()
-        for i, name in enumerate(problem.names):
-            if fitted.get(name) is not None:
-                theta_fit[i] = float(transforms.to_internal(problem.kinds[i], fitted[name]))
-        problem.use = {"kin": problem.has_pose, "dyn": problem.has_torque}
-        problem.estimate_noise(theta_fit)
-        mirror = NumpyResiduals(problem)
-        x0 = problem.x0()
-        reference = problem.residuals_numpy(x0)
-        t = time.perf_counter()
-        mine = mirror.whitened(x0)
-        out["numpy_residual_eval_s"] = time.perf_counter() - t
-        out["mirror_max_abs_difference"] = float(np.max(np.abs(mine - reference)))
-        out["mirror_max_abs_residual"] = float(np.max(np.abs(reference)))
-        out["residual_count"], out["parameter_count"] = int(mine.size), int(x0.size)
-        names = [n for n, f in zip(problem.names, problem.free) if f]
+        with jax.enable_x64(True):
+            t = time.perf_counter()
+            problem = jax.device_put(build_problem(log, spec).problem, jax.devices()[0])
+            prepare = time.perf_counter() - t
+            jax.block_until_ready(fitting.fit_core(problem))
+            t = time.perf_counter()
+            out = jax.block_until_ready(fitting.fit_core(problem))
+            run = time.perf_counter() - t
+            parts = _unit_costs(fitting, problem, out)
+        iterations = {stage: int(np.max(v[0])) for stage, v in out["stages"].items() if stage != fitting.JOINT}
+        iterations["joint"] = [int(np.max(i)) for i in out["joint_iterations"]]
+        iterations["validation"] = int(np.max(out["validation"]["iterations"])) if out["validation"] else 0
+        rows.append({"minutes": minutes, "samples": int(log.joints.time.size), "problem_s": prepare,
+                     "fit_core_s": run, "fit_core_s_per_minute": run / minutes, "iterations": iterations,
+                     **{f"{k}_s": v for k, v in parts.items()},
+                     **{f"{k}_s_per_minute": v / minutes for k, v in parts.items()}})
+        print(f"  {minutes:g} min: problem {prepare:.2f} s, fit_core {run:.2f} s, one joint iteration "
+              f"{parts['one_joint_iteration']:.2f} s, finish {parts['finish']:.2f} s, iterations {iterations}",
+              file=sys.stderr)
+    return rows
 
-        def physical(x):
-            return {n: float(transforms.to_physical(k, v)) for n, k, v in zip(names, problem.kinds[problem.free], x)}
 
-        runs = {}
-        t = time.perf_counter()
-        sol = least_squares(mirror.whitened, x0, jac="2-point", method="trf", x_scale="jac")
-        runs["numpy residuals, 2-point Jacobian"] = dict(
-            solve_s=time.perf_counter() - t, nfev=int(sol.nfev), njev=int(sol.njev or 0), status=int(sol.status),
-            cost=float(sol.cost), estimates=physical(sol.x))
-        t = time.perf_counter()
-        sol = least_squares(problem.residuals_numpy, x0, jac=problem.jacobian_numpy, method="trf", x_scale="jac")
-        runs["omnijax jitted residuals + jacfwd Jacobian"] = dict(
-            solve_s=time.perf_counter() - t, nfev=int(sol.nfev), njev=int(sol.njev or 0), status=int(sol.status),
-            cost=float(sol.cost), estimates=physical(sol.x))
-        out["runs"] = runs
-        out["omnijax_estimates"] = {n: fitted.get(n) for n in names}
-        out["omnijax_cost_at_its_estimate"] = 0.5 * float(np.sum(mirror.whitened(theta_fit[problem.free]) ** 2))
-    return out
+def _unit_costs(fitting, problem, out) -> dict:
+    """Seconds (best of 2) of the fit's units of work at its optimum: a joint stage call of one
+    iteration, the covariance pass (blocks), and the finish program; they scale with the log
+    at a fixed iteration count."""
+    import jax
+
+    problem = problem.replace(noise=out["noise"])
+    use = fitting._use(problem, problem.config.streams)
+    free = np.asarray(out["joint_free"])
+    nowhere = np.zeros_like(free)
+
+    def best(function, *args):
+        times = []
+        for _ in range(2):
+            t = time.perf_counter()
+            result = jax.block_until_ready(function(*args))
+            times.append(time.perf_counter() - t)
+        return result, min(times)
+
+    (final, _), blocks = best(fitting.stage_program, problem, out["x"], use, free, nowhere, np.int32(0), np.bool_(True))
+    _, one = best(fitting.stage_program, problem, out["x"], use, free, nowhere, np.int32(1), np.bool_(False))
+    _, finish = best(fitting.finish_program, problem, out["x"], free, fitting.scale_mask(problem), final.aux)
+    return {"one_joint_iteration": one, "covariance_pass": blocks, "finish": finish}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -343,91 +346,60 @@ def scipy_baseline(log_path: Path, spec_path: Path, report_path: Path) -> dict:
 def machine() -> dict:
     import jax
 
-    return {"load_average_1_5_15": list(os.getloadavg()),"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-            "python": platform.python_version(), "jax": jax.__version__,
-            "jax_devices": [str(d) for d in jax.devices()]}
-
-
-def table(result: dict) -> str:
-    e2e = result["end_to_end"]
-    b = result.get("breakdown", {}).get("timings", {})
-    stages = b.get("fit_stages_s", {})
-    rows = [("`omnijax fit` end to end, empty compilation cache (first run)", e2e["cold_s"]),
-            (f"`omnijax fit` end to end, warm cache, best of {len(e2e['runs']) - 1}", e2e["warm_best_s"]),
-            ("  warm cache, median", e2e["warm_median_s"]),
-            ("breakdown: import jax", b.get("import_jax_s")),
-            ("breakdown: import omnijax.identify, logs", b.get("import_omnijax_s")),
-            ("breakdown: read spec + MCAP", b.get("read_s")),
-            ("breakdown: fit (first call, compiles)", b.get("fit_s"))]
-    rows += [(f"  fit stage: {k}", v) for k, v in stages.items()]
-    rows += [("breakdown: fit again (warm, no compile)", b.get("fit_warm_s")),
-             ("breakdown: plots", b.get("plots_s")),
-             ("breakdown: report", b.get("report_s"))]
-    sp = result.get("scipy")
-    if isinstance(sp, dict) and "runs" in sp:
-        rows.append(("scipy: Problem preparation (host, numpy)", sp["prepare_s"]))
-        for name, run in sp["runs"].items():
-            rows.append((f"scipy least_squares, {name} ({run['nfev']} evaluations)", run["solve_s"]))
-    lines = ["| step | seconds |", "|---|---:|"]
-    lines += [f"| {name} | {'' if v is None else f'{v:.2f}'} |" for name, v in rows]
-    return "\n".join(lines)
+    cpu = ""
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "load_average_1_5_15": list(os.getloadavg()), "python": platform.python_version(),
+            "jax": jax.__version__, "jax_devices": [str(d) for d in jax.devices()]}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=10.0)
-    parser.add_argument("--rate", type=float, default=100.0, help="Hz of the joint and pose streams")
+    parser.add_argument("--minutes", type=float, default=None, help="length of the end-to-end log (default 10)")
+    parser.add_argument("--rate", type=float, default=100.0)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--lengths", default="10,30,60", help="minutes of the growth series ('' to skip)")
+    parser.add_argument("--quick", action="store_true", help="a 2-minute log, 2 runs, no growth series")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "omnijax-bench-fit-speed")
-    parser.add_argument("--no-scipy", action="store_true")
-    parser.add_argument("--log", type=Path, help="fit this log instead of generating one (with --spec)")
-    parser.add_argument("--spec", type=Path, help="the fit spec for --log")
+    parser.add_argument("--out", default=str(RESULTS))
     parser.add_argument("--breakdown", nargs=3, metavar=("LOG", "SPEC", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.breakdown:
         print(json.dumps(breakdown(*args.breakdown)))
         return 0
-
-    t = time.perf_counter()
-    if args.log is not None:
-        if args.spec is None:
-            parser.error("--log needs --spec")
-        log, spec = args.log, args.spec
-    else:
-        log, spec = make_bench_log(args.work, args.minutes, args.rate)
-    generate_s = time.perf_counter() - t
-    print(f"log: {log} ({log.stat().st_size / 1e6:.1f} MB; {generate_s:.1f} s to make or find)", file=sys.stderr)
-
-    result: dict = {"benchmark": "bench_fit_speed", "target_s": TARGET_S, "machine": machine(),
-                    "log": {"path": str(log), "minutes": args.minutes, "rate_hz": args.rate,
-                            "bytes": log.stat().st_size, "seed": SEED}, "spec": str(spec)}
+    minutes = args.minutes or (2.0 if args.quick else 10.0)
+    repeats = 2 if args.quick else args.repeats
+    lengths = [] if args.quick or not args.lengths else [float(m) for m in args.lengths.split(",")]
+    log, spec = make_bench_log(args.work, minutes, args.rate)
+    result: dict = {"benchmark": "bench_fit_speed", "machine": machine(),
+                    "targets": {"cold_s": TARGET_COLD_S, "warm_s": TARGET_WARM_S, "scipy_ratio": TARGET_SCIPY_RATIO},
+                    "log": {"path": str(log), "minutes": minutes, "rate_hz": args.rate, "bytes": log.stat().st_size}}
     print("end to end ...", file=sys.stderr)
-    result["end_to_end"] = end_to_end(log, spec, args.work / "out-e2e", args.repeats)
+    result["end_to_end"] = end_to_end(log, spec, args.work / "out-e2e", repeats)
     print("breakdown ...", file=sys.stderr)
-    clean = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}  # cold: no cache
     proc = subprocess.run([sys.executable, __file__, "--breakdown", str(log), str(spec), str(args.work / "out-bd")],
-                          capture_output=True, text=True, env=clean)
-    if proc.returncode == 0:
-        result["breakdown"] = json.loads(proc.stdout.strip().splitlines()[-1])
-    else:
-        result["breakdown"] = {"error": proc.stderr[-2000:]}
-    if not args.no_scipy:
-        print("scipy baseline ...", file=sys.stderr)
-        try:
-            result["scipy"] = scipy_baseline(log, spec, args.work / "out-e2e" / "report.json")
-        except ImportError as error:  # the numpy formulation is not there (yet)
-            result["scipy"] = {"error": f"{type(error).__name__}: {error}"}
-    e2e = result["end_to_end"]
-    result["target_met"] = {"cold_cache": (e2e["cold_s"] or 1e9) < TARGET_S,
-                            "warm_cache": (e2e["warm_best_s"] or 1e9) < TARGET_S}
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2, default=str) + "\n")
-    # The table for people on stderr, the JSON for machines on stdout.
-    print(table(result), file=sys.stderr)
-    for k, met in result["target_met"].items():
-        print(f"end to end ({k.replace('_', ' ')}) vs target {TARGET_S:.0f} s: {'met' if met else 'MISSED'}",
-              file=sys.stderr)
-    print(f"results: {RESULTS}", file=sys.stderr)
+                          capture_output=True, text=True)
+    result["breakdown"] = (json.loads(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0
+                           else {"error": proc.stderr[-2000:]})
+    print("solvers ...", file=sys.stderr)
+    result["solvers"] = solvers(log, spec)
+    if lengths:
+        print("growth ...", file=sys.stderr)
+        result["growth"] = growth(args.work, lengths, args.rate)
+    e2e, sol = result["end_to_end"], result["solvers"]
+    result["met"] = {"cold": e2e["cold_s"] < TARGET_COLD_S, "warm": (e2e["warm_best_s"] or 1e9) < TARGET_WARM_S,
+                     "scipy_ratio": sol["omnijax_over_scipy_speedup"] >= TARGET_SCIPY_RATIO}
+    if args.out != "-":
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2, default=str) + "\n")
+    print(f"end to end: cold {e2e['cold_s']:.2f} s, warm best {e2e['warm_best_s']:.2f} s "
+          f"(targets {TARGET_COLD_S:g} / {TARGET_WARM_S:g} s)", file=sys.stderr)
+    print(f"solve stages: omnijax {sol['omnijax_solve_stages_s']:.2f} s (all stages {sol['omnijax_stages_s']:.2f} s), "
+          f"scipy staged {sol['scipy_staged_s']:.2f} s "
+          f"({sol['omnijax_over_scipy_speedup']:.2f}x; target {TARGET_SCIPY_RATIO:g}x)", file=sys.stderr)
     print(json.dumps(result, default=str))
     return 0
 
