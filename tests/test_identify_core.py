@@ -242,6 +242,36 @@ def test_a_fixed_value_with_an_uncertainty_widens_what_depends_on_it(zero_spin_i
     assert not exact.identifiability.dependencies
 
 
+# ------------------------------------------------------------------------------ actuators
+
+
+MOTOR = {"torque_constant": 0.025, "gear_ratio": [19.0, 19.0, 27.0], "efficiency": 0.85, "resistance": 1.3,
+         "back_emf": 0.024, "supply_voltage": 24.0, "direction": [1.0, -1.0, 1.0]}
+
+
+@pytest.mark.parametrize("source", ["current", "voltage", "duty"])
+def test_the_same_torques_logged_as_motor_efforts_give_the_same_fit(zero_spin_inertia, source):
+    """A log whose efforts are motor currents, voltages or duties (through a gearbox, one motor
+    mounted reversed) fits as the same log with the wheel torques themselves: the spec's
+    ``[torque]`` table turns them back (``omnijax.actuators``, the back-EMF on the logged speeds)."""
+    from omnijax.actuators import effort_for_torque
+    from omnijax.identify.dynamic import wheel_speed_signal
+
+    log, _ = zero_spin_inertia
+    table = {k: v for k, v in MOTOR.items() if source != "current" or k in ("torque_constant", "gear_ratio",
+                                                                              "efficiency", "direction")}
+    if source == "voltage":
+        table.pop("supply_voltage")
+    spec = load_spec({"robot": ROBOT_GUESS, "torque": {"source": source, **table}})
+    effort = effort_for_torque(spec.torque.actuator(3), np.asarray(log.joints.effort), wheel_speed_signal(log.joints))
+    motor_log = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=effort))
+    as_torque = fit(log, load_spec({"robot": ROBOT_GUESS}))
+    as_motor = fit(motor_log, spec)
+    assert as_motor.converged
+    for name in ("mass", "inertia", "rolling_friction"):
+        assert as_motor.parameter(name).value == pytest.approx(as_torque.parameter(name).value, rel=1e-8), name
+
+
 def test_logs_of_similar_length_share_the_compiled_fit():
     long, _ = _sim_log(23, duration=10.0)
     short, _ = _sim_log(24, duration=9.6)  # the same bucket of padded sizes

@@ -86,6 +86,11 @@ def test_minimal_spec_defaults(tmp_path):
         ("[parameters.mass]\ninitial = 3.0\n", "[parameters.mass] initial: expected no 'initial' here"),
         ("[torque]\nsource = 'current'\n", "[torque] torque_constant: expected a value in N·m/A"),
         ("[torque]\nsource = 'current'\ntorque_constant = [0.1, 0.1]\n", "[torque] torque_constant: expected a number or a list of 3 numbers"),
+        ("[torque]\nsource = 'voltage'\ntorque_constant = 0.02\nback_emf = 0.02\n", "[torque] resistance: expected a value in Ω"),
+        ("[torque]\nsource = 'duty'\ntorque_constant = 0.02\nresistance = 1.0\nback_emf = 0.02\n", "[torque] supply_voltage: expected a value in V"),
+        ("[torque]\nsource = 'current'\ntorque_constant = 0.02\nefficiency = 1.5\n", "[torque] efficiency: expected values ≤ 1.0"),
+        ("[torque]\ngear_ratio = 20\nresistance = 1.0\n", "[torque] resistance: not used by an effort of kind 'torque'"),
+        ("[torque]\nsource = 'pwm'\n", "[torque] source: expected one of 'effort', 'torque', 'current', 'voltage', 'duty'"),
     ],
 )
 def test_bad_values_name_the_key(tmp_path, extra, fragment):

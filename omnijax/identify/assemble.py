@@ -229,12 +229,12 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
 
 def series_inputs(log, spec, n_wheels: int) -> tuple[dict, dict | None]:
     """The measured streams the plot series compare with the model: (joints, pose) for ``series_stage``."""
-    from omnijax.identify.dynamic import _torque_scale, wheel_speed_signal
+    from omnijax.identify.dynamic import wheel_speed_signal, wheel_torque_signal
 
     joints = log.joints
     pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
     return ({"time": joints.time, "speed": wheel_speed_signal(joints),
-             "torque": np.asarray(joints.effort, float) * _torque_scale(spec, n_wheels)}, pose)
+             "torque": wheel_torque_signal(spec, joints, n_wheels)}, pose)
 
 
 def _as_numpy(robot):

@@ -174,8 +174,13 @@ def replace_spikes(signal: np.ndarray, threshold: float = SPIKE_SIGMAS) -> tuple
     return np.where(spikes, median, signal), int(spikes.sum())
 
 
-def _torque_scale(spec, n: int) -> np.ndarray:
-    return np.ones(n) if spec.torque.source == "effort" else np.asarray(spec.torque.torque_constant, float)
+def wheel_torque_signal(spec, joints, n: int) -> np.ndarray:
+    """(T, N) N·m: the joint states' efforts as wheel torques, through the spec's ``[torque]``
+    actuator (``omnijax.actuators``; a voltage's back-EMF on the logged wheel speeds)."""
+    from omnijax.actuators import wheel_torque
+
+    return np.asarray(wheel_torque(spec.torque.actuator(n), np.asarray(joints.effort, float),
+                                   wheel_speed_signal(joints)), float)
 
 
 def _prepare(context: PrepareContext):
@@ -188,7 +193,7 @@ def _prepare(context: PrepareContext):
         return None
     method = spec.method
     wheel_time = np.asarray(joints.time, float)
-    torque = effort * _torque_scale(spec, robot.n_wheels)
+    torque = wheel_torque_signal(spec, joints, robot.n_wheels)
     speed = wheel_speed_signal(joints)
     if method.loss == "huber":
         torque, replaced = replace_spikes(torque)

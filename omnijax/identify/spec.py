@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.errors import SpecError
+from omnijax.errors import InputError, SpecError
 from omnijax.identify.parameters import TABLE
 from omnijax.robot import Robot
 from omnijax.robot_table import robot_from_table
@@ -80,15 +80,38 @@ class NoiseSpec:
 
 @dataclasses.dataclass(frozen=True)
 class TorqueSpec:
-    """Where wheel torques come from: the effort field as N·m, or as current × torque constant.
+    """What the joint states' effort is, and how it becomes the wheel torque (``omnijax.actuators``).
 
     Attributes:
-        source: "effort" or "current".
-        torque_constant: (N,) N·m/A (ones for "effort").
+        source: "effort" (N·m at the wheel, the default), "current" (A), "voltage" (V) or
+            "duty" (PWM duty); "torque" is the same as "effort".
+        torque_constant: (N,) N·m/A (None for "effort").
+        gear_ratio, efficiency, resistance, back_emf, offset, direction: (N,) or None, the
+            motor and gearbox (``omnijax.actuators.make_actuator``'s arguments).
+        supply_voltage: V, for "duty".
     """
 
     source: str = "effort"
     torque_constant: tuple[float, ...] | None = None
+    gear_ratio: tuple[float, ...] | None = None
+    efficiency: tuple[float, ...] | None = None
+    resistance: tuple[float, ...] | None = None
+    back_emf: tuple[float, ...] | None = None
+    supply_voltage: float | None = None
+    offset: tuple[float, ...] | None = None
+    direction: tuple[float, ...] | None = None
+
+    def actuator(self, n_wheels: int):
+        """The :class:`omnijax.actuators.Actuator` this table describes, for ``n_wheels`` wheels."""
+        from omnijax.actuators import make_actuator
+
+        kind = "torque" if self.source == "effort" else self.source
+        given = {name: getattr(self, name) for name in _ACTUATOR_KEYS if getattr(self, name) is not None}
+        return make_actuator(kind, n_wheels, **given)
+
+
+_ACTUATOR_KEYS = ("torque_constant", "gear_ratio", "efficiency", "resistance", "back_emf", "supply_voltage",
+                  "offset", "direction")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,16 +287,26 @@ def _noise(where, table: dict) -> NoiseSpec:
 
 
 def _torque(where, table: dict, n: int) -> TorqueSpec:
-    _check_keys(where, "torque", table, ("source", "torque_constant"))
-    source = _choice(where, "torque", "source", table.get("source", "effort"), ("effort", "current"))
-    if source == "current":
-        if "torque_constant" not in table:
-            raise where.error("torque", "torque_constant", "a value in N·m/A (required for source 'current')", None)
-        k = _numbers(where, "torque", "torque_constant", table["torque_constant"], n, positive=True)
-        return TorqueSpec(source, tuple(np.broadcast_to(np.asarray(k, float), (n,)).tolist()))
-    if "torque_constant" in table:
-        raise where.error("torque", "torque_constant", "no torque_constant for source 'effort'", table["torque_constant"])
-    return TorqueSpec(source, None)
+    _check_keys(where, "torque", table, ("source",) + _ACTUATOR_KEYS)
+    source = _choice(where, "torque", "source", table.get("source", "effort"),
+                     ("effort", "torque", "current", "voltage", "duty"))
+    source = "effort" if source == "torque" else source
+    values = {}
+    for key in _ACTUATOR_KEYS:
+        if key not in table:
+            continue
+        if key == "supply_voltage":
+            values[key] = _number(where, "torque", key, table[key], positive=True)
+            continue
+        numbers = _numbers(where, "torque", key, table[key], n)
+        values[key] = tuple(float(v) for v in np.broadcast_to(np.asarray(numbers, float), (n,)))
+    spec = TorqueSpec(source, **values)
+    try:  # the motor constants each kind needs, and their ranges: one checker, omnijax.actuators'
+        spec.actuator(n)
+    except InputError as error:
+        key, _, rest = str(error).partition(": ")
+        raise SpecError(f"fit spec {where.source}: [torque] {key}: {rest} (source {source!r})") from None
+    return spec
 
 
 def _method(where, table: dict) -> MethodSpec:
