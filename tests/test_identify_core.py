@@ -272,6 +272,20 @@ def test_the_same_torques_logged_as_motor_efforts_give_the_same_fit(zero_spin_in
         assert as_motor.parameter(name).value == pytest.approx(as_torque.parameter(name).value, rel=1e-8), name
 
 
+def test_a_current_log_without_its_torque_table_is_a_plain_warning(zero_spin_inertia):
+    """A motor current read as N·m (a forgotten [torque] table) scales M and J by 1 / (η G k_t):
+    the fit still converges, so the report must say the numbers are implausible."""
+    log, _ = zero_spin_inertia
+    current = np.asarray(log.joints.effort) / (0.85 * 19.0 * 0.025)  # what a current sensor would log
+    current_log = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=current))
+    forgotten = fit(current_log, load_spec({"robot": ROBOT_GUESS}))
+    warned = [w for w in forgotten.identifiability.warnings if "check what the effort is" in w]
+    assert warned and warned[0].startswith("mass = "), forgotten.identifiability.warnings
+    assert "[torque] source = 'effort'" in warned[0]
+    right = fit(log, load_spec({"robot": ROBOT_GUESS}))
+    assert not [w for w in right.identifiability.warnings if "check what the effort is" in w]
+
+
 def test_logs_of_similar_length_share_the_compiled_fit():
     long, _ = _sim_log(23, duration=10.0)
     short, _ = _sim_log(24, duration=9.6)  # the same bucket of padded sizes

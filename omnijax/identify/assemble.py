@@ -175,6 +175,7 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
             name=name, value=value, standard_error=float(se_full[i]) if final[i] else None,
             initial=float(initial[i]), free=bool(free[i]), identifiable=bool(identifiable[i]),
             unit=TABLE[owner].unit, bound=bounds[i]))
+    warnings.extend(_implausible_scale(params, spec))
 
     # --- residual statistics, per channel
     stats, series = [], {}
@@ -225,6 +226,31 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
         converged=status in CONVERGED_STATUS, iterations=int(sum(int(i) for i in outputs["joint_iterations"])),
         cost=float(outputs["cost"]),
         message=message, method=method, validation=validation, timings=timings, series=series)
+
+
+# Before any fit a robot's mass is known to a factor 2 (anyone who lifted it), its yaw inertia
+# to a factor 4 (the default guess ½ M R² is rough): an estimate further off its guess says the
+# torques are in another unit than assumed (a current through a 19:1 gearbox read as N·m: 2.5×).
+PLAUSIBLE_FACTOR = {"mass": 2.0, "inertia": 4.0}
+
+
+def _implausible_scale(params, spec) -> list[str]:
+    """Warnings for a mass or inertia estimate further than PLAUSIBLE_FACTOR from the spec's guess:
+    the usual cause is an effort in another unit (a motor current read as N·m: a forgotten [torque])."""
+    out = []
+    for p in params:
+        factor = PLAUSIBLE_FACTOR.get(p.name)
+        if factor is None or not p.free or not p.identifiable or not p.initial > 0:
+            continue
+        ratio = p.value / p.initial
+        if 1.0 / factor <= ratio <= factor:
+            continue
+        source = spec.torque.source
+        out.append(f"{p.name} = {p.value:.4g} {p.unit} is {ratio:.3g}× the spec's guess {p.initial:.4g}: check "
+                   f"what the effort is ([torque] source = {source!r}"
+                   + (": a motor current or voltage read as N·m scales M and J by 1/(η G k_t)" if source == "effort"
+                      else ", and its motor constants") + ") before using these numbers")
+    return out
 
 
 def series_inputs(log, spec, n_wheels: int) -> tuple[dict, dict | None]:
