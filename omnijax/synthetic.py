@@ -88,6 +88,11 @@ Top level:
 [noise]: standard deviations
     pose_position_m (1e-3); pose_angle_rad (2e-3); wheel_angle_rad (5e-4);
     wheel_speed_rad_s (0.02); effort_nm (0.01); encoder_counts_per_rev (int ≥ 0, 0: none).
+[effort]: what the joint states' effort field holds (``omnijax.actuators``; the fit spec's
+    ``[torque]`` table takes the same keys)
+    source ("torque" | "current" | "voltage" | "duty", "torque"); torque_constant (N·m/A);
+    gear_ratio; efficiency; resistance (Ω); back_emf (V·s/rad); supply_voltage (V, for duty);
+    offset; direction (±1): each one value or one per wheel, as the source needs them.
 [clock]:
     offset_s (s, 0.0): the joint stream's clock minus the pose stream's clock (the
     ``offset`` of :func:`omnijax.signals.resample` that puts joints on the pose clock).
@@ -203,6 +208,16 @@ _POSITIVE = _number(0.0, low_open=True)
 _NONNEG = _number(0.0)
 _FRACTION = _number(0.0, 1.0, high_open=True)
 
+
+def _one_or_many(element):
+    """A number, or a list of numbers (one per wheel; the count is checked with the actuator)."""
+    many = _numbers(element)
+
+    def check(key, value):
+        return many(key, value) if isinstance(value, (list, tuple)) else element(key, value)
+
+    return check
+
 # section -> key -> (default, checker); a default of None means "absent unless given"
 _SCHEMA: dict[str, dict[str, tuple[Any, Any]] | None] = {
     "": {
@@ -246,6 +261,17 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]] | None] = {
         "wheel_speed_rad_s": (0.02, _NONNEG),
         "effort_nm": (0.01, _NONNEG),
         "encoder_counts_per_rev": (0, _integer(0)),
+    },
+    "effort": {
+        "source": ("torque", _choice("torque", "current", "voltage", "duty")),
+        "torque_constant": (None, _one_or_many(_POSITIVE)),
+        "gear_ratio": (None, _one_or_many(_POSITIVE)),
+        "efficiency": (None, _one_or_many(_POSITIVE)),
+        "resistance": (None, _one_or_many(_POSITIVE)),
+        "back_emf": (None, _one_or_many(_POSITIVE)),
+        "supply_voltage": (None, _POSITIVE),
+        "offset": (None, _one_or_many(_number())),
+        "direction": (None, _one_or_many(_number())),
     },
     "clock": {"offset_s": (0.0, _number())},
     "dropouts": {
@@ -352,6 +378,8 @@ def parse_spec(spec: dict | None = None, *, notes: list | None = None) -> dict:
         if schema is None:
             out[section] = _robot_section(given, notes)
             continue
+        if section in _OPTIONAL_SECTIONS and not given:
+            continue  # absent means its defaults; a spec without it stays as it was
         for key in given:
             if key not in schema:
                 raise SpecError(f"{section}.{key}: unknown key (expected one of {', '.join(schema)})")
@@ -389,7 +417,26 @@ def _steps(rate_hz: float, dt: float, key: str) -> int:
     return n
 
 
+_OPTIONAL_SECTIONS = ("effort",)  # kept out of a parsed spec unless given (older specs and truths compare equal)
+
+
+def effort_actuator(spec: dict):
+    """The :class:`omnijax.actuators.Actuator` of a parsed spec's [effort] table (what the log's
+    effort field holds: the wheel torque, or the motor current, voltage or duty behind it)."""
+    from omnijax.actuators import make_actuator
+    from omnijax.errors import InputError
+
+    effort = dict(spec.get("effort", {}))
+    source = effort.pop("source", "torque")
+    try:
+        return make_actuator(source, len(spec["robot"]["joint_names"]), **effort)
+    except InputError as error:
+        key, _, rest = str(error).partition(": ")
+        raise SpecError(f"effort.{key}: {rest}") from None
+
+
 def _check_consistency(spec: dict) -> None:
+    effort_actuator(spec)
     dt = spec["sim_dt_s"]
     joint_steps = _steps(spec["rates"]["joint_hz"], dt, "rates.joint_hz")
     pose_steps = _steps(spec["rates"]["pose_hz"], dt, "rates.pose_hz")
@@ -696,7 +743,11 @@ def _sensors(spec: dict, seed: int, layout: _Layout, poses, angles, speeds, torq
         angle = quantum * np.round(angle / quantum)
     angle = angle + z_angle * noise["wheel_angle_rad"]
     speed = speeds + z_speed * noise["wheel_speed_rad_s"]
-    effort = torques + z_effort * noise["effort_nm"]
+    # the effort noise is drawn in N·m at the wheel, then the effort is what the [effort] table's
+    # motor needs for that torque at the true wheel speed (its back-EMF)
+    from omnijax.actuators import effort_for_torque
+
+    effort = np.asarray(effort_for_torque(effort_actuator(spec), torques + z_effort * noise["effort_nm"], speeds))
 
     drops = spec["dropouts"]
     drop_rng = np.random.default_rng([seed, 4])
@@ -796,6 +847,8 @@ def _truth(spec: dict, seed: int, robot, log: Log, motion: dict) -> dict:
             "roller_angle": _floats(robot.roller_angle),
         },
         "noise": dict(spec["noise"]),
+        # what the effort field holds, where it is not the wheel torque (the fit's [torque] table)
+        **({"effort": dict(spec["effort"])} if spec.get("effort", {}).get("source", "torque") != "torque" else {}),
         "clock_offset_s": spec["clock"]["offset_s"],
         "clock_offset_meaning": "joint stamps minus pose stamps for the same instant: "
         "omnijax.signals.resample(joints.time, x, pose.time, offset=clock_offset_s) puts joints on the pose clock",

@@ -272,6 +272,22 @@ def test_the_same_torques_logged_as_motor_efforts_give_the_same_fit(zero_spin_in
         assert as_motor.parameter(name).value == pytest.approx(as_torque.parameter(name).value, rel=1e-8), name
 
 
+def test_a_simulated_duty_log_fits_with_its_motor_table():
+    """``omnijax.synthetic`` writes PWM duties through the motor of its [effort] table (back-EMF at
+    the true speeds); the fit, told the same motor in [torque], recovers the robot within its bars
+    (the back-EMF then taken on the logged, noisy speeds)."""
+    spec = {"duration_s": 10.0, "robot": dict(SIM_ROBOT, wheel_inertia=0.0), "clock": {"offset_s": 0.004},
+            "drive": {"spin_rate_rad_s": 0.8}, "effort": {"source": "duty", **MOTOR}}
+    log, truth = synthetic.make_log(spec, 31)
+    assert truth["effort"]["source"] == "duty" and np.max(np.abs(log.joints.effort)) < 1.0  # duties, not N·m
+    result = fit(log, load_spec({"robot": dict(ROBOT_GUESS, wheel_inertia=0.0), "torque": {"source": "duty", **MOTOR},
+                                 "parameters": {"wheel_inertia": {"free": False}}}))
+    assert result.converged
+    for name in ("mass", "inertia"):
+        p = result.parameter(name)
+        assert abs(p.value - truth["robot"][name]) < Z_LIMIT * p.standard_error, (name, p.value, p.standard_error)
+
+
 def test_a_current_log_without_its_torque_table_is_a_plain_warning(zero_spin_inertia):
     """A motor current read as N·m (a forgotten [torque] table) scales M and J by 1 / (η G k_t):
     the fit still converges, so the report must say the numbers are implausible."""

@@ -272,6 +272,12 @@ def test_truth_holds_the_parameters_and_the_spec(clean):
         ({"drive": {"spin_rate_rad_s": 5.0}}, "drive.spin_rate_rad_s"),
         ({"dropouts": {"pose_windows": [[2.0, 1.0]]}}, "dropouts.pose_windows[0]"),
         ({"seed": -1}, "seed"),
+        ({"effort": {"source": "current"}}, "effort.torque_constant"),
+        ({"effort": {"source": "amps"}}, "effort.source"),
+        ({"effort": {"source": "duty", "torque_constant": 0.02, "resistance": 1.0, "back_emf": 0.02}},
+         "effort.supply_voltage"),
+        ({"effort": {"source": "current", "torque_constant": [0.02, 0.02]}}, "effort.torque_constant"),
+        ({"effort": {"resistance": 1.0}}, "effort.resistance"),
     ],
 )
 def test_spec_errors_name_the_key(spec, key):
