@@ -212,9 +212,15 @@ def zero_spin_inertia():
     return _sim_log(22, wheel_inertia=0.0)
 
 
-def test_a_zero_truth_is_estimated_near_zero_not_anchored(zero_spin_inertia):
-    log, truth = zero_spin_inertia
-    result = fit(log, load_spec({"robot": ROBOT_GUESS}))
+@pytest.fixture(scope="module")
+def zero_spin_inertia_fit(zero_spin_inertia):
+    """The fit of that log with its torques as N·m, the reference of the actuator tests."""
+    return fit(zero_spin_inertia[0], load_spec({"robot": ROBOT_GUESS}))
+
+
+def test_a_zero_truth_is_estimated_near_zero_not_anchored(zero_spin_inertia, zero_spin_inertia_fit):
+    _, truth = zero_spin_inertia
+    result = zero_spin_inertia_fit
     spin = result.parameter("wheel_inertia")
     assert spin.identifiable and spin.standard_error is not None
     assert spin.value >= 0.0 and spin.value < Z_LIMIT * spin.standard_error
@@ -250,7 +256,8 @@ MOTOR = {"torque_constant": 0.025, "gear_ratio": [19.0, 19.0, 27.0], "efficiency
 
 
 @pytest.mark.parametrize("source", ["current", "voltage", "duty"])
-def test_the_same_torques_logged_as_motor_efforts_give_the_same_fit(zero_spin_inertia, source):
+def test_the_same_torques_logged_as_motor_efforts_give_the_same_fit(zero_spin_inertia, zero_spin_inertia_fit,
+                                                                     source):
     """A log whose efforts are motor currents, voltages or duties (through a gearbox, one motor
     mounted reversed) fits as the same log with the wheel torques themselves: the spec's
     ``[torque]`` table turns them back (``omnijax.actuators``, the back-EMF on the logged speeds)."""
@@ -265,7 +272,7 @@ def test_the_same_torques_logged_as_motor_efforts_give_the_same_fit(zero_spin_in
     spec = load_spec({"robot": ROBOT_GUESS, "torque": {"source": source, **table}})
     effort = effort_for_torque(spec.torque.actuator(3), np.asarray(log.joints.effort), wheel_speed_signal(log.joints))
     motor_log = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=effort))
-    as_torque = fit(log, load_spec({"robot": ROBOT_GUESS}))
+    as_torque = zero_spin_inertia_fit
     as_motor = fit(motor_log, spec)
     assert as_motor.converged
     for name in ("mass", "inertia", "rolling_friction"):
@@ -288,7 +295,7 @@ def test_a_simulated_duty_log_fits_with_its_motor_table():
         assert abs(p.value - truth["robot"][name]) < Z_LIMIT * p.standard_error, (name, p.value, p.standard_error)
 
 
-def test_a_current_log_without_its_torque_table_is_a_plain_warning(zero_spin_inertia):
+def test_a_current_log_without_its_torque_table_is_a_plain_warning(zero_spin_inertia, zero_spin_inertia_fit):
     """A motor current read as N·m (a forgotten [torque] table) scales M and J by 1 / (η G k_t):
     the fit still converges, so the report must say the numbers are implausible."""
     log, _ = zero_spin_inertia
@@ -298,8 +305,7 @@ def test_a_current_log_without_its_torque_table_is_a_plain_warning(zero_spin_ine
     warned = [w for w in forgotten.identifiability.warnings if "check what the effort is" in w]
     assert warned and warned[0].startswith("mass = "), forgotten.identifiability.warnings
     assert "[torque] source = 'effort'" in warned[0]
-    right = fit(log, load_spec({"robot": ROBOT_GUESS}))
-    assert not [w for w in right.identifiability.warnings if "check what the effort is" in w]
+    assert not [w for w in zero_spin_inertia_fit.identifiability.warnings if "check what the effort is" in w]
 
 
 def test_logs_of_similar_length_share_the_compiled_fit():
