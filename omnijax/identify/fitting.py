@@ -44,7 +44,6 @@ JOINT = "joint"
 # program 7.4 against 10.7 s to compile, 1.0 against 1.2 s to run). A debug option of this one
 # compilation, not global configuration; backends other than the CPU do not read it.
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-compiled = functools.partial(jax.jit, compiler_options=COMPILER_OPTIONS)
 
 
 def _use(problem: FitProblem, names) -> dict:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,7 +28,7 @@ from omnijax.identify.parameters import robot_of
 from omnijax.identify.streams import REGISTRY, Point
 
 __all__ = ["point_at", "raw_residuals", "whitened", "stream_columns", "cost", "linearize", "robust", "huber_weights",
-           "trace_once", "zeros_like_shapes"]
+           "zeros_like_shapes"]
 
 
 def point_at(problem, x) -> Point:
@@ -75,20 +74,6 @@ def whitened(problem, name: str, x, *, transform: bool = True):
 def stream_columns(problem, name: str) -> np.ndarray:
     """The entries of θ stream ``name`` depends on (static)."""
     return problem.config.layout.indices(REGISTRY[name].depends_on)
-
-
-def trace_once(fn, *args):
-    """(fn', shapes): ``fn`` traced once into a jaxpr; fn' re-emits that jaxpr without running the
-    Python again, and ``shapes`` is its output structure (``ShapeDtypeStruct`` leaves).
-
-    Tracing the fit's residuals and their Jacobian is a large share of a fit's start-up, and a
-    loop carry or a ``cond`` branch of zeros needs the output shapes before the loop is built:
-    this gives both for the price of one trace.
-    """
-    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
-    tree = jax.tree.structure(shapes)
-    run = jax.extend.core.jaxpr_as_fun(closed)
-    return (lambda *a: jax.tree.unflatten(tree, run(*jax.tree.leaves(a)))), shapes
 
 
 def zeros_like_shapes(shapes):
