@@ -3,8 +3,11 @@
 Lists every channel (topic, schema, encodings, message count, rate, duration, largest gap,
 gaps over the limit), then what a fit would use (the joint channel and its joint names,
 the pose source) by reading the log as :func:`omnijax.logs.read_log` would. Counts come
-from the summary section when the file has one (a scan gives the message times for rates
-and gaps either way). The reader's other notes are printed as warnings on stderr. A log
+from the summary section's statistics when the file has them (a scan gives the message
+times for rates and gaps either way); the first line says where they came from and what
+the summary section lacks (no summary section, one without statistics or without chunk
+indexes, a damaged one). Facts that are no damage (a zstd-compressed file) are printed
+as ``note:`` lines. The reader's other notes are printed as warnings on stderr. A log
 a fit could not use (a missing channel, NaN, stamps going backwards, ...) ends with the
 reader's one-line error and exit status 2; so does a damaged file (a truncated file, a
 corrupt chunk), after listing what is intact, unless ``--allow-damage`` (what a fit
@@ -22,7 +25,7 @@ import numpy as np
 
 from omnijax.errors import InputError, LogError
 from omnijax.logs import msgdefs
-from omnijax.logs.mcapfile import scan_path
+from omnijax.logs.mcapfile import ZSTD_MAGIC, scan_path
 from omnijax.logs.reader import LogMapping, read_scan
 
 
@@ -46,25 +49,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="s, longest gap a fit accepts (default %(default)s)")
 
 
-def _summary_counts(path: Path):
-    """{topic: count} and (start_ns, end_ns) from the summary section, or None without one."""
+def _summary_counts(path: Path, scan):
+    """({topic: count}, (start_ns, end_ns)) from the summary section, or None; and what the
+    summary section holds, in words ("no summary section", "summary section without statistics", ...)."""
     if path.is_dir():
-        return None
+        return None, f"a bag of {len(scan.files)} file(s)"
     from mcap.reader import make_reader
 
     try:
         with open(path, "rb") as f:
+            if f.read(len(ZSTD_MAGIC)) == ZSTD_MAGIC:
+                return None, "a zstd-compressed file"
+            f.seek(0)
             summary = make_reader(f).get_summary()
     except Exception:  # a damaged file: fall back to the scan
-        return None
-    if summary is None or summary.statistics is None:
-        return None
+        return None, "no intact summary section"
+    if summary is None:
+        return None, "no summary section"
+    if not scan.summary:
+        return None, "summary section damaged"
+    # Chunk indexes matter only in a chunked file: without them a damaged chunk loses the rest
+    # of the file, and no chunk can be skipped unread.
+    missing = [what for what, gone in (("statistics", summary.statistics is None),
+                                       ("chunk indexes", scan.chunks > 0 and not summary.chunk_indexes)) if gone]
+    described = "summary section" + (f" without {' or '.join(missing)}" if missing else "")
+    if summary.statistics is None:
+        return None, described
     counts = {}
     for cid, count in summary.statistics.channel_message_counts.items():
         channel = summary.channels.get(cid)
         if channel is not None:
             counts[channel.topic] = counts.get(channel.topic, 0) + count
-    return counts, (summary.statistics.message_start_time, summary.statistics.message_end_time)
+    return (counts, (summary.statistics.message_start_time, summary.statistics.message_end_time)), described
 
 
 def _channel_rows(scan, max_gap_s, summary):
@@ -105,11 +121,12 @@ def run(args: argparse.Namespace) -> int:
         joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
         pose_topic=args.pose_topic, child_frame=args.child_frame, stamp=args.stamp,
         max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None)
-    size = sum(f.stat().st_size for f in ([path] if path.is_file() else path.glob("*.mcap") if path.is_dir() else []))
+    files = [path] if path.is_file() else [*path.glob("*.mcap"), *path.glob("*.mcap.zstd")] if path.is_dir() else []
+    size = sum(f.stat().st_size for f in files)
     if size > PROGRESS_BYTES:
         print(f"omnijax inspect: reading {path} ({size / 1e6:.0f} MB) ...", file=sys.stderr)
     scan = scan_path(path)
-    summary = _summary_counts(path)
+    summary, summary_section = _summary_counts(path, scan)
     rows = _channel_rows(scan, mapping.max_gap_s, summary)
     error, fit, notes = None, None, list(scan.notes)
     try:
@@ -130,22 +147,26 @@ def run(args: argparse.Namespace) -> int:
                            "samples": int(p.time.size), "start_s": float(p.time[0]), "end_s": float(p.time[-1])}
         fit["time_origin_ns"] = log.time_origin_ns
     damage = [] if args.allow_damage else list(scan.notes)
-    warnings = [n for n in notes if not n.split(": ", 1)[-1].startswith("using ") and n not in damage]
+    # scan.info is printed as notes of its own (and reaches log.notes too: not a warning twice)
+    warnings = [n for n in notes if not n.split(": ", 1)[-1].startswith("using ") and n not in damage
+                and n not in scan.info]
     if error is None and damage:
         more = f" (and {len(damage) - 1} more damage notes)" if len(damage) > 1 else ""
         error = f"{damage[0]}{more}; --allow-damage reads the intact part"
 
     if args.json:
         print(json.dumps({"path": str(path), "files": scan.files, "profiles": scan.profiles,
-                          "source": "summary" if summary is not None else "scan",
+                          "source": "summary" if summary is not None else "scan", "summary_section": summary_section,
                           "channels": rows, "fit": fit, "notes": notes, "damage": list(scan.notes),
-                          "error": error}, indent=2))
+                          "info": list(scan.info), "error": error}, indent=2))
     else:
-        source = "summary section + scan" if summary is not None else "scan (no summary section)"
+        source = f"{summary_section} + scan" if summary is not None else f"from a scan: {summary_section}"
         total = sum(r["messages"] for r in rows)
         print(f"{path}: {len(scan.files)} file(s), profile {scan.profiles[0] or '(none)'}, {len(rows)} channels, "
               f"{total} messages ({source})")
         header = f"{'topic':<24} {'schema':<30} {'enc':<5} {'msgs':>8} {'rate Hz':>9} {'dur s':>9} {'max gap s':>9} gaps"
+        for line in scan.info:
+            print(f"note: {line}")
         print(header)
         for r in rows:
             print(f"{r['topic']:<24} {r['schema'] or '(none)':<30} {r['message_encoding']:<5} {r['messages']:>8} "

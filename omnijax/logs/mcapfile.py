@@ -4,9 +4,15 @@ The scanner walks the file's records itself (the record contents are parsed with
 library's record classes), so that it can keep going where mcap's readers stop: a chunk
 whose CRC or decompression fails is skipped and reported; a file cut short keeps every
 chunk before the cut and says what time range was lost; a broken record framing is
-skipped over with the chunk index of an intact summary section. Messages are not decoded
-here: each channel gets :class:`Piece` s, the decompressed chunk bytes and the offsets
-and log times of its messages, for the columnar decoders in :mod:`omnijax.logs.decode`.
+skipped over with the chunk index of an intact summary section. Every CRC the file carries
+is checked (chunks, attachments, the data section in DataEnd, the summary section in the
+Footer); a mismatch the scanner cannot pin on one chunk keeps the data and says so. Any
+layout the format allows reads the same (chunked or not, with or without message or chunk
+indexes, statistics, summary offsets or repeated records), and a whole-file zstd-compressed
+MCAP (rosbag2's ``compression_mode: file``, ``NAME_0.mcap.zstd``) is decompressed into a
+temporary file first. Messages are not decoded here: each channel gets :class:`Piece` s,
+the decompressed chunk bytes and the offsets and log times of its messages, for the
+columnar decoders in :mod:`omnijax.logs.decode`.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import mmap
 import os
 import re
 import struct
+import tempfile
 import zlib
 from io import BytesIO
 from pathlib import Path
@@ -29,8 +36,16 @@ from omnijax.logs.cdr import gather_rows
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_CHUNK_INDEX, OP_DATA_END, OP_MAX_KNOWN = 0x08, 0x0F, 0x0F
+OP_CHUNK_INDEX, OP_ATTACHMENT, OP_DATA_END, OP_MAX_KNOWN = 0x08, 0x09, 0x0F, 0x0F
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+# A compressed file is decompressed in reads of this size into a temporary file, not into
+# memory: a rosbag2 split is often several GB.
+ZSTD_READ_BYTES = 1 << 22
 _U64 = struct.Struct("<Q")
+_U32 = struct.Struct("<I")
+# Footer body: summary_start u64, summary_offset_start u64, summary_crc u32.
+_FOOTER_BODY = struct.Struct("<QQI")
+_FOOTER_RECORD = 9 + _FOOTER_BODY.size
 _CHUNK_HEAD = struct.Struct("<QQQI")
 _NS = 1e9
 
@@ -85,8 +100,12 @@ class Scan:
             chunks; a truncated tail runs to +inf).
         files: the MCAP files read, in order.
         profiles: the header profile of each file.
-        summary: whether every file had an intact summary section.
+        summary: whether every file had an intact summary section (False also for a
+            summary whose CRC does not match: its counts and indexes are not used).
         chunks_skipped: chunks not decompressed because they hold no kept channel.
+        chunks: chunk records found (intact or not).
+        info: what is worth saying about the files but is no damage (a zstd-compressed
+            file), unlike ``notes``, which a strict read refuses.
     """
 
     path: str
@@ -97,6 +116,8 @@ class Scan:
     profiles: list
     summary: bool
     chunks_skipped: int = 0
+    chunks: int = 0
+    info: list = dataclasses.field(default_factory=list)
 
 
 def _gather(buffer: np.ndarray, positions: np.ndarray, width: int, dtype: str) -> np.ndarray:
@@ -124,19 +145,44 @@ def _read_with(cls, body) -> object:
 @dataclasses.dataclass
 class _SummaryIndex:
     chunk_offsets: list      # sorted chunk start offsets
-    chunk_channels: dict     # chunk start offset -> set of channel ids with messages in it
+    chunk_channels: dict     # chunk start offset -> set of channel ids with messages in it (empty: unknown)
     channels: dict           # id -> Channel
     schemas: dict            # id -> Schema
 
 
-def _summary_index(data) -> _SummaryIndex | None:
-    """The chunk index, channels and schemas of an intact summary section (None without one)."""
+def _footer(data):
+    """(footer offset, summary_start, summary_offset_start, summary_crc) from the file's tail, or None."""
     n = len(data)
-    foot = n - 8 - 29
-    if n < 8 + 8 + 29 or data[n - 8:n] != MAGIC or data[foot] != OP_FOOTER:
+    foot = n - 8 - _FOOTER_RECORD
+    if n < 8 + 8 + _FOOTER_RECORD or data[n - 8:n] != MAGIC or data[foot] != OP_FOOTER:
         return None
-    summary_start = _U64.unpack_from(data, foot + 9)[0]
-    if not 8 < summary_start < foot:
+    return (foot, *_FOOTER_BODY.unpack_from(data, foot + 9))
+
+
+def _summary_crc_mismatch(data, foot: int, summary_start: int, crc: int):
+    """(expected, computed) when the Footer's summary CRC does not match, else None.
+
+    The CRC runs from the summary section's first byte (the Footer's own, without a summary)
+    through the Footer's summary_offset_start field; 0 means none was computed.
+    """
+    if not crc:
+        return None
+    start = summary_start if 0 < summary_start <= foot else foot
+    actual = zlib.crc32(memoryview(data)[start:foot + 9 + 16])
+    return None if actual == crc else (crc, actual)
+
+
+def _summary_index(data) -> _SummaryIndex | None:
+    """The chunk index, channels and schemas of an intact summary section (None without one).
+
+    A summary whose CRC does not match is not used: a damaged chunk index could make the
+    scanner skip chunks that hold kept channels.
+    """
+    footer = _footer(data)
+    if footer is None:
+        return None
+    foot, summary_start, _, crc = footer
+    if not 8 < summary_start < foot or _summary_crc_mismatch(data, foot, summary_start, crc):
         return None
     index = _SummaryIndex([], {}, {}, {})
     pos = summary_start
@@ -162,6 +208,72 @@ def _summary_index(data) -> _SummaryIndex | None:
     return index
 
 
+def _attachment_crc_mismatch(body) -> tuple[str, int, int] | None:
+    """(name, expected, computed) for an Attachment record whose CRC does not match, else None.
+
+    The CRC covers the record's fields before it (log time through data); 0 means none.
+    """
+    pos = 16
+    names = []
+    for _ in range(2):  # name, media type
+        size = _U32.unpack_from(body, pos)[0]
+        names.append(bytes(body[pos + 4:pos + 4 + size]).decode(errors="replace"))
+        pos += 4 + size
+    pos += 8 + _U64.unpack_from(body, pos)[0]
+    if pos + 4 > len(body):
+        raise ValueError("its fields overrun the record")
+    crc = _U32.unpack_from(body, pos)[0]
+    actual = zlib.crc32(body[:pos])
+    return None if not crc or actual == crc else (names[0], crc, actual)
+
+
+def _unzstd(path: Path, fh) -> tuple[object, int, str | None]:
+    """Decompress a whole-file zstd MCAP into an unlinked temporary file: (mmap, size, problem).
+
+    ``problem`` says where decompression stopped (a damaged or cut stream); what came out
+    before it is returned, to be scanned as a truncated MCAP. Concatenated frames are read
+    one after another, as ``zstd -d`` does.
+    """
+    import zstandard
+
+    size = os.fstat(fh.fileno()).st_size
+    decompressor = zstandard.ZstdDecompressor()
+    problem, start = None, 0
+    try:
+        out = tempfile.TemporaryFile(prefix="omnijax-", suffix=".mcap")
+    except OSError as error:
+        raise LogError(f"{path}: zstd-compressed; cannot create a temporary file to decompress it into "
+                       f"({error.strerror}): decompress it first with `zstd -d {path}`") from None
+    with out:
+        obj, fed = decompressor.decompressobj(), False
+        try:
+            fh.seek(0)
+            while block := fh.read(ZSTD_READ_BYTES):
+                while block:
+                    fed = True
+                    out.write(obj.decompress(block))
+                    if not obj.eof:
+                        break
+                    # A frame ended inside this read: the rest is the next frame.
+                    block, obj, fed = obj.unused_data, decompressor.decompressobj(), False
+                start = fh.tell()
+            if fed:
+                problem = f"the zstd stream is cut short at byte {size} (its last frame is incomplete)"
+        except zstandard.ZstdError as error:
+            problem = f"zstd decompression failed in compressed bytes {start} to {fh.tell()} of {size} ({error})"
+        except OSError as error:
+            raise LogError(f"{path}: zstd-compressed; decompressing it into a temporary file failed "
+                           f"({error.strerror}): decompress it first with `zstd -d {path}`") from None
+        n = out.tell()
+        if n == 0:
+            why = problem or "the stream holds no data"
+            raise LogError(f"{path}: zstd-compressed file that does not decompress: {why}; no data "
+                           f"(`zstd -t {path}` tests the file)")
+        out.flush()
+        data = mmap.mmap(out.fileno(), 0, access=mmap.ACCESS_READ)
+    return data, n, problem
+
+
 def _fmt(ns) -> str:
     return f"{ns / _NS:.3f} s"
 
@@ -170,7 +282,8 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
     """Scan one MCAP file (adding to ``scan`` when given, for a bag's files).
 
     Arguments:
-        path: the .mcap file (memory-mapped, not read into memory).
+        path: the .mcap file (memory-mapped, not read into memory), or a whole-file
+            zstd-compressed one (``.mcap.zstd``, recognised by the zstd magic).
         scan: a Scan to add to (a bag's earlier files).
         keep: None (every channel's messages) or a predicate ``keep(topic, schema_name)``:
             other channels' messages are dropped, and chunks that an intact summary says
@@ -179,10 +292,15 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
     Raises LogError for a file that is empty or not MCAP; damage inside becomes notes.
     """
     path = Path(path)
+    problem = None
     try:
         with open(path, "rb") as fh:
-            n = os.fstat(fh.fileno()).st_size
-            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if n else b""
+            size = n = os.fstat(fh.fileno()).st_size
+            compressed = fh.read(len(ZSTD_MAGIC)) == ZSTD_MAGIC
+            if compressed:
+                data, n, problem = _unzstd(path, fh)
+            else:
+                data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if n else b""
     except FileNotFoundError:
         raise LogError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -192,17 +310,24 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
     scan.files.append(str(path))
     if n == 0:
         raise LogError(f"{path}: empty file (0 bytes), not an MCAP log")
+    what = "zstd-compressed file whose content is not MCAP" if compressed else "not an MCAP file"
     if data[:8] != MAGIC:
         if n < 8 and MAGIC.startswith(data):
             raise LogError(f"{path}: file truncated to {n} bytes, inside the MCAP magic; no data")
-        raise LogError(f"{path}: not an MCAP file (starts with {data[:8]!r}, expected the MCAP magic {MAGIC!r})")
+        raise LogError(f"{path}: {what} (starts with {data[:8]!r}, expected the MCAP magic {MAGIC!r})")
+    if compressed:
+        scan.info.append(f"{path}: zstd-compressed (rosbag2 compression_mode: file): decompressed its {size} "
+                         f"bytes to {n} in a temporary file; byte offsets in notes on it count decompressed bytes")
+    if problem is not None:
+        scan.notes.append(f"{path}: {problem}: kept the {n} bytes decompressed before it")
+    notes_before = len(scan.notes)
 
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     per_channel: dict[int, list[Piece]] = {}
     file_view = np.frombuffer(data, np.uint8)
     loose: list[int] = []  # messages outside chunks
-    chunks_ok = 0
+    chunks_ok = skipped = chunks_here = 0
     last_ns = None
     profile = ""
     data_end = False
@@ -219,6 +344,19 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
             return True
         sc = schemas.get(c.schema_id)
         return bool(keep(c.topic, sc.name if sc else ""))
+
+    def skippable(chunk_pos: int) -> bool:
+        # Only on what the summary says for certain: a chunk index without message index
+        # offsets (a file written without message indexes) lists no channels, and a channel
+        # or schema the summary does not repeat is unknown; such chunks are read.
+        ids = index.chunk_channels.get(chunk_pos) if index is not None else None
+        if not ids:
+            return False
+        for cid in ids:
+            c = index.channels.get(cid)
+            if c is None or (c.schema_id and c.schema_id not in index.schemas) or wanted(cid):
+                return False
+        return True
 
     def add_messages(buffer: np.ndarray, record_starts: list[int]) -> None:
         nonlocal last_ns
@@ -307,9 +445,10 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
                 head = _CHUNK_HEAD.unpack_from(data, pos + 9)[:2]
             _truncated(scan, path, n, pos, head, chunks_ok, last_ns, data_end)
             break
-        if op == OP_CHUNK and index is not None and pos in index.chunk_channels and not any(
-                wanted(c) for c in index.chunk_channels[pos]):
-            scan.chunks_skipped += 1  # none of the kept channels: not decompressed
+        if op == OP_CHUNK:
+            chunks_here += 1
+        if op == OP_CHUNK and skippable(pos):
+            skipped += 1  # none of the kept channels: not decompressed
             pos = stop
             continue
         if op == OP_CHUNK:
@@ -349,16 +488,49 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
                 profile = ReadDataStream(BytesIO(data[pos + 9:stop])).read_prefixed_string()
             except Exception:
                 profile = ""
+        elif op == OP_ATTACHMENT:
+            try:
+                bad = _attachment_crc_mismatch(memoryview(data)[pos + 9:stop])
+                why = None if bad is None else f"CRC {bad[2]:#010x}, expected {bad[1]:#010x}"
+                name = "" if bad is None else f" {bad[0]!r}"
+            except (struct.error, ValueError):
+                why, name = "its fields overrun the record", ""
+            if why is not None:
+                scan.notes.append(f"{path}: attachment{name} at byte {pos} is damaged ({why}): attachments are "
+                                  "not read; messages intact")
         elif op == OP_DATA_END:
             data_end = True
+            crc = _U32.unpack_from(data, pos + 9)[0] if length >= 4 else 0
+            # Not checked when chunks were skipped: it would read every skipped byte, and a
+            # mismatch could come from messages the caller does not want. Damage already
+            # noted in this file accounts for a mismatch.
+            if crc and not skipped and len(scan.notes) == notes_before:
+                actual = zlib.crc32(memoryview(data)[:pos])
+                if actual != crc:
+                    where = (f"every chunk checks, so a record outside them ({len(loose)} messages outside "
+                             "chunks, schema or channel records, chunk headers, message indexes)" if chunks_here
+                             else f"the file has no chunks, so the damaged record (one of its {len(loose)} "
+                             "messages, or a schema or channel record)")
+                    scan.notes.append(f"{path}: data section CRC mismatch (DataEnd says {crc:#010x}, computed "
+                                      f"{actual:#010x}): {where} cannot be located; kept every message as read")
         elif op == OP_FOOTER:
             footer = True
+            summary_start = _U64.unpack_from(data, pos + 9)[0] if length >= _FOOTER_BODY.size else 0
+            crc = _U32.unpack_from(data, pos + 25)[0] if length >= _FOOTER_BODY.size else 0
+            bad = _summary_crc_mismatch(data, pos, summary_start, crc)
+            if bad is not None:
+                scan.notes.append(f"{path}: summary section CRC mismatch (Footer says {bad[0]:#010x}, computed "
+                                  f"{bad[1]:#010x}): its statistics and indexes are damaged and were not used; "
+                                  "messages read from the data section, intact")
+                scan.summary = False
             if data[stop:stop + 8] != MAGIC:
                 scan.notes.append(f"{path}: the closing MCAP magic is missing or damaged (data intact)")
             break
         pos = stop
 
     add_messages(file_view, loose)
+    scan.chunks_skipped += skipped
+    scan.chunks += chunks_here
     scan.profiles.append(profile)
     scan.summary = scan.summary and data_end and footer
     for cid, pieces in per_channel.items():
@@ -402,8 +574,14 @@ def _truncated(scan: Scan, path, n: int, pos: int, head, chunks_ok: int, last_ns
     scan.summary = False
 
 
+# rosbag2 names a split NAME_N.mcap, and NAME_N.mcap.zstd once compression_mode: file has
+# compressed it (metadata.yaml then lists the compressed names).
+_SPLIT_SUFFIXES = (".mcap", ".mcap.zstd")
+
+
 def bag_files(directory: Path) -> list[Path]:
-    """A rosbag2 bag's .mcap files in order: metadata.yaml's relative_file_paths, else by split index."""
+    """A rosbag2 bag's .mcap (or .mcap.zstd) files in order: metadata.yaml's relative_file_paths,
+    else by split index."""
     meta = directory / "metadata.yaml"
     if meta.exists():
         names, inside = [], False
@@ -417,7 +595,7 @@ def bag_files(directory: Path) -> list[Path]:
                     names.append(stripped[2:].strip().strip("'\""))
                 elif stripped:
                     break
-        files = [directory / name for name in names if name.endswith(".mcap")]
+        files = [directory / name for name in names if name.endswith(_SPLIT_SUFFIXES)]
         if files:
             missing = [str(f) for f in files if not f.exists()]
             if missing:
@@ -425,10 +603,14 @@ def bag_files(directory: Path) -> list[Path]:
             return files
 
     def split_index(p: Path):
-        m = re.search(r"_(\d+)\.mcap$", p.name)
+        m = re.search(r"_(\d+)\.mcap(\.zstd)?$", p.name)
         return (int(m.group(1)) if m else -1, p.name)
 
-    return sorted(directory.glob("*.mcap"), key=split_index)
+    found = {p.name: p for p in directory.glob("*.mcap")}
+    for p in directory.glob("*.mcap.zstd"):
+        # Both: rosbag2 was compressing this split when it stopped; the .mcap is whole.
+        found.setdefault(p.name[:-len(".zstd")], p)
+    return sorted(found.values(), key=split_index)
 
 
 def scan_path(path, keep=None) -> Scan:
@@ -437,7 +619,7 @@ def scan_path(path, keep=None) -> Scan:
     if path.is_dir():
         files = bag_files(path)
         if not files:
-            raise LogError(f"{path}: a directory without .mcap files (not a rosbag2 MCAP bag)")
+            raise LogError(f"{path}: a directory without .mcap files (nor .mcap.zstd ones; not a rosbag2 MCAP bag)")
         scan = Scan(str(path), {}, [], [], [], [], True)
         for f in files:
             scan_file(f, scan=scan, keep=keep)
