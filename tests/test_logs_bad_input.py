@@ -274,17 +274,22 @@ def test_stamps_backwards_or_repeating(tmp_path, capsys, step_ns, words):
         f.write("/joint_states", "joint_state", joint_msg(stamp, NAMES, [k] * 4, range(4)), log_ns)
     f.close()
     expected_at = NS + 11 * 10_000_000 + 10_000_000 + step_ns
-    assert_refused(capsys, path, rf"order.mcap: channel /joint_states: stamps {words} at {expected_at / 1e9:.3f} s "
+    assert_refused(capsys, path, rf"order.mcap: channel /joint_states: stamps {words} at "
+                                 rf"{(expected_at - NS - 10_000_000) / 1e9:.3f} s \(stamp {expected_at / 1e9:.3f} s\) "
                                  r"\(after 1.120 s, message 12 of 30 in log-time order\)")
 
 
 def test_gap_longer_than_limit(tmp_path, capsys, log):
+    """The gap is placed in the channel's own time (a plot's axis), not only in epoch seconds."""
     keep = np.r_[0:200, 350:600]  # 150 samples at 5 ms: a 0.755 s hole
     j = log.joints
     joints = JointStates(j.time[keep], j.position[keep], j.velocity[keep], j.effort[keep], j.names)
-    path = write_log(tmp_path / "gap.mcap", Log(joints, log.pose))
-    assert_refused(capsys, path, rf"gap.mcap: channel /joint_states: gap of 0.755 s from {j.time[199]:.3f} s to "
-                                 rf"{j.time[350]:.3f} s \(longer than max_gap_s = 0.5 s\)")
+    origin = 1_700_000_000 * NS  # wall-clock stamps
+    path = write_log(tmp_path / "gap.mcap", Log(joints, log.pose, time_origin_ns=origin))
+    since = j.time[199] - j.time[0]
+    assert_refused(capsys, path, rf"gap.mcap: channel /joint_states: gap of 0.755 s from {since:.3f} s \(stamp "
+                                 rf"{1_700_000_000 + j.time[199]:.3f} s\) to {1_700_000_000 + j.time[350]:.3f} s, "
+                                 r"counted from the channel's first stamp \(longer than max_gap_s = 0.5 s\)")
     assert len(read_log(path, max_gap_s=None).joints.time) == len(keep)
     status, _ = inspect(capsys, path, "--max-gap", "1.0")
     assert status == 0

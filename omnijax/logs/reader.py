@@ -21,6 +21,7 @@ from omnijax.errors import LogError, SpecError
 from omnijax.logs import msgdefs
 from omnijax.logs.decode import decode_channel
 from omnijax.logs.mcapfile import Scan, scan_path
+from omnijax.logs.outliers import spikes
 from omnijax.logs.types import JointStates, Log, PoseTrack
 
 _NS = 1_000_000_000
@@ -30,6 +31,10 @@ WALL_CLOCK_NS = 10**15
 # A pose quaternion whose norm is further than this from 1 is not a rotation (a zeroed
 # message, a unit mix-up): mocap and odometry publish norms within 1e-6 of 1.
 QUATERNION_NORM_TOL = 1e-2
+# Norms off 1 by more than this (float32 rounding is 1e-7) are normalised with a note: the yaw
+# formula assumes a unit quaternion, and a norm of 1.004 moved the yaw by up to 8 mrad.
+QUATERNION_NOTE_TOL = 1e-6
+OUTLIER_MODES = ("drop", "keep", "refuse")
 POSE_KINDS = ("pose_stamped", "odometry", "tf")
 STATIC_TF_TOPICS = ("/tf_static", "tf_static")
 
@@ -60,6 +65,10 @@ class LogMapping:
             through mcap-ros2-support; same numbers, slower).
         strict: raise LogError for damage the reader can work around (corrupt chunks, a
             truncated file) instead of keeping the intact data with a note.
+        outliers: what to do with isolated samples far outside the rest of their signal
+            (:func:`omnijax.logs.outliers.spikes`: a wheel speed of 1e30, a pose that jumps
+            for one frame): "drop" (default: the message is left out, with a note), "keep",
+            or "refuse" (LogError).
     """
 
     joint_topic: str | None = None
@@ -72,6 +81,7 @@ class LogMapping:
     time_origin: str = "auto"
     columnar: bool = True
     strict: bool = False
+    outliers: str = "drop"
 
     def __post_init__(self):
         for key in ("joint_topic", "pose_topic", "child_frame"):
@@ -87,6 +97,9 @@ class LogMapping:
             object.__setattr__(self, "joint_names", tuple(names))
         if self.stamp not in ("header", "log_time"):
             raise SpecError(f"log mapping: stamp must be 'header' or 'log_time', got {self.stamp!r}")
+        if self.outliers not in OUTLIER_MODES:
+            raise SpecError(f"log mapping: outliers must be one of {', '.join(map(repr, OUTLIER_MODES))}, "
+                            f"got {self.outliers!r}")
         if self.time_origin not in ("auto", "zero"):
             raise SpecError(f"log mapping: time_origin must be 'auto' or 'zero', got {self.time_origin!r}")
         for key in ("max_gap_s", "min_coverage"):
@@ -126,6 +139,11 @@ def _mapping(mapping, options) -> LogMapping:
 
 def _t(ns) -> str:
     return f"{ns / 1e9:.3f} s"
+
+
+def _at(ns, first_ns) -> str:
+    """A time as a person reads a plot of the channel: seconds since its first stamp, then the stamp."""
+    return f"{(ns - first_ns) / 1e9:.3f} s (stamp {_t(ns)})"
 
 
 def _describe(ch) -> str:
@@ -257,19 +275,52 @@ def _drop_duplicates(t_ns, log_ns, arrays, path, topic, notes):
     return t_ns[keep], log_ns[keep], [a[keep] for a in arrays]
 
 
+def _screen(t_ns, columns, path, topic, mapping, notes):
+    """Rows to keep: False where a column has an isolated spike (``mapping.outliers``).
+
+    ``columns``: [(what, unit, (T, C) values, labels of the C columns, kind)]; a column with
+    non-finite values (a field the log does not carry) is not screened.
+    """
+    keep = np.ones(len(t_ns), bool)
+    if mapping.outliers == "keep":
+        return keep
+    t0 = t_ns[0] if len(t_ns) else 0
+    for what, unit, values, labels, kind in columns:
+        finite = np.isfinite(values).all(axis=0)
+        if not finite.any():
+            continue
+        bad, deviation, threshold = spikes(values[:, finite], kind)
+        labels = [label for label, f in zip(labels, finite) if f]
+        for c in np.flatnonzero(bad.any(axis=0)):
+            rows = np.flatnonzero(bad[:, c])
+            r = int(rows[np.argmax(deviation[rows, c])])
+            full = np.flatnonzero(finite)[c]
+            u = f" {unit}" if unit else ""
+            message = (f"{path}: channel {topic}: {len(rows)} {what} value(s) of {labels[c]} far outside the rest "
+                       f"of the log, the worst {values[r, full]:.6g}{u} at {_at(t_ns[r], t0)} from the channel's "
+                       f"first stamp, {deviation[r, c]:.3g}{u} off its neighbours where the limit is "
+                       f"{threshold[c]:.3g}{u}")
+            if mapping.outliers == "refuse":
+                raise LogError(message + " (outliers = 'refuse')")
+            notes.append(message + f": outlier(s), their message(s) left out")
+            keep[rows] = False
+    return keep
+
+
 def _check_times(t_ns, log_ns, path, topic, mapping, lost, notes):
     d = np.diff(t_ns)
     bad = np.flatnonzero(d <= 0)
     if bad.size:
         i = int(bad[0])
         what = "repeat" if d[i] == 0 else f"go backwards by {-d[i] / 1e9:.6f} s"
-        raise LogError(f"{path}: channel {topic}: stamps {what} at {_t(t_ns[i + 1])} (after {_t(t_ns[i])}, "
-                       f"message {i + 1} of {len(t_ns)} in log-time order)")
+        raise LogError(f"{path}: channel {topic}: stamps {what} at {_at(t_ns[i + 1], t_ns[0])} (after "
+                       f"{_t(t_ns[i])}, message {i + 1} of {len(t_ns)} in log-time order)")
     if mapping.max_gap_s is not None and d.size:
         for i in np.flatnonzero(d > mapping.max_gap_s * 1e9):
             a, b = int(log_ns[i]), int(log_ns[i + 1])
             explained = any(lo <= b and hi >= a for lo, hi in lost)
-            msg = (f"{path}: channel {topic}: gap of {d[i] / 1e9:.3f} s from {_t(t_ns[i])} to {_t(t_ns[i + 1])}")
+            msg = (f"{path}: channel {topic}: gap of {d[i] / 1e9:.3f} s from {_at(t_ns[i], t_ns[0])} to "
+                   f"{_t(t_ns[i + 1])}, counted from the channel's first stamp")
             if not explained:
                 raise LogError(msg + f" (longer than max_gap_s = {mapping.max_gap_s} s)")
             notes.append(msg + " where the file lost data")
@@ -336,6 +387,12 @@ def _joints(scan, sel, mapping, notes):
     t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
     t_ns, log_ns, (pos, vel, eff) = _drop_duplicates(t_ns, log_ns, [pos, vel, eff], path, ch.topic, notes)
     _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
+    labels = [f"joint {name}" for name in target]
+    keep = _screen(t_ns, [("position", "rad", pos, labels, "integrating"),
+                          ("velocity", "rad/s", vel, labels, "level"),
+                          ("effort", "", eff, labels, "level")], path, ch.topic, mapping, notes)
+    if not keep.all():
+        t_ns, pos, vel, eff = t_ns[keep], pos[keep], vel[keep], eff[keep]
     return t_ns, pos, vel, eff, tuple(target), ch.topic
 
 
@@ -374,9 +431,20 @@ def _pose(scan, sel, mapping, notes):
     t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
     t_ns, log_ns, (xyz, quat) = _drop_duplicates(t_ns, log_ns, [xyz, quat], path, ch.topic, notes)
     _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
+    norm = np.linalg.norm(quat, axis=1)
+    off = np.abs(norm - 1.0)
+    if off.max(initial=0.0) > QUATERNION_NOTE_TOL:
+        r = int(np.argmax(off))
+        notes.append(f"{path}: channel {ch.topic}: {int((off > QUATERNION_NOTE_TOL).sum())} of {len(norm)} orientations "
+                     f"are not unit quaternions (norm off 1 by up to {off[r]:.2g}, at stamp {_t(t_ns[r])}): normalised")
+    quat = quat / norm[:, None]
     qx, qy, qz, qw = quat.T
     yaw = np.unwrap(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
     pose = np.stack([xyz[:, 0], xyz[:, 1], yaw], axis=1)
+    keep = _screen(t_ns, [("pose", "", pose, ["x (m)", "y (m)", "yaw (rad)"], "integrating")],
+                   path, ch.topic, mapping, notes)
+    if not keep.all():
+        t_ns, pose = t_ns[keep], pose[keep]
     child = sel.child_frame if sel.child_frame else "base_link"
     return t_ns, pose, ch.topic, frames[0], child
 
@@ -417,7 +485,7 @@ def read_log(path, mapping=None, **options) -> Log:
 def read_scan(scan: Scan, mapping: LogMapping) -> Log:
     """:func:`read_log` on an already scanned log (``omnijax inspect`` scans once for both)."""
     path = scan.path
-    notes = list(scan.notes)
+    notes = list(scan.notes) + list(scan.info)  # info: no damage (a compressed file), so strict reads accept it
     if mapping.strict and scan.notes:
         raise LogError(scan.notes[0] + " (strict: damaged files are refused)")
     if scan.notes and not any(ch.count for ch in scan.channels.values()):
