@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from omnijax import omni, simulate, synthetic, wheel_speeds_world
+from omnijax.errors import FitError, InputError
 from omnijax.identify import fit, fitting, load_spec, objective, register, unregister
 from omnijax.identify.kinematic import KINEMATIC
 from omnijax.identify.problem import build_problem
@@ -176,6 +177,38 @@ def test_dynamic_residual_vanishes_at_the_truth_on_noise_free_motion():
     assert np.max(np.abs(kinematic[problem.streams["kinematic"]["valid"] > 0])) < 2e-5  # m, rad
 
 
+def test_a_pose_gap_starts_a_new_odometry_segment():
+    """Across a 1 s hole in the pose the odometry restarts: the residual still vanishes at the truth.
+
+    Fitted as one block, the path's step across the hole is one constant-twist arc over a second
+    of turning motion, centimetres off (issue: a 10 s gap gave radii of 0.017 m for 0.05 m).
+    """
+    with jax.enable_x64(True):
+        robot = omni(3, [0.05, 0.0504, 0.0497], 0.2, 12.0, inertia=0.215, dtype=jnp.float64)
+        dt = 1e-3
+        t = np.arange(5000) * dt
+        torques = 0.3 * np.stack([np.sin(1.3 * t), np.sin(0.7 * t + 1.0), np.cos(0.9 * t)], axis=-1)
+        poses, rates = simulate(robot, jnp.zeros(3), jnp.zeros(3), jnp.asarray(torques), dt)
+        speeds = np.asarray(wheel_speeds_world(robot, poses, rates))
+        angles = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (speeds[1:] + speeds[:-1]) * dt, axis=0)])
+        kept = ~((t > 2.0) & (t < 3.0))  # 1 s of pose lost
+        log = Log(joints=JointStates(time=t, position=angles, velocity=speeds, effort=torques,
+                                     names=("a", "b", "c")),
+                  pose=PoseTrack(time=t[kept], pose=np.asarray(poses)[kept]))
+        spec = load_spec({"robot": SIM_ROBOT, "parameters": {"time_offset": {"free": False}}})
+        prepared = build_problem(log, spec)
+        problem = prepared.problem
+        data = problem.streams["kinematic"]
+        valid = np.asarray(data["valid"]) > 0
+        segment = np.asarray(data["segment"])[valid]
+        kinematic = np.asarray(jax.jit(lambda p, x: objective.raw_residuals(p, "kinematic", x))(problem, problem.x0))
+    assert len(np.unique(segment)) == 2
+    assert any("gap" in note for note in prepared.notes)
+    # As in the gap-free test above: O(dt²) arcs, 7e-6 m over these seconds; the unsegmented
+    # step across the hole (the robot turns at up to 25 rad/s here) leaves 6e-2 m.
+    assert np.max(np.abs(kinematic[valid])) < 2e-5  # m, rad
+
+
 # ------------------------------------------------------------------------------ the registry
 
 
@@ -317,3 +350,28 @@ def test_logs_of_similar_length_share_the_compiled_fit():
     result = fit(short, spec)
     assert fitting.stage_program.cache_size() == compiled
     assert result.converged
+
+
+# ------------------------------------------------------------------- no number where none is due
+
+
+def test_a_robot_at_rest_is_refused_naming_what_it_cannot_tell(zero_spin_inertia):
+    """At rest the fit once reported radii of 1.8 m and 2e-5 m as identifiable: now no number."""
+    log = zero_spin_inertia[0]
+    j = log.joints
+    still = dataclasses.replace(log, joints=dataclasses.replace(
+        j, position=np.full_like(j.position, 0.3) + 1e-4 * np.sin(j.time)[:, None],  # encoder jitter only
+        velocity=np.zeros_like(j.velocity), effort=np.zeros_like(j.effort)))
+    with pytest.raises(InputError, match=r"the wheels do not turn.*cannot tell any of mass, inertia, wheel_radius"):
+        fit(still, load_spec({"robot": ROBOT_GUESS}))
+
+
+def test_a_cost_that_is_not_finite_is_a_fit_error_naming_the_stage(zero_spin_inertia):
+    """An effort of 3e196 (kept past the reader's outlier screen) overflows the dynamic cost: the
+    fit says where it failed instead of reporting its start values (it once exited 0 or crashed)."""
+    log = zero_spin_inertia[0]
+    effort = log.joints.effort.copy()
+    effort[400, 1] = 3e196
+    bad = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=effort), source="bad.mcap")
+    with pytest.raises(FitError, match=r"bad.mcap: the fit failed in its dynamic stage: the cost is not finite"):
+        fit(bad, load_spec({"robot": ROBOT_GUESS}))

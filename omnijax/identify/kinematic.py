@@ -1,8 +1,8 @@
 """The kinematic stream: wheel odometry against the tracked pose (pins r_i and the clock offset).
 
-The pose samples are cut into *segments*: stretches over which the wheel stream is
-continuous (a gap in the joint states ends one), further cut into ``kinematic_window``
-seconds if that is set (0, the default: no cut). The wheel angles are resampled onto the
+The pose samples are cut into *segments*: stretches over which both streams are continuous
+(a gap in the joint states or in the pose ends one: over 3 median sample intervals), further
+cut into ``kinematic_window`` seconds if that is set (0, the default: no cut). The wheel angles are resampled onto the
 pose clock with the clock offset δ (joint clock minus pose clock, as ``omnijax.signals.resample``
 defines it; cubic, differentiable in δ), their increments mapped to body-frame increments by
 the least-squares twist estimator K⁺(r) (``omnijax.kinematics.twist_estimator``) and
@@ -12,6 +12,10 @@ Each segment's start pose is a nuisance, eliminated in closed form (variable pro
 its heading φ₀ is the mean of φ_j − P_φ,j over the segment, its position the mean of
 q_j − R(φ₀) P_j. The residuals are q_j − (c + R(φ₀) P_j) and φ_j − (φ₀ + P_φ,j). A gap costs
 only its own data: the path jumps across it, and the next segment's own start absorbs the jump.
+That matters most for a gap in the *pose*: the path's step across it integrates the wheel
+increment of the whole gap as one constant-twist arc, which is wrong for any gap in which the
+robot turns (a 10 s pose gap fitted as one block gave radii of 0.017 m against 0.05 m; a
+0.45 s dropout moved them by 8 standard errors).
 
 The wheel angles are the regressor and the noisy pose the response, so pose noise does not
 bias r_i (no errors in variables, unlike differentiating the pose); long segments use many
@@ -33,17 +37,27 @@ from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pa
 from omnijax.kinematics import integrate_twist, twist_estimator
 from omnijax.signals import interval_lookup, resample
 
-__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps"]
+__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps", "stream_gaps"]
 
 COVERAGE_MARGIN_S = 0.02  # s kept clear of the wheel stream's ends and gaps: room for the offset to move
 MIN_SEGMENT_SAMPLES = 3  # a segment with fewer valid samples carries no information beyond its start pose
 DEFAULT_POSE_NOISE = 1e-3  # m and rad: the first weighting, before the noise is estimated
 
 
+GAP_INTERVALS = 3.0  # a step over this many median sample intervals is a gap (one or two lost samples are not)
+
+
+def stream_gaps(time: np.ndarray) -> np.ndarray:
+    """Indices g where a stream sampled at ``time`` (K,) s has a gap between samples g and g + 1."""
+    if len(time) < 2:
+        return np.zeros(0, int)
+    dt = float(np.median(np.diff(time)))
+    return np.nonzero(np.diff(time) > GAP_INTERVALS * dt)[0]
+
+
 def wheel_gaps(wheel_time: np.ndarray) -> np.ndarray:
     """Indices g where the joint stream has a gap between samples g and g + 1 (over 3 median intervals)."""
-    dt = float(np.median(np.diff(wheel_time)))
-    return np.nonzero(np.diff(wheel_time) > 3.0 * dt)[0]
+    return stream_gaps(wheel_time)
 
 
 def wheel_angle_signal(joints) -> tuple[np.ndarray, bool]:
@@ -69,7 +83,12 @@ def _segments(pose_time, wheel_time, offset_guess, window):
         # Interpolating wheel angles across a gap would invent motion.
         valid &= ~((wheel_t >= wheel_time[g] - COVERAGE_MARGIN_S) & (wheel_t <= wheel_time[g + 1] + COVERAGE_MARGIN_S))
     after_gap = np.searchsorted(wheel_time[gaps], wheel_t) if len(gaps) else np.zeros(len(pose_time), int)
-    key = after_gap.astype(np.int64)
+    # A pose gap starts a segment at the first sample after it (both counts never decrease in
+    # time, so their sum steps at every gap of either stream).
+    after_pose_gap = np.zeros(len(pose_time), np.int64)
+    pose_gaps = stream_gaps(pose_time)
+    after_pose_gap[pose_gaps + 1] = 1
+    key = after_gap.astype(np.int64) + np.cumsum(after_pose_gap)
     if window > 0:
         key = key * (int((pose_time[-1] - pose_time[0]) / window) + 2) + np.floor((pose_time - pose_time[0]) / window).astype(np.int64)
     return valid, key
@@ -92,6 +111,14 @@ def _prepare(context: PrepareContext):
     if integrated:
         context.notes.append("wheel angles missing: integrated the wheel speeds instead")
     valid, key = _segments(pose_time, wheel_time, context.offset_guess, spec.method.kinematic_window)
+    pose_gaps = stream_gaps(pose_time)
+    if len(pose_gaps):
+        steps = np.diff(pose_time)[pose_gaps]
+        worst = int(pose_gaps[np.argmax(steps)])
+        context.notes.append(
+            f"the pose has {len(pose_gaps)} gap(s) over {GAP_INTERVALS:g} sample intervals (longest "
+            f"{steps.max():.3f} s after t = {pose_time[worst] - pose_time[0]:.3f} s from its start): the "
+            f"odometry is fitted within the {len(pose_gaps) + 1} stretches between them, each with its own start pose")
     segment = _consecutive_ids(key)
     n_segments = int(segment[-1]) + 1
     counts = np.bincount(segment, weights=valid, minlength=n_segments)
