@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-from omnijax.errors import InputError
+from omnijax.errors import FitError, InputError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -45,7 +45,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 1 failure, 2 bad input)."""
+    """Run the command line; returns the exit status (0 ok, 1 failure, 2 bad input, 3 a fit failed)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((word for word in argv if not word.startswith("-")), None)
     parser = build_parser(command if command in COMMANDS else None)
@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
         message = " ".join(str(error).split("\n"))
         print(f"omnijax {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except FitError as error:
+        message = " ".join(str(error).split("\n"))
+        print(f"omnijax {args.command}: error: {message}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("omnijax: interrupted", file=sys.stderr)
         return 130

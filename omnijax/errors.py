@@ -1,7 +1,9 @@
 """Errors raised at the boundary (builders, log readers, specs, the CLI).
 
 Every error about what a user handed in derives from :class:`InputError`, itself a
-``ValueError``: the CLI turns it into one line on stderr and exit status 2.
+``ValueError``: the CLI turns it into one line on stderr and exit status 2. A fit that fails
+on input it accepted (a cost that is not finite, linear algebra that breaks down) raises
+:class:`FitError`: one line and exit status 3.
 """
 
 
@@ -15,3 +17,7 @@ class LogError(InputError):
 
 class SpecError(InputError):
     """A fit, sweep or simulation spec has an unknown key or a bad value: the message names the key."""
+
+
+class FitError(RuntimeError):
+    """A fit failed numerically on a log it accepted; the message names the log and the stage."""

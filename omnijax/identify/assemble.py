@@ -16,7 +16,8 @@ import numpy as np
 from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, series_stage
 from omnijax.identify.parameters import LOG, TABLE
 from omnijax.identify.problem import Prepared
-from omnijax.identify.solver import CONVERGED_STATUS, STATUS
+from omnijax.errors import FitError
+from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 
 __all__ = ["assemble", "LOW_ROTATION", "BOUND_TOLERANCE"]
@@ -70,8 +71,43 @@ def _label(problem, outputs) -> str:
     return "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(parts)
 
 
+OVERFLOWING_RESIDUAL = 1e150  # its square is within a few decades of float64's largest, 1.8e308
+
+
+def _check_finite(prepared: Prepared, outputs: dict, log) -> None:
+    """Raise FitError naming the first stage whose cost was not finite, and the streams whose
+    residuals are not finite at the end (a non-finite value that passed the reader's checks)."""
+    failed = [stage for stage, (_, _, status) in outputs["stages"].items() if int(status) == NON_FINITE]
+    if not failed and int(outputs["status"]) != NON_FINITE and np.all(np.isfinite(np.asarray(outputs["x"], float))):
+        return
+    streams = []
+    for name, block in outputs["statistics"].items():
+        raw = np.asarray(block["raw"])[np.asarray(block["valid"]) > 0]
+        bad = int((~np.isfinite(raw)).sum())
+        largest = float(np.max(np.abs(raw[np.isfinite(raw)]), initial=0.0))
+        if bad:
+            streams.append(f"{bad} {name} residual value(s) not finite")
+        elif largest > OVERFLOWING_RESIDUAL:
+            streams.append(f"{name} residuals up to {largest:.3g}, whose squares overflow")
+    where = f"in its {failed[0]} stage" if failed else "at the end"
+    raise FitError(f"{log.source or 'log'}: the fit failed {where}: {STATUS[NON_FINITE]}"
+                   + (f" ({'; '.join(streams)})" if streams else "") + "; no estimates are reported")
+
+
 def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None = None):
-    """The FitResult of one fit (``outputs``: numpy arrays of one problem's ``fit_core``)."""
+    """The FitResult of one fit (``outputs``: numpy arrays of one problem's ``fit_core``).
+
+    Raises FitError where a stage's cost was not finite (every estimate would be a start value)
+    or where the host's linear algebra breaks down on the outputs.
+    """
+    _check_finite(prepared, outputs, log)
+    try:
+        return _assemble(prepared, outputs, log, spec, timings, t_start)
+    except (np.linalg.LinAlgError, FloatingPointError) as error:
+        raise FitError(f"{log.source or 'log'}: the fit failed while computing its report: {error}") from None
+
+
+def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None):
     from omnijax.identify.parameters import robot_of
     from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate, StreamResidual
 

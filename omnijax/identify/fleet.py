@@ -19,9 +19,12 @@ field): the same arithmetic, batched. Logs of different lengths share a compiled
 to the longest), logs of another structure (wheel count, per-wheel parameters, a missing
 stream) get a batch of their own.
 
-Bad input: the first log that cannot be fitted raises :class:`~omnijax.errors.InputError`
-naming its index and source, before any fitting (a fleet run that silently drops a robot is
-worse than one that stops). A fit that does not converge says so in its result.
+Bad input: by default the first log that cannot be fitted raises
+:class:`~omnijax.errors.InputError` naming its index and source, before any fitting (a fleet
+run that silently drops a robot is worse than one that stops), and a fit that fails
+numerically raises :class:`~omnijax.errors.FitError`. With ``errors="return"`` each log's
+failure is its own: its slot of the results holds the exception, the other logs are fitted.
+A fit that does not converge says so in its result.
 
 >>> from omnijax.identify.fleet import fit_many              # doctest: +SKIP
 >>> results = fit_many([log_a, log_b], load_spec("fitting/omni3.toml"))   # doctest: +SKIP
@@ -40,7 +43,7 @@ import numpy as np
 from jax.sharding import PartitionSpec
 
 from omnijax import sharding
-from omnijax.errors import InputError
+from omnijax.errors import FitError, InputError
 from omnijax.identify import fitting
 from omnijax.identify.assemble import assemble
 from omnijax.identify.problem import build_problem, pad_problem
@@ -105,7 +108,8 @@ def _row(tree, index: int):
     return jax.tree.map(lambda a: np.asarray(a)[index], tree)
 
 
-def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info: FleetInfo | None = None):
+def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info: FleetInfo | None = None,
+             errors: str = "raise"):
     """Fit many logs at once; returns one :class:`FitResult` per log, in order (module docstring).
 
     Arguments:
@@ -116,11 +120,16 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
         progress: optional callable progress(stage, step, total, cost), called between the
             batched stages (step: the most iterations any log of the batch took).
         info: optional :class:`FleetInfo` to fill.
+        errors: "raise" (the first log that cannot be fitted raises) or "return" (its slot of
+            the results holds its InputError or FitError; the others are fitted).
 
     Raises:
         InputError: naming the index and source of the first log that cannot be fitted, before
             any fitting; or a spec list of the wrong length.
+        FitError: a log's fit failed numerically (with ``errors="raise"``).
     """
+    if errors not in ("raise", "return"):
+        raise InputError(f"errors: expected 'raise' or 'return', got {errors!r}")
     logs = list(logs)
     if not logs:
         raise InputError("logs: expected at least one log, got none")
@@ -131,15 +140,18 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
     info.devices = sharding.mesh_size(mesh)
     results = [None] * len(logs)
     with jax.enable_x64(True):
-        prepared = []
+        prepared = {}
         for i, (log, spec) in enumerate(zip(logs, specs)):
             try:
-                prepared.append(build_problem(log, spec))
+                prepared[i] = build_problem(log, spec)
             except InputError as error:
-                raise InputError(f"logs[{i}] ({log.source or 'in memory'}): {error}") from None
+                error = InputError(f"logs[{i}] ({log.source or 'in memory'}): {error}")
+                if errors == "raise":
+                    raise error from None
+                results[i] = error
         info.timings["prepare"] = time.perf_counter() - t_start
         groups: dict = {}
-        for i, p in enumerate(prepared):
+        for i, p in prepared.items():
             key = (p.problem.config, jax.tree.structure(p.problem))
             groups.setdefault(key, []).append(i)
         stages = batched_stages(mesh)
@@ -154,8 +166,13 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
             outputs = jax.tree.map(np.asarray, sharding.gather(outputs))
             for row, i in enumerate(members):
                 t1 = time.perf_counter()
-                results[i] = assemble(prepared[i], _row(outputs, row), logs[i], specs[i],
-                                      {"prepare": 0.0, "batch": len(members)}, t1)
+                try:
+                    results[i] = assemble(prepared[i], _row(outputs, row), logs[i], specs[i],
+                                          {"prepare": 0.0, "batch": len(members)}, t1)
+                except FitError as error:
+                    if errors == "raise":
+                        raise
+                    results[i] = error
         info.timings["fit"] = time.perf_counter() - t0
     info.timings["total"] = time.perf_counter() - t_start
     return results

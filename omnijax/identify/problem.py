@@ -96,14 +96,29 @@ jax.tree_util.register_dataclass(
     meta_fields=["config"])
 
 
+# A wheel whose angle spans less than this over the whole log has not turned (encoder noise and
+# a robot nudged by hand stay far below it: 0.1 rad is 5 mm of travel on a 5 cm wheel).
+MIN_WHEEL_TRAVEL = 0.1  # rad
+
+
 def check_log_matches_spec(log, spec) -> None:
-    """Raise InputError unless the log has wheel joint states with the spec robot's wheel count."""
+    """Raise InputError unless the log has wheel joint states with the spec robot's wheel count,
+    and some wheel turns (a robot at rest tells nothing: it gave radii of 1.8 m and 2e-5 m)."""
     if log.joints is None:
         raise InputError(f"{log.source or 'log'}: no wheel joint states to fit")
     n = spec.robot.n_wheels
     got = np.shape(log.joints.position)[1]
     if got != n:
         raise InputError(f"{log.source or 'log'}: the joint states have {got} wheels, the spec's robot has {n}")
+    angle, _ = kinematic.wheel_angle_signal(log.joints)
+    travel = np.ptp(angle, axis=0) if len(angle) else np.zeros(n)
+    if not np.any(travel >= MIN_WHEEL_TRAVEL):
+        free = [name for name in TABLE if spec.parameters[name].free]
+        span = float(log.joints.time[-1] - log.joints.time[0]) if len(log.joints.time) else 0.0
+        raise InputError(
+            f"{log.source or 'log'}: the wheels do not turn: every wheel's angle spans less than {MIN_WHEEL_TRAVEL} rad "
+            f"(the most {float(np.max(travel, initial=0.0)):.3g} rad) over the log's {span:.1f} s, and a robot at rest "
+            f"cannot tell any of {', '.join(free) or 'its parameters'}: record it driving")
 
 
 def layout_of(spec) -> Layout:
