@@ -302,6 +302,38 @@ def test_several_logs_one_report_each_and_the_worst_status(tmp_path):
     assert len(errors) == 1 and str(bad) in errors[0]
 
 
+@needs_sample
+@pytest.mark.parametrize("mode", ["together", "sequential"])
+def test_each_logs_failure_is_its_own(tmp_path, mode):
+    """A log at rest (exit 2) and one whose cost overflows (exit 3) get their own lines; the good
+    log is still fitted and reported. Once, an effort of 3e196 took every log of the batch down."""
+    import dataclasses
+
+    from omnijax.logs import read_log, write_log
+
+    spec = tmp_path / "keep.toml"  # the effort of 3e196 kept past the reader's outlier screen
+    text = SHORT_SPEC.read_text().replace("[log]", '[log]\noutliers = "keep"', 1)
+    spec.write_text(re.sub(r"(?m)^truth = .*$", f"truth = {json.dumps(str(SHORT_TRUTH))}", text))
+    log = read_log(SHORT_LOG)
+    j = log.joints
+    still = dataclasses.replace(j, position=np.zeros_like(j.position), velocity=np.zeros_like(j.velocity))
+    effort = j.effort.copy()
+    effort[700, 1] = 3e196
+    rest = write_log(tmp_path / "rest.mcap", dataclasses.replace(log, joints=still))
+    overflow = write_log(tmp_path / "overflow.mcap", dataclasses.replace(log, joints=dataclasses.replace(j, effort=effort)))
+    extra = ["--sequential"] if mode == "sequential" else []
+    code, stdout, stderr = run_cli("fit", str(rest), str(SHORT_LOG), str(overflow), "--spec", str(spec),
+                                   "--out", str(tmp_path / "o"), "--json", "--quiet", "--no-plots", *extra)
+    assert code == 3, stderr
+    bodies = [json.loads(line) for line in stdout.splitlines()]
+    assert [Path(b["log"]["path"]) for b in bodies] == [SHORT_LOG]
+    errors = [line for line in stderr.splitlines() if "error:" in line]
+    assert len(errors) == 2, stderr
+    assert str(rest) in errors[0] and "the wheels do not turn" in errors[0]
+    assert str(overflow) in errors[1] and "failed in its dynamic stage" in errors[1] and "overflow" in errors[1]
+    assert not (tmp_path / "o" / "overflow").exists() and not (tmp_path / "o" / "rest").exists()
+
+
 def test_several_logs_are_fitted_together_as_they_are_one_by_one(tmp_path):
     """``omnijax fit A B`` (omnijax.identify.fit_many) reports what ``--sequential`` reports: in this
     process, one CPU device, fit_many fits one by one; a fresh process splits the CPU into two

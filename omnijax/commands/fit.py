@@ -26,7 +26,30 @@ Output: progress on stderr (one updating line on a terminal, else a line per sta
 reader's notes on stderr, the estimates table with warnings on stdout (``--json``: the report
 body as one JSON line per log instead), and ``report.json`` plus PNG plots in ``--out``
 (default ``./omnijax-out/<log stem>/``). Exit status: 0 converged, 1 the fit did not converge
-(the report is still written), 2 bad input (missing or unreadable log, bad spec).
+(the report is still written), 2 bad input (missing or unreadable log, bad spec, an output
+folder that cannot be used, a log that cannot tell anything: the robot at rest), 3 the fit
+failed on a log it accepted (a cost that is not finite: one line names the stage, no report),
+130 interrupted. With several logs each log's failure is its own: it gets its line, the others
+are fitted and reported, and the exit status is the worst of them.
+
+The output folder (``--out DIR``, or each ``DIR/<log stem>/`` with several logs) holds one
+run's outputs, never a mix of two:
+
+- It is checked before anything is read or fitted: it must be a folder, or not exist under a
+  folder, that this process can write in (else exit 2 naming the path). A folder that holds
+  anything but an earlier fit's outputs (an omnijax ``report.json`` and PNGs) is refused: its
+  files are the user's, and a fit never deletes or mixes its outputs with them. ``DIR`` with
+  several logs may hold anything; only its ``<log stem>/`` folders are checked.
+- The plots and ``report.json`` are written into a staging folder beside it
+  (``DIR.tmp-<pid>-<random>``), renamed to ``DIR`` at the end. An earlier run's ``DIR`` is
+  renamed aside first and deleted after, and ``omnijax fit: replaced the previous report in
+  DIR`` is said on stderr, even with ``--quiet`` (files were deleted). An existing empty ``DIR``
+  (or a mount point, or the current folder, which cannot or should not be renamed) is filled
+  in place from a staging folder inside it instead, ``report.json`` last.
+- An error or Ctrl-C before that leaves ``DIR`` as it was and removes the staging folder. If
+  the final move itself fails (the folder changed during the fit), the error names the staging
+  folder, which is kept with the outputs. The printed paths and the report's plot names are the
+  final ones (the plots relative to the folder).
 """
 
 from __future__ import annotations
@@ -34,7 +57,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -42,7 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from omnijax.commands import add_cpu_devices
-from omnijax.errors import InputError, SpecError
+from omnijax.errors import FitError, InputError, SpecError
 
 SAMPLE_LOG = Path("data") / "omni3.mcap"
 SAMPLE_SPEC = Path("fitting") / "omni3.toml"
@@ -305,6 +330,205 @@ class Progress:
 
 
 # ---------------------------------------------------------------------------------------------
+# Output folders
+# ---------------------------------------------------------------------------------------------
+
+REPORT_NAME = "report.json"
+# Names of the staging folders made inside an output folder filled in place: one a killed run
+# left there is still ours, and does not make the folder look like the user's.
+_INSIDE_PREFIX = ".omnijax-"
+
+
+def _out_label(out: Path, given: str | None, log: Path | None = None) -> str:
+    """How an error names an output folder: by the argument it came from (``given``, the
+    ``--out`` value; None for the default), and by its log where one --out holds several."""
+    if given is None:
+        return f"the output folder {out} (the default of --out)"
+    return f"--out {given}" if log is None else f"--out {given} (its folder {out} for {log})"
+
+
+def _is_omnijax_report(path: Path) -> bool:
+    try:
+        with open(path, encoding="utf-8") as f:
+            body = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(body, dict) and "omnijax_version" in body and "schema" in body
+
+
+def _holds(folder: Path) -> tuple[str, list[str]]:
+    """What an existing folder holds: ("empty" | "output" | "other", the entries that are not ours)."""
+    names = sorted(n for n in os.listdir(folder) if not n.startswith(_INSIDE_PREFIX))
+    if not names:
+        return "empty", names
+    ours = all(n == REPORT_NAME or (n.endswith(".png") and not (folder / n).is_symlink() and (folder / n).is_file())
+               for n in names)
+    if ours and REPORT_NAME in names and _is_omnijax_report(folder / REPORT_NAME):
+        return "output", names
+    return "other", [n for n in names if n != REPORT_NAME and not n.endswith(".png")] or names
+
+
+def _check_writable(folder: Path, label: str) -> None:
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{label}: expected a folder this user can write in, but {folder} is not writable")
+
+
+def _fills_in_place(real: Path, holds: str) -> bool:
+    """Whether an existing folder is filled where it is rather than replaced by a renamed one.
+
+    An empty folder may be a fresh mount or the folder the user works in, and a mount point or
+    the current folder cannot (or should not) be renamed away, so those keep their inode.
+    """
+    if holds == "empty" or os.path.ismount(real):
+        return True
+    try:
+        return os.path.commonpath([os.path.realpath(os.getcwd()), str(real)]) == str(real)
+    except (OSError, ValueError):  # no current folder (deleted), or another drive
+        return False
+
+
+def check_out_dir(out: Path, label: str | None = None) -> str:
+    """Refuse an output folder a fit could not fill, before any work; what it holds now.
+
+    Returns "new" (not there), "empty" or "output" (an earlier fit's report.json and PNGs).
+    Raises InputError, one line naming ``label`` (the argument; default ``--out OUT``) and the
+    path, where ``out`` or a folder above it is not a folder, cannot be written in, or ``out``
+    holds files that are not an omnijax fit's (never deleted, never mixed with a fit's outputs).
+    """
+    out = Path(out)
+    label = label or f"--out {out}"
+    if os.path.lexists(out) and not out.is_dir():
+        kind = "a file" if out.is_file() else "not a folder"
+        raise InputError(f"{label}: expected a folder for report.json and the plots, but {out} is {kind}")
+    if out.is_dir():
+        holds, names = _holds(out)
+        if holds == "other":
+            shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+            raise InputError(
+                f"{label}: expected a new or empty folder or an earlier omnijax fit's output folder (report.json "
+                f"and PNGs), but {out} is not empty and not an omnijax output folder (it holds {shown}); its files "
+                f"are left alone: pass another --out"
+            )
+        real = Path(os.path.realpath(out))
+        _check_writable(out, label)
+        if not _fills_in_place(real, holds):
+            _check_writable(real.parent, label)
+        return holds
+    above = out.parent
+    while not os.path.lexists(above) and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        kind = "a file" if above.is_file() else "not a folder"
+        raise InputError(f"{label}: expected a folder to create {out} in, but {above} is {kind}")
+    _check_writable(above, label)
+    return "new"
+
+
+class OutputFolder:
+    """One run's output folder, written in a staging folder and moved into place at the end.
+
+    :meth:`open` checks the folder again (it may have changed during the fit) and returns the
+    staging folder to write into; :meth:`commit` moves what it holds into place and says whether
+    an earlier run's report was replaced; :meth:`discard` removes it, the folder untouched.
+    """
+
+    def __init__(self, out: Path, label: str | None = None):
+        self.out = Path(out)
+        self.label = label or f"--out {self.out}"
+        self.staging: Path | None = None
+        self._in_place = False
+
+    def open(self) -> Path:
+        holds = check_out_dir(self.out, self.label)
+        # Through a symbolic link to the folder it names: the link stays, the folder is replaced.
+        real = Path(os.path.realpath(self.out))
+        self._in_place = holds != "new" and _fills_in_place(real, holds)
+        where = real if self._in_place else real.parent
+        prefix = f"{_INSIDE_PREFIX}tmp-{os.getpid()}-" if self._in_place else f"{real.name}.tmp-{os.getpid()}-"
+        try:
+            where.mkdir(parents=True, exist_ok=True)
+            self.staging = Path(tempfile.mkdtemp(dir=where, prefix=prefix))
+        except OSError as error:
+            raise InputError(f"{self.label}: cannot create a folder in {where} ({error.strerror or error})") from error
+        return self.staging
+
+    def commit(self) -> bool:
+        """Move the staged outputs into place; True when they replaced an earlier run's report."""
+        staging = self.staging
+        try:
+            holds = check_out_dir(self.out, self.label)
+            real = Path(os.path.realpath(self.out))
+            if self._in_place:
+                _fill(staging, real)
+            else:
+                _swap(staging, real, holds)
+        except (InputError, OSError) as error:
+            # The fit's work is kept, not thrown away over its last step.
+            self.staging = None
+            reason = error.strerror if isinstance(error, OSError) and error.strerror else str(error)
+            raise InputError(f"{self.label}: could not move this run's outputs into {self.out} ({reason}); "
+                             f"they are in {staging}") from error
+        self.staging = None
+        return holds == "output"
+
+    def discard(self) -> None:
+        if self.staging is not None:
+            shutil.rmtree(self.staging, ignore_errors=True)
+            self.staging = None
+
+
+def _swap(staging: Path, real: Path, holds: str) -> None:
+    """Rename ``staging`` to ``real``, an earlier ``real`` renamed aside first and deleted after."""
+    if holds == "new":
+        os.rename(staging, real)
+        return
+    aside = Path(tempfile.mkdtemp(dir=real.parent, prefix=f"{real.name}.old-{os.getpid()}-"))
+    previous = aside / real.name
+    try:
+        os.rename(real, previous)
+    except BaseException:
+        os.rmdir(aside)
+        raise
+    try:
+        os.rename(staging, real)
+    except BaseException:
+        os.rename(previous, real)
+        os.rmdir(aside)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _fill(staging: Path, real: Path) -> None:
+    """Move ``staging``'s files (inside ``real``) into ``real``, an earlier run's set aside and deleted.
+
+    The old report goes first and the new one last: whenever ``real`` holds a report.json, it
+    holds that report's whole run. An error or interrupt moves everything back.
+    """
+    previous = sorted((n for n in os.listdir(real) if real / n != staging), key=lambda n: n != REPORT_NAME)
+    aside = Path(tempfile.mkdtemp(dir=real, prefix=f"{_INSIDE_PREFIX}old-{os.getpid()}-")) if previous else None
+    moved_out: list[str] = []
+    moved_in: list[str] = []
+    try:
+        for name in previous:
+            os.rename(real / name, aside / name)
+            moved_out.append(name)
+        for name in sorted(os.listdir(staging), key=lambda n: n == REPORT_NAME):
+            os.rename(staging / name, real / name)
+            moved_in.append(name)
+    except BaseException:
+        for name in reversed(moved_in):
+            os.rename(real / name, staging / name)
+        for name in reversed(moved_out):
+            os.rename(aside / name, real / name)
+        if aside is not None:
+            os.rmdir(aside)
+        raise
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+    os.rmdir(staging)
+
+
+# ---------------------------------------------------------------------------------------------
 # The command
 # ---------------------------------------------------------------------------------------------
 
@@ -390,24 +614,28 @@ def _say(text: str, stream=None) -> None:
 
 def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
             plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None,
-            jax_import_s: float | None = None) -> tuple[int, dict]:
+            jax_import_s: float | None = None, out_label: str | None = None) -> tuple[int, dict]:
     """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
 
     Arguments:
         log_path: the MCAP log.
         spec_path: its fit spec (TOML).
-        out_dir: folder for report.json and the PNGs.
+        out_dir: folder for report.json and the PNGs: checked before the log is read, replaced
+            whole at the end (see the module's docstring).
         as_json: print the report body as one JSON line on stdout instead of the table.
         quiet: no progress or reader notes on stderr.
         plots: write the PNG plots.
         startup_s: seconds the process spent before the command ran (imports), for the timings.
         compile_cache: the persistent compilation cache folder in use (recorded in the report).
         jax_import_s: seconds ``import jax`` took before this call, for the timings.
+        out_label: how errors about ``out_dir`` name it (default ``--out OUT_DIR``).
     """
+    check_out_dir(out_dir, out_label)
     progress = Progress(enabled=not quiet)
     try:
         return _fit_one(progress, log_path, spec_path, out_dir, as_json=as_json, quiet=quiet, plots=plots,
-                        startup_s=startup_s, compile_cache=compile_cache, jax_import_s=jax_import_s)
+                        startup_s=startup_s, compile_cache=compile_cache, jax_import_s=jax_import_s,
+                        out_label=out_label)
     except BaseException:
         progress.abort()  # no redraw over the error line the CLI prints next
         raise
@@ -415,7 +643,7 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 
 def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool, quiet: bool,
              plots: bool, startup_s: float | None, compile_cache: str | None,
-             jax_import_s: float | None) -> tuple[int, dict]:
+             jax_import_s: float | None, out_label: str | None = None) -> tuple[int, dict]:
     job = _read_job(progress, log_path, spec_path, quiet=quiet, startup_s=startup_s, jax_import_s=jax_import_s)
     from omnijax.identify import fit
 
@@ -425,7 +653,7 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     result = fit(job["log"], job["spec"], progress=progress)
     job["timings"]["fit_total_s"] = time.perf_counter() - t
     return _write_job(progress, job, result, out_dir, as_json=as_json, plots=plots, preload=preload,
-                      compile_cache=compile_cache, startup_s=startup_s)
+                      compile_cache=compile_cache, startup_s=startup_s, out_label=out_label)
 
 
 def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: bool,
@@ -461,37 +689,55 @@ def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: boo
 
 
 def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json: bool, plots: bool,
-               preload=None, compile_cache: str | None = None, startup_s: float | None = None) -> tuple[int, dict]:
-    """Plots, report.json and the printed table of one fit; (exit status, report)."""
+               preload=None, compile_cache: str | None = None, startup_s: float | None = None,
+               out_label: str | None = None) -> tuple[int, dict]:
+    """Plots, report.json and the printed table of one fit; (exit status, report).
+
+    The files are written into a staging folder and moved to ``out_dir`` only once all are
+    there (:class:`OutputFolder`); what is printed names them where they end up.
+    """
     from omnijax.identify import report as reporting
 
     log_path, spec_path, spec, log, truth = (job[k] for k in ("log_path", "spec_path", "spec", "log", "truth"))
     timings = job["timings"]
-    t = time.perf_counter()
-    written = []
-    if plots:
-        progress.stage("writing plots")
-        if preload is not None:
-            preload.join()
-        from omnijax.identify.plots import write_plots
+    out_dir = Path(out_dir)
+    folder = OutputFolder(out_dir, out_label)
+    staging = folder.open()
+    try:
+        t = time.perf_counter()
+        written = []
+        if plots:
+            progress.stage("writing plots")
+            if preload is not None:
+                preload.join()
+            from omnijax.identify.plots import write_plots
 
-        names = getattr(log.joints, "names", None) if log.joints is not None else None
-        written = write_plots(result, out_dir, joint_names=names, parallel=True)
-    timings["plots_s"] = time.perf_counter() - t
-    progress.stage("writing report")
-    t = time.perf_counter()
-    report = reporting.build_report(result, spec=spec, log_path=log_path, log_notes=log.notes, truth=truth,
-                                    timings=timings, plots=[p.name for p in written])
-    timings["report_s"] = time.perf_counter() - t
-    total = time.perf_counter() - progress.start
-    report["timings"].update({"report_s": timings["report_s"], "command_s": total})
-    report["compile_cache"] = compile_cache
-    if startup_s is not None:
-        # process start to now: interpreter, `import jax`, the cache setup, then this function
-        report["timings"]["total_s"] = (process_age_s() or startup_s + total)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    report_path = reporting.write_report(report, out_dir / "report.json")
+            names = getattr(log.joints, "names", None) if log.joints is not None else None
+            written = write_plots(result, staging, joint_names=names, parallel=True)
+        timings["plots_s"] = time.perf_counter() - t
+        progress.stage("writing report")
+        t = time.perf_counter()
+        report = reporting.build_report(result, spec=spec, log_path=log_path, log_notes=log.notes, truth=truth,
+                                        timings=timings, plots=[p.name for p in written])
+        timings["report_s"] = time.perf_counter() - t
+        total = time.perf_counter() - progress.start
+        report["timings"].update({"report_s": timings["report_s"], "command_s": total})
+        report["compile_cache"] = compile_cache
+        if startup_s is not None:
+            # process start to now: interpreter, `import jax`, the cache setup, then this function
+            report["timings"]["total_s"] = (process_age_s() or startup_s + total)
+        reporting.write_report(report, staging / REPORT_NAME)
+        replaced = folder.commit()
+    except BaseException:
+        folder.discard()
+        progress.abort()  # no redraw over the error line printed next
+        raise
+    report_path = out_dir / REPORT_NAME
+    written = [out_dir / p.name for p in written]
     progress.finish(f"done in {total:.1f} s: {report_path}" + (f" and {len(written)} plots" if written else ""))
+    if replaced:
+        # Said even with --quiet: the earlier run's files were deleted.
+        _say(f"omnijax fit: replaced the previous report in {out_dir}")
 
     warnings = report["warnings"]
     if as_json:
@@ -515,7 +761,7 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``omnijax fit``; returns 0 (converged), 1 (did not converge) or 2 (bad input)."""
+    """Run ``omnijax fit``; returns 0 (converged), 1 (did not converge), 2 (bad input) or 3 (a fit failed)."""
     startup_s = process_age_s()
     # Arguments first: a mistyped path is refused at once, before a second of importing JAX.
     if not args.logs:
@@ -532,22 +778,10 @@ def run(args: argparse.Namespace) -> int:
             jobs.append((log, Path(args.spec) if args.spec else None))
     if args.spec and not Path(args.spec).is_file():
         raise SpecError(f"fit spec {args.spec}: no such file")
-    t = time.perf_counter()
-    import jax  # noqa: F401  (the bulk of the import cost, timed on its own)
-
-    jax_import_s = time.perf_counter() - t
-    cache = None if args.no_compile_cache else enable_compile_cache()
     several = len(jobs) > 1
-    if several and not args.sequential:
-        from omnijax import sharding
-
-        # Before any JAX work: the logs are sharded over the host devices, and XLA:CPU runs
-        # one device's loops on one core (benchmarks/bench_fleet.py: 1.9-2.3x faster evaluations
-        # on 2 host devices).
-        sharding.split_cpu(args.cpu_devices, at_most=len(jobs))
     status = 0
     used: set[str] = set()
-    planned = []  # (log, spec, out) with the spec found and one folder per log
+    planned = []  # (log, spec, out, label) with the spec found and one folder per log
     for log, spec in jobs:
         # One folder per log, by stem; logs that share a stem (run1/log.mcap, run2/log.mcap) get -2, -3, ...
         stem, k = _stem(log), 1
@@ -569,19 +803,37 @@ def run(args: argparse.Namespace) -> int:
             out = DEFAULT_OUT / name
         else:
             out = Path(args.out) / name if several else Path(args.out)
-        planned.append((log, spec, out))
+        planned.append((log, spec, out, _out_label(out, args.out, log if several else None)))
+    # Every output folder before the work (and before importing JAX): a bad --out found after a
+    # long fit costs the fit.
+    for _, _, out, label in planned:
+        check_out_dir(out, label)
+    if not planned:
+        return status
+    t = time.perf_counter()
+    import jax  # noqa: F401  (the bulk of the import cost, timed on its own)
+
+    jax_import_s = time.perf_counter() - t
+    cache = None if args.no_compile_cache else enable_compile_cache()
     if several and not args.sequential:
+        from omnijax import sharding
+
+        # Before any JAX work: the logs are sharded over the host devices, and XLA:CPU runs
+        # one device's loops on one core (benchmarks/bench_fleet.py: 1.9-2.3x faster evaluations
+        # on 2 host devices).
+        sharding.split_cpu(args.cpu_devices, at_most=len(jobs))
         return max(status, _run_batched(args, planned, cache, startup_s, jax_import_s))
-    for log, spec, out in planned:
+    for log, spec, out, label in planned:
         try:
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
-                              startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s)
-        except InputError as error:
+                              startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s,
+                              out_label=label)
+        except (InputError, FitError) as error:
             if not several:
                 raise
             # With several logs, a bad one is reported like the CLI would and the rest still run.
             _say(f"omnijax fit: error: {' '.join(str(error).split())}")
-            code = 2
+            code = 2 if isinstance(error, InputError) else 3
         status = max(status, code)
         startup_s = jax_import_s = None  # the process start cost belongs to the first fit only
     return status
@@ -597,7 +849,7 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
     progress = Progress(enabled=not args.quiet)
     ready = []
     try:
-        for log_path, spec_path, out in planned:
+        for log_path, spec_path, out, label in planned:
             try:
                 job = _read_job(progress, log_path, spec_path, quiet=args.quiet,
                                 startup_s=startup_s, jax_import_s=jax_import_s)
@@ -608,7 +860,7 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
                 progress = Progress(enabled=not args.quiet)
                 continue
             startup_s = jax_import_s = None
-            ready.append((job, out))
+            ready.append((job, out, label))
         if not ready:
             return status
         from omnijax.identify import fit_many
@@ -617,17 +869,31 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
         import jax
 
         progress.stage(f"fitting {len(ready)} logs together on {len(jax.devices())} device(s)")
-        results = fit_many([job["log"] for job, _ in ready], [job["spec"] for job, _ in ready],
-                           progress=progress)
+        # errors="return": a log that cannot be fitted (at rest, a cost that overflows) gets its
+        # own line below; it once took the whole batch down with it.
+        results = fit_many([job["log"] for job, _, _ in ready], [job["spec"] for job, _, _ in ready],
+                           progress=progress, errors="return")
         elapsed = time.perf_counter() - t
         progress.finish(f"fitted {len(ready)} logs in {elapsed:.1f} s")
     except BaseException:
         progress.abort()
         raise
-    for (job, out), result in zip(ready, results):
+    for (job, out, label), result in zip(ready, results):
+        if isinstance(result, (InputError, FitError)):
+            message = " ".join(str(result).split())
+            # fit_many names the log by its index in the batch; the CLI names it by its path.
+            message = message.split("): ", 1)[1] if message.startswith("logs[") and "): " in message else message
+            _say(f"omnijax fit: error: {message}")
+            status = max(status, 2 if isinstance(result, InputError) else 3)
+            continue
         job["timings"]["fit_total_s"] = elapsed  # the batch's, shared by its logs
         job["timings"]["batch_size"] = len(ready)
-        code, _ = _write_job(Progress(enabled=not args.quiet), job, result, out, as_json=args.json,
-                             plots=not args.no_plots, compile_cache=cache)
+        try:
+            code, _ = _write_job(Progress(enabled=not args.quiet), job, result, out, as_json=args.json,
+                                 plots=not args.no_plots, compile_cache=cache, out_label=label)
+        except InputError as error:
+            # An output folder that changed during the batch: the other logs' reports still go out.
+            _say(f"omnijax fit: error: {' '.join(str(error).split())}")
+            code = 2
         status = max(status, code)
     return status
