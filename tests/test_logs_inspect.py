@@ -76,3 +76,21 @@ def test_bag_is_scanned_and_gaps_counted(tmp_path, capsys, log):
     assert status == 2 and "gap of 0.755 s" in report["error"] and "gap of 0.755 s" in err
     js = next(c for c in report["channels"] if c["topic"] == "/joint_states")
     assert js["gaps_over_limit"] == 1
+
+
+def test_several_logs_are_inspected_each_with_its_own_outcome(tmp_path, capsys, log):
+    """``omnijax inspect a.mcap b.mcap`` (as ``fit`` takes them; it was refused): each log its
+    table, a broken one its own error line, the worst exit status; --json one object per line."""
+    a = write_log(tmp_path / "a.mcap", log)
+    b = write_log(tmp_path / "b.mcap", log, pose_type="odometry")
+    broken = tmp_path / "broken.mcap"
+    broken.write_text("not an MCAP file\n")
+    status, out, err = run(capsys, a, broken, b)
+    assert status == 2
+    assert [line.split(":")[0] for line in out.splitlines() if line.endswith("(summary section + scan)")] == [
+        str(a), str(b)]
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and str(broken) in errors[0]
+    status, out, _ = run(capsys, a, b, "--json")
+    assert status == 0
+    assert [json.loads(line)["path"] for line in out.splitlines()] == [str(a), str(b)]

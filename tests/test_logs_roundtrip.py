@@ -51,7 +51,12 @@ def test_round_trip_exact(tmp_path, log, encoding, pose_type):
     assert got.pose.topic == {"pose_stamped": "/pose", "odometry": "/odom", "tf": "/tf"}[pose_type]
     assert got.joints.topic == "/joint_states" and got.source == str(path)
     assert any("using joint channel /joint_states" in n for n in got.notes)
-    assert any("using pose source" in n for n in got.notes)
+    assert any("using pose source" in n and "(the only one)" in n for n in got.notes)
+    # A named topic is not "the only one": only its child frame may have been chosen here.
+    named = read_log(path, pose_topic=got.pose.topic)
+    assert not any("using pose source" in n for n in named.notes)
+    if pose_type != "pose_stamped":
+        assert any(f"using child frame base_link of the named pose topic {got.pose.topic}" in n for n in named.notes)
     # φ really crosses ±π in this log: the unwrap is exercised
     assert np.ptp(log.pose.pose[:, 2]) > 2 * np.pi
 

@@ -1,4 +1,4 @@
-"""``omnijax inspect LOG.mcap``: a log's channels, and whether and how a fit could use it.
+"""``omnijax inspect LOG.mcap [LOG2.mcap ...]``: a log's channels, and whether and how a fit could use it.
 
 Lists every channel (topic, schema, encodings, message count, rate, duration, largest gap,
 gaps over the limit), then what a fit would use (the joint channel and its joint names,
@@ -11,7 +11,9 @@ as ``note:`` lines. The reader's other notes are printed as warnings on stderr. 
 a fit could not use (a missing channel, NaN, stamps going backwards, ...) ends with the
 reader's one-line error and exit status 2; so does a damaged file (a truncated file, a
 corrupt chunk), after listing what is intact, unless ``--allow-damage`` (what a fit
-does: keep the intact data, warn). ``--json`` prints one JSON object instead.
+does: keep the intact data, warn). ``--json`` prints one JSON object instead. Several logs
+(as ``omnijax fit A B`` takes them) are inspected one after another, each error its own line;
+the exit status is the worst of them, and ``--json`` prints one JSON object per line.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ PROGRESS_BYTES = 30_000_000
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``inspect`` flags."""
-    parser.add_argument("log", help="an MCAP file or a rosbag2 bag directory")
+    parser.add_argument("logs", nargs="+", metavar="log", help="MCAP file(s) or rosbag2 bag directories")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--joint-topic", help="the JointState channel a fit would use")
     parser.add_argument("--joint-names", help="comma-separated wheel joint names, in wheel order")
@@ -114,8 +116,22 @@ def _fmt(value, spec):
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print the log's channels and the fit's choice; exit 2 if a fit could not use the log."""
-    path = Path(args.log)
+    """Print each log's channels and the fit's choice; exit 2 if a fit could not use a log."""
+    if len(args.logs) == 1:
+        return _inspect(Path(args.logs[0]), args, indent=2)
+    status = 0
+    for k, name in enumerate(args.logs):
+        if k and not args.json:
+            print()
+        try:
+            status = max(status, _inspect(Path(name), args, indent=None))
+        except InputError as error:
+            print(f"omnijax inspect: error: {' '.join(str(error).split())}", file=sys.stderr)
+            status = 2
+    return status
+
+
+def _inspect(path: Path, args: argparse.Namespace, indent) -> int:
     mapping = LogMapping(
         joint_topic=args.joint_topic,
         joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
@@ -158,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"path": str(path), "files": scan.files, "profiles": scan.profiles,
                           "source": "summary" if summary is not None else "scan", "summary_section": summary_section,
                           "channels": rows, "fit": fit, "notes": notes, "damage": list(scan.notes),
-                          "info": list(scan.info), "error": error}, indent=2))
+                          "info": list(scan.info), "error": error}, indent=indent))
     else:
         source = f"{summary_section} + scan" if summary is not None else f"from a scan: {summary_section}"
         total = sum(r["messages"] for r in rows)

@@ -237,8 +237,12 @@ def select(scan: Scan, mapping: LogMapping) -> Selection:
                        + f": name the one to use as {key} in the log mapping")
     if sources:
         sel.pose, sel.pose_kind, sel.child_frame, sel.pose_blocks = sources[0]
-        if auto or (mapping.child_frame is None and sel.child_frame is not None):
+        if auto:
             sel.notes.append(f"{scan.path}: using pose source {name(sources[0])} (the only one)")
+        elif mapping.child_frame is None and sel.child_frame is not None:
+            # The topic was named, the child frame was not: only the frame was chosen here.
+            sel.notes.append(f"{scan.path}: using child frame {sel.child_frame} of the named pose topic "
+                             f"{sel.pose.topic} (the only one on it)")
     elif auto:
         sel.notes.append(f"{scan.path}: no pose channel (PoseStamped, Odometry or TFMessage): no pose")
     return sel
