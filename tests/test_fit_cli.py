@@ -334,6 +334,24 @@ def test_each_logs_failure_is_its_own(tmp_path, mode):
     assert not (tmp_path / "o" / "overflow").exists() and not (tmp_path / "o" / "rest").exists()
 
 
+@needs_sample
+def test_strict_makes_a_warning_exit_3_with_the_report_written(tmp_path):
+    """--strict for CI: wheel spin inertia held at 0 on a robot that has it is named by the
+    fixed-value check, and the run fails instead of exiting 0."""
+    text = re.sub(r"(?m)^wheel_inertia = .*$", "wheel_inertia = 0.0", SHORT_SPEC.read_text())
+    text = text.replace("[parameters.wheel_inertia]\nfree = true", "[parameters.wheel_inertia]\nfree = false")
+    assert "[parameters.wheel_inertia]\nfree = false" in text
+    spec = tmp_path / "no_spin.toml"
+    spec.write_text(re.sub(r"(?m)^truth = .*$", f"truth = {json.dumps(str(SHORT_TRUTH))}", text))
+    code, stdout, stderr = run_cli("fit", str(SHORT_LOG), "--spec", str(spec), "--out", str(tmp_path / "o"),
+                                   "--no-plots", "--quiet", "--strict")
+    assert code == 3, stderr
+    assert "--strict" in stderr and "wheel_inertia is fixed at 0" in stderr
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert any(a["check"] == "fixed_pull" and a["subject"] == "wheel_inertia" and not a["passed"]
+               for a in report["adequacy"])
+
+
 def test_several_logs_are_fitted_together_as_they_are_one_by_one(tmp_path):
     """``omnijax fit A B`` (omnijax.identify.fit_many) reports what ``--sequential`` reports: in this
     process, one CPU device, fit_many fits one by one; a fresh process splits the CPU into two

@@ -375,3 +375,53 @@ def test_a_cost_that_is_not_finite_is_a_fit_error_naming_the_stage(zero_spin_ine
     bad = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=effort), source="bad.mcap")
     with pytest.raises(FitError, match=r"bad.mcap: the fit failed in its dynamic stage: the cost is not finite"):
         fit(bad, load_spec({"robot": ROBOT_GUESS}))
+
+
+# ----------------------------------------------------------------------- model-adequacy checks
+
+
+def _failed(result, check):
+    return {a["subject"] for a in result.adequacy if a["check"] == check and not a["passed"]}
+
+
+def test_adequacy_checks_stay_quiet_on_a_log_from_the_model(zero_spin_inertia_fit):
+    """Every check runs (per axis for the whiteness) and none fires on the model's own log."""
+    result = zero_spin_inertia_fit
+    kinds = {a["check"] for a in result.adequacy}
+    assert {"whiteness", "split_halves", "fixed_pull", "plausibility"} <= kinds
+    whiteness = {a["subject"]: a for a in result.adequacy if a["check"] == "whiteness"}
+    assert set(whiteness) == {"pose_position (x)", "pose_position (y)", "pose_heading", "impulse_force (x)",
+                              "impulse_force (y)", "impulse_moment"}
+    assert whiteness["impulse_moment"]["lag"] == 4 and whiteness["pose_heading"]["lag"] == 1  # past the overlap
+    assert [a for a in result.adequacy if not a["passed"]] == []
+
+
+@pytest.fixture(scope="module")
+def spinning_wheels():
+    return _sim_log(25)  # wheel spin inertia 2e-4 kg m², as SIM_ROBOT
+
+
+def test_a_fixed_wheel_inertia_the_robot_lacks_is_named(spinning_wheels):
+    """Leaving J_w out moved M and J by a few percent with no warning: the score test names it."""
+    log, _ = spinning_wheels
+    result = fit(log, load_spec({"robot": dict(ROBOT_GUESS, wheel_inertia=0.0),
+                                 "parameters": {"wheel_inertia": {"free": False}}}))
+    assert _failed(result, "fixed_pull") == {"wheel_inertia"}
+    assert any(w.startswith("wheel_inertia is fixed at 0") and "pull it up" in w
+               for w in result.identifiability.warnings)
+
+
+def test_a_wrong_geometry_leaves_correlated_pose_residuals(spinning_wheels):
+    log, _ = spinning_wheels
+    result = fit(log, load_spec({"robot": dict(ROBOT_GUESS, wheel_distance=0.205)}))  # 5 mm off
+    assert {"pose_position (x)", "pose_position (y)"} <= _failed(result, "whiteness")
+
+
+def test_a_mass_that_changes_halfway_fails_the_split_halves(spinning_wheels):
+    """A payload added halfway (the torques 30 % larger for the same motion in the second half)."""
+    log, _ = spinning_wheels
+    j = log.joints
+    effort = np.where((j.time > j.time[len(j.time) // 2])[:, None], 1.3 * j.effort, j.effort)
+    result = fit(dataclasses.replace(log, joints=dataclasses.replace(j, effort=effort)), load_spec({"robot": ROBOT_GUESS}))
+    assert "mass" in _failed(result, "split_halves")
+    assert any(w.startswith("mass is ") and "first half" in w for w in result.identifiability.warnings)

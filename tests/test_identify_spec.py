@@ -91,6 +91,7 @@ def test_minimal_spec_defaults(tmp_path):
         ("[torque]\nsource = 'current'\ntorque_constant = 0.02\nefficiency = 1.5\n", "[torque] efficiency: expected values ≤ 1.0"),
         ("[torque]\ngear_ratio = 20\nresistance = 1.0\n", "[torque] resistance: not used by an effort of kind 'torque'"),
         ("[torque]\nsource = 'pwm'\n", "[torque] source: expected one of 'effort', 'torque', 'current', 'voltage', 'duty'"),
+        ("[method]\nconsistency = 'yes'\n", "[method] consistency: expected true or false"),
     ],
 )
 def test_bad_values_name_the_key(tmp_path, extra, fragment):

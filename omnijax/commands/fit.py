@@ -28,8 +28,9 @@ body as one JSON line per log instead), and ``report.json`` plus PNG plots in ``
 (default ``./omnijax-out/<log stem>/``). Exit status: 0 converged, 1 the fit did not converge
 (the report is still written), 2 bad input (missing or unreadable log, bad spec, an output
 folder that cannot be used, a log that cannot tell anything: the robot at rest), 3 the fit
-failed on a log it accepted (a cost that is not finite: one line names the stage, no report),
-130 interrupted. With several logs each log's failure is its own: it gets its line, the others
+failed on a log it accepted (a cost that is not finite: one line names the stage, no report)
+or, with ``--strict``, the fit has warnings (a failed model-adequacy check, an unidentifiable
+parameter, an implausible estimate; the report is written), 130 interrupted. With several logs each log's failure is its own: it gets its line, the others
 are fitted and reported, and the exit status is the worst of them.
 
 The output folder (``--out DIR``, or each ``DIR/<log stem>/`` with several logs) holds one
@@ -93,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", "-q", action="store_true",
                         help="no progress and no reader notes on stderr (warnings and errors still show)")
     parser.add_argument("--no-plots", action="store_true", help="write report.json only, no PNG plots")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit status 3 when the fit has any warning (a failed model-adequacy check, an "
+                             "unidentifiable parameter, a suspicious estimate): for CI")
     parser.add_argument("--sequential", action="store_true",
                         help="with several logs, fit them one after another instead of together "
                              "(omnijax.identify.fit_many); the results are the same")
@@ -614,7 +618,8 @@ def _say(text: str, stream=None) -> None:
 
 def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
             plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None,
-            jax_import_s: float | None = None, out_label: str | None = None) -> tuple[int, dict]:
+            jax_import_s: float | None = None, out_label: str | None = None,
+            strict: bool = False) -> tuple[int, dict]:
     """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
 
     Arguments:
@@ -629,13 +634,14 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
         compile_cache: the persistent compilation cache folder in use (recorded in the report).
         jax_import_s: seconds ``import jax`` took before this call, for the timings.
         out_label: how errors about ``out_dir`` name it (default ``--out OUT_DIR``).
+        strict: a fit with warnings is exit status 3 (its report still written).
     """
     check_out_dir(out_dir, out_label)
     progress = Progress(enabled=not quiet)
     try:
         return _fit_one(progress, log_path, spec_path, out_dir, as_json=as_json, quiet=quiet, plots=plots,
                         startup_s=startup_s, compile_cache=compile_cache, jax_import_s=jax_import_s,
-                        out_label=out_label)
+                        out_label=out_label, strict=strict)
     except BaseException:
         progress.abort()  # no redraw over the error line the CLI prints next
         raise
@@ -643,7 +649,7 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 
 def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool, quiet: bool,
              plots: bool, startup_s: float | None, compile_cache: str | None,
-             jax_import_s: float | None, out_label: str | None = None) -> tuple[int, dict]:
+             jax_import_s: float | None, out_label: str | None = None, strict: bool = False) -> tuple[int, dict]:
     job = _read_job(progress, log_path, spec_path, quiet=quiet, startup_s=startup_s, jax_import_s=jax_import_s)
     from omnijax.identify import fit
 
@@ -653,7 +659,7 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     result = fit(job["log"], job["spec"], progress=progress)
     job["timings"]["fit_total_s"] = time.perf_counter() - t
     return _write_job(progress, job, result, out_dir, as_json=as_json, plots=plots, preload=preload,
-                      compile_cache=compile_cache, startup_s=startup_s, out_label=out_label)
+                      compile_cache=compile_cache, startup_s=startup_s, out_label=out_label, strict=strict)
 
 
 def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: bool,
@@ -690,7 +696,7 @@ def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: boo
 
 def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json: bool, plots: bool,
                preload=None, compile_cache: str | None = None, startup_s: float | None = None,
-               out_label: str | None = None) -> tuple[int, dict]:
+               out_label: str | None = None, strict: bool = False) -> tuple[int, dict]:
     """Plots, report.json and the printed table of one fit; (exit status, report).
 
     The files are written into a staging folder and moved to ``out_dir`` only once all are
@@ -757,6 +763,10 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         _say(f"omnijax fit: error: the fit of {log_path} did not converge after {result.iterations} "
              f"iterations ({result.message}); the estimates are not to be trusted")
         return 1, report
+    if strict and warnings:
+        _say(f"omnijax fit: error: --strict: the fit of {log_path} has {len(warnings)} warning(s), the first: "
+             f"{' '.join(warnings[0].split())}")
+        return 3, report
     return 0, report
 
 
@@ -827,7 +837,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
                               startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s,
-                              out_label=label)
+                              out_label=label, strict=args.strict)
         except (InputError, FitError) as error:
             if not several:
                 raise
@@ -890,7 +900,8 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
         job["timings"]["batch_size"] = len(ready)
         try:
             code, _ = _write_job(Progress(enabled=not args.quiet), job, result, out, as_json=args.json,
-                                 plots=not args.no_plots, compile_cache=cache, out_label=label)
+                                 plots=not args.no_plots, compile_cache=cache, out_label=label,
+                                 strict=args.strict)
         except InputError as error:
             # An output folder that changed during the batch: the other logs' reports still go out.
             _say(f"omnijax fit: error: {' '.join(str(error).split())}")

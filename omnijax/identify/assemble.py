@@ -17,6 +17,7 @@ from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, s
 from omnijax.identify.parameters import LOG, TABLE
 from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
+from omnijax.identify import adequacy
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 
@@ -212,6 +213,8 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
             initial=float(initial[i]), free=bool(free[i]), identifiable=bool(identifiable[i]),
             unit=TABLE[owner].unit, bound=bounds[i]))
     warnings.extend(_implausible_scale(params, spec))
+    adequacy_records, adequacy_warnings = adequacy.checks(problem, outputs, names, kinds, owners, final, params, robot)
+    warnings.extend(adequacy_warnings)
 
     # --- residual statistics, per channel
     stats, series = [], {}
@@ -261,7 +264,8 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
                                         dependencies=tuple(dependencies)),
         converged=status in CONVERGED_STATUS, iterations=int(sum(int(i) for i in outputs["joint_iterations"])),
         cost=float(outputs["cost"]),
-        message=message, method=method, validation=validation, timings=timings, series=series)
+        message=message, method=method, validation=validation, timings=timings, series=series,
+        adequacy=adequacy_records)
 
 
 # Before any fit a robot's mass is known to a factor 2 (anyone who lifted it), its yaw inertia

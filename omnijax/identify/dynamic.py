@@ -300,4 +300,6 @@ DYNAMIC = register(Stream(
                                  (jnp.sqrt(noise["covariance"][2, 2]), noise["estimate"])),
     warm_start=True,
     padding={"time": "linear", "chunk": "edge"},
+    # Windows overlap up to OVERLAP_HOPS rows: white sample noise correlates them that far, no further.
+    independent_lag=lambda config: OVERLAP_HOPS[config.dynamic] + 1,
 ))

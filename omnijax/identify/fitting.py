@@ -149,12 +149,16 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
     for name in problem.config.streams:
         lag, flat = REGISTRY[name].lags(problem.config, problem.streams[name])
         lags[name] = (jnp.asarray(lag), jnp.asarray(flat))
+    g = sum((terms[name]["g"] for name in problem.config.streams), jnp.zeros_like(x))
+    scores = [terms[name]["scores"] for name in problem.config.streams if REGISTRY[name].meat == "scores"]
+    fixed_pull = uncertainty.score_test(h, g, scores, identified)
     return dict(covariance=cov, information=h, sensitivity=sensitivity, lags=lags, identified=identified,
-                statistics=_statistics(problem, terms), **ident)
+                statistics=_statistics(problem, terms), fixed_pull=fixed_pull, **ident)
 
 
-def validation_weights_impl(problem: FitProblem, fraction) -> tuple:
-    """(span (3,) [first, split, last] s, {stream: its weights for fitting the part before the split})."""
+def validation_weights_impl(problem: FitProblem, fraction, late=False) -> tuple:
+    """(span (3,) [first, split, last] s, {stream: its weights for fitting the part before the split,
+    or with ``late`` the part from the split on}); streams that do not validate (priors) keep theirs."""
     lo, hi = jnp.inf, -jnp.inf
     for name in problem.config.streams:
         if REGISTRY[name].validates:
@@ -166,8 +170,8 @@ def validation_weights_impl(problem: FitProblem, fraction) -> tuple:
     weights = {}
     for name in problem.config.streams:
         data = problem.streams[name]
-        early = data["time"] < split if REGISTRY[name].validates else jnp.ones_like(data["valid"], bool)
-        weights[name] = data["valid"] * early
+        part = jnp.where(late, data["time"] >= split, data["time"] < split)
+        weights[name] = data["valid"] * (part if REGISTRY[name].validates else 1.0)
     return jnp.stack([lo, split, hi]), weights
 
 
@@ -303,13 +307,33 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
     if config.validation_fraction > 0:
         if progress is not None:
             progress("validation", 0, None, None)
-        span, weights = program.validation_weights(problem, np.float64(config.validation_fraction))
+        span, weights = program.validation_weights(problem, np.float64(config.validation_fraction), np.bool_(False))
         early = problem.replace(streams={name: dict(data, weight=weights[name])
                                          for name, data in problem.streams.items()})
         held, noise = run(None, early, x, use, joint_free)
         early = early.replace(noise=noise)
         outputs["validation"] = dict(span=span, predictions=program.prediction_program(early, held.aux, span),
                                      iterations=held.iterations, status=held.status)
+    outputs["consistency"] = None
+    if config.consistency:
+        # The split-sample check: the joint fit of each half on its own, from the full fit's
+        # optimum, with its own noise and covariance (the same compiled programs: only weights
+        # change). Parameters that differ by more than their combined errors are not constant
+        # over the log, or the model misses something (``adequacy``).
+        if progress is not None:
+            progress("consistency", 0, None, None)
+        halves = []
+        for late in (False, True):
+            span, weights = program.validation_weights(problem, np.float64(0.5), np.bool_(late))
+            part = problem.replace(streams={name: dict(data, weight=weights[name])
+                                            for name, data in problem.streams.items()})
+            solution, noise = run(None, part, x, use, joint_free)
+            part = part.replace(noise=noise)
+            last, _ = run(None, part, solution.x, use, joint_free, max_iterations=np.int32(0), blocks=True)
+            finish = program.finish_program(part, solution.x, put(joint_free), scale_mask(problem), last.aux)
+            halves.append(dict(x=solution.x, covariance=finish["covariance"], identified=finish["identified"],
+                               status=solution.status))
+        outputs["consistency"] = dict(span=span, halves=halves)
     return outputs
 
 
@@ -333,10 +357,12 @@ def _compile_ahead(program: Stages, problem: FitProblem, free, also_ahead=None) 
     def the_rest() -> None:
         _, compile_finish = program.finish_program.ahead(problem, x, free, scale_mask(problem), solution.aux)
         compile_finish()
-        if config.validation_fraction > 0:
-            (span, _), compile_weights = program.validation_weights.ahead(problem, np.float64(config.validation_fraction))
+        if config.validation_fraction > 0 or config.consistency:
+            (span, _), compile_weights = program.validation_weights.ahead(
+                problem, np.float64(config.validation_fraction or 0.5), np.bool_(False))
             compile_weights()
-            program.prediction_program.ahead(problem, solution.aux, span)[1]()
+            if config.validation_fraction > 0:
+                program.prediction_program.ahead(problem, solution.aux, span)[1]()
         compile_also = also_ahead() if also_ahead is not None else None
         if compile_also is not None:
             compile_also()

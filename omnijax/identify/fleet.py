@@ -82,7 +82,7 @@ def batched_stages(mesh) -> fitting.Stages:
     return fitting.Stages(
         stage_program=batched(fitting.stage_program_impl, (True, True, False, True, True, False, False)),
         finish_program=batched(fitting.finish_program_impl, (True, True, True, False, True)),
-        validation_weights=batched(fitting.validation_weights_impl, (True, False)),
+        validation_weights=batched(fitting.validation_weights_impl, (True, False, False)),
         prediction_program=batched(fitting.prediction_program_impl, (True, True, True)),
         batched=True,
     )

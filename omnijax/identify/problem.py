@@ -40,6 +40,7 @@ class FitConfig:
         bootstrap_samples, seed: of the bootstrap.
         max_iterations, tolerance: the solver's stopping rules.
         validation_fraction: the held-out tail of the log (0: no validation).
+        consistency: also fit each half of the log on its own (the split-sample check).
     """
 
     layout: Layout
@@ -52,6 +53,7 @@ class FitConfig:
     max_iterations: int
     tolerance: float
     validation_fraction: float
+    consistency: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -237,7 +239,7 @@ def _config(spec, layout: Layout, streams: tuple[str, ...]) -> FitConfig:
     return FitConfig(layout=layout, streams=streams, dynamic=m.dynamic, hac_lag=m.hac_lag, covariance=m.covariance,
                      bootstrap_samples=int(m.bootstrap_samples), seed=int(m.seed),
                      max_iterations=int(m.max_iterations), tolerance=float(m.tolerance),
-                     validation_fraction=float(m.validation_fraction))
+                     validation_fraction=float(m.validation_fraction), consistency=bool(m.consistency))
 
 
 @dataclasses.dataclass

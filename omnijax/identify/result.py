@@ -109,6 +109,8 @@ class FitResult:
     validation: dict | None
     timings: dict
     series: dict = dataclasses.field(repr=False, default_factory=dict)
+    # The model-adequacy checks (``omnijax.identify.adequacy``): {check, subject, value, limit, passed}.
+    adequacy: tuple = ()
 
     def estimate(self, name: str) -> float:
         """The estimate of the scalar parameter ``name`` (e.g. "mass", "wheel_radius[1]")."""

@@ -18,7 +18,10 @@ one :class:`Stream` entry:
   ``depends_on``: every parameter its residuals depend on (the Jacobian is taken for those
   only); ``order``: when its stage runs.
 - ``lags(config, data)``: how its scores are correlated in time, for the sandwich covariance;
-  ``channel_noise(noise)``: each channel's noise level, and whether it was estimated.
+  ``channel_noise(noise)``: each channel's noise level, and whether it was estimated;
+  ``independent_lag(config)``: the first lag (in rows) at which its residuals share no
+  measured sample, so that the model itself predicts no correlation there (1 for white
+  per-sample residuals; more where windows overlap): the whiteness check reads that lag.
 
 Every stream's data is a dict with at least ``time`` (K,) s, ``valid`` (K,) 0/1 (the rows that
 hold data), ``weight`` (K,) (the rows the fit uses: ``valid``, or its early part in the
@@ -107,6 +110,7 @@ class Stream:
     meat: str = "scores"  # "scores": the sandwich uses its scores; "information": its JᵀJ (priors)
     warm_start: bool = False  # linear in its owned parameters' physical values: a Gauss–Newton start
     validates: bool = True  # held out by the validation split
+    independent_lag: Callable = lambda config: 1  # rows apart at which the model predicts uncorrelated residuals
 
 
 REGISTRY: dict[str, Stream] = {}

@@ -181,3 +181,29 @@ def identifiability(h, free, scale, threshold):
     return {"eigenvalues": values, "eigenvectors": vectors, "free_direction": in_free, "unexcited": unexcited,
             "unidentified": jnp.any(involved, axis=1), "condition": jnp.where(bottom > 0, top / bottom, jnp.inf),
             "rank": rank}
+
+
+def score_test(h, g, stream_scores, identified):
+    """The score (Lagrange-multiplier) test of every entry the fit did not move: does the data
+    pull it away from its value?
+
+    At the optimum the free entries' gradient vanishes; a fixed entry's gradient, projected
+    off what the identified entries absorb (g̃ = g − H M g, M = H_II⁻¹), is zero in mean when
+    its value is right, with variance H_jj − (H M H)_jj (Gauss–Newton) or Σ_c s̃_cj² over the
+    chunk scores s̃ = s − s M H (the sandwich's meat at lag 0).
+
+    Arguments:
+        h (P, P), g (P,): the information and gradient at the optimum (whitened units).
+        stream_scores: a list of (C_s, P) chunk scores, one per stream.
+        identified (P,) bool: the entries the fit reports.
+
+    Returns:
+        {"score": g̃ (P,), "variance_gn" (P,), "variance_scores" (P,)} (meaningful on the
+        entries not identified).
+    """
+    inverse = masked_inverse(h, identified)
+    projector = inverse @ h  # (P, P): what the identified entries take of a unit pull on each entry
+    score = g - h @ (inverse @ g)
+    variance_gn = jnp.diag(h) - jnp.diag(h @ projector)
+    variance_scores = sum((jnp.sum((s - s @ projector) ** 2, axis=0) for s in stream_scores), jnp.zeros_like(g))
+    return {"score": score, "variance_gn": variance_gn, "variance_scores": variance_scores}

@@ -1,0 +1,243 @@
+"""Model-adequacy checks, run on every fit: does the model explain the log, or only fit it?
+
+A least-squares fit always returns numbers; these checks say when they describe a model that
+does not match the robot. Each check gives a record (``FitResult.adequacy``: ``check``,
+``subject``, ``value``, ``limit``, ``passed``) and, when it fails, a plain-words warning with
+the number that triggered it:
+
+- **whiteness**, per stream channel and per axis: the autocorrelation of the residuals at the
+  first lag where the model predicts none (``Stream.independent_lag``: 1 for per-sample
+  residuals, 4 for impulse windows that overlap their neighbours by up to three quarters —
+  comparing lag 1 there with 0 would flag the exact model, whose windows share samples).
+  Unexplained structure (a missing term, a filtered pose, slip) is correlated over much
+  longer times than a window, so it shows there.
+- **stated noise**: where the spec gave a channel's noise, the residual rms against it (the
+  whitened cost per degree of freedom, per channel). Estimated noise matches by construction.
+- **split halves**: the joint fit of each half of the log on its own; a parameter whose two
+  estimates differ by more than :data:`SPLIT_Z` combined standard errors is not constant
+  over the log, or the model misses something that differs between the halves.
+- **fixed values**: the score test of every parameter the spec holds fixed — the gradient
+  the data put on it at the optimum (projected off what the free parameters absorb) against
+  its standard deviation. A fixed value the model needs changed (wheel spin inertia left at 0
+  on a robot whose wheels have it, a friction width that is too wide) pulls at :data:`PULL_Z`
+  or more, even where the cost and the validation barely notice.
+- **plausibility**: estimates far outside what a robot can be — the yaw inertia against
+  M R² (R the farthest wheel), the rolling-friction lever against the wheel radius, the
+  wheel spin inertia against M r².
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from omnijax.identify.fitting import channels_of
+from omnijax.identify.parameters import LOG, NONNEGATIVE, TABLE
+from omnijax.identify.streams import REGISTRY
+
+__all__ = ["WHITENESS_LIMIT", "NOISE_RATIO_LIMIT", "SPLIT_Z", "PULL_Z", "MIN_PAIRS", "checks"]
+
+# |autocorrelation| at the independent lag beyond WHITENESS_Z of its sampling error (Bartlett's
+# (1 + 2 Σ_{k<L} ρ_k²)/n, which counts the overlap of neighbouring rows), and beyond
+# WHITENESS_LIMIT at least, is structure the model does not explain. The exact model leaves
+# |ρ| ≤ 0.08 there on the shipped samples; a geometry 5 mm off leaves 0.94 on the pose.
+WHITENESS_LIMIT = 0.1
+WHITENESS_Z = 4.0
+NOISE_RATIO_LIMIT = 1.5  # residual rms over the stated noise beyond 1.5 (or below 1/1.5): the noise was misstated
+# Two halves' estimates further apart than this many combined standard errors: a 1-in-15 000 event
+# per parameter for a calibrated fit, so a dozen parameters give a false alarm in < 0.1 % of logs.
+SPLIT_Z = 4.0
+# A fixed value whose score is this many standard deviations from 0: the data want it moved (a
+# 1-in-15 000 event per fixed parameter when the value is right).
+PULL_Z = 4.0
+MIN_PAIRS = 50  # fewer residual pairs than this: no whiteness verdict
+# Plausible ranges, as multiples of the scale each is compared with.
+INERTIA_RANGE = (0.05, 2.0)  # J / (M R²): mass concentrated at the centre ... beyond the wheels
+FRICTION_LEVER_MAX = 0.5  # η / r: a rolling-resistance lever is a small fraction of the radius
+WHEEL_INERTIA_MAX = 1.0  # J_w / (M r²): the whole robot's mass on the rim of one wheel
+
+
+def _autocorrelation(values: np.ndarray, valid: np.ndarray, lag: int) -> tuple[float, int]:
+    """(ρ at ``lag``, number of pairs) of one residual column over rows where both are valid."""
+    if len(values) <= lag:
+        return 0.0, 0
+    on = valid.astype(bool)
+    x = np.where(on, values - values[on].mean() if on.any() else 0.0, 0.0)
+    pairs = on[lag:] & on[:-lag]
+    variance = np.sum(x[on] ** 2)
+    if not pairs.any() or variance <= 0:
+        return 0.0, int(pairs.sum())
+    rho = float(np.sum(x[lag:][pairs] * x[:-lag][pairs]) / variance * on.sum() / pairs.sum())
+    return rho, int(pairs.sum())
+
+
+def _whiteness(problem, outputs) -> tuple[list, list]:
+    records, warnings = [], []
+    config = problem.config
+    for name in config.streams:
+        entry = REGISTRY[name]
+        block = outputs["statistics"][name]
+        raw, valid = np.asarray(block["raw"]), np.asarray(block["valid"]) > 0
+        lag = int(entry.independent_lag(config))
+        for channel, numbers in zip(channels_of(entry, config), block["channels"]):
+            axes = "xyz" if len(channel.components) > 1 else ""
+            for k, component in enumerate(channel.components):
+                rho, pairs = _autocorrelation(raw[:, component], valid, lag)
+                if pairs < MIN_PAIRS:
+                    continue
+                near = sum(_autocorrelation(raw[:, component], valid, j)[0] ** 2 for j in range(1, lag))
+                limit = max(WHITENESS_LIMIT, WHITENESS_Z * math.sqrt((1.0 + 2.0 * near) / pairs))
+                subject = channel.name + (f" ({axes[k]})" if axes else "")
+                passed = abs(rho) <= limit
+                records.append({"check": "whiteness", "subject": subject, "value": rho, "limit": limit,
+                                "lag": lag, "passed": passed})
+                if not passed:
+                    warnings.append(
+                        f"{subject} residuals are correlated {lag} sample(s) apart (autocorrelation {rho:+.2f}, where "
+                        f"the model predicts 0 and the limit is ±{limit:.2f}): structure the model does not "
+                        "explain (a missing term, wrong geometry, slip, or a filtered signal); the estimates and their "
+                        "errors rest on the model being right")
+    return records, warnings
+
+
+def _stated_noise(problem, outputs) -> tuple[list, list]:
+    records, warnings = [], []
+    for name in problem.config.streams:
+        entry = REGISTRY[name]
+        block = outputs["statistics"][name]
+        for channel, numbers in zip(channels_of(entry, problem.config), block["channels"]):
+            if bool(numbers["estimated"]) or int(numbers["count"]) < MIN_PAIRS:
+                continue
+            sigma, rms = float(numbers["sigma"]), float(numbers["rms"])
+            if not sigma > 0:
+                continue
+            ratio = rms / sigma
+            passed = 1.0 / NOISE_RATIO_LIMIT <= ratio <= NOISE_RATIO_LIMIT
+            records.append({"check": "stated_noise", "subject": channel.name, "value": ratio,
+                            "limit": NOISE_RATIO_LIMIT, "passed": passed})
+            if not passed:
+                warnings.append(
+                    f"{channel.name} residuals have rms {rms:.3g} {channel.unit}, {ratio:.2f}× the noise the spec "
+                    f"states ({sigma:.3g}): the stated noise is wrong or the model misses something; the standard "
+                    "errors assume the stated noise")
+    return records, warnings
+
+
+def _split_halves(problem, outputs, names, kinds, identified_full) -> tuple[list, list]:
+    held = outputs.get("consistency")
+    if not held:
+        return [], []
+    records, warnings = [], []
+    halves = held["halves"]
+    split = float(np.asarray(held["span"])[1])
+    xa, xb = (np.asarray(h["x"], float) for h in halves)
+    va, vb = (np.diag(np.asarray(h["covariance"], float)) for h in halves)
+    ok = identified_full & np.asarray(halves[0]["identified"], bool) & np.asarray(halves[1]["identified"], bool)
+    for i in np.flatnonzero(ok):
+        spread = math.sqrt(max(va[i] + vb[i], 0.0))
+        if not spread > 0:
+            continue
+        z = abs(xa[i] - xb[i]) / spread  # internal units: for a log-parametrised value, of its logarithm
+        passed = z <= SPLIT_Z
+        records.append({"check": "split_halves", "subject": names[i], "value": z, "limit": SPLIT_Z, "passed": passed})
+        if not passed:
+            a, b = (math.exp(v) if kinds[i] == LOG else v for v in (xa[i], xb[i]))
+            warnings.append(
+                f"{names[i]} is {a:.6g} on the log's first half and {b:.6g} on the second (split at {split:.1f} s; "
+                f"{z:.1f} combined standard errors apart, the limit is {SPLIT_Z:g}): it is not constant over the log, "
+                "or the model misses something that differs between the halves")
+    return records, warnings
+
+
+def _fixed_pull(problem, outputs, names, kinds, owners, x) -> tuple[list, list]:
+    """The score test of each entry the spec fixes (``uncertainty.score_test``)."""
+    pull = outputs.get("fixed_pull")
+    if pull is None:
+        return [], []
+    records, warnings = [], []
+    score = np.asarray(pull["score"], float)
+    gn, sandwich = np.asarray(pull["variance_gn"], float), np.asarray(pull["variance_scores"], float)
+    free = np.asarray(problem.free, bool)
+    h = np.diag(np.asarray(outputs["information"], float))
+    for i in np.flatnonzero(~free):
+        # An entry no stream depends on (h_ii = 0), or one the free entries absorb whole (gn ~ 0 of h_ii).
+        if not h[i] > 0 or not gn[i] > 1e-9 * h[i]:
+            continue
+        sd = math.sqrt(max(gn[i], sandwich[i]))  # the wider of the two: the meat at lag 0 may be short
+        z = -score[i] / sd  # positive: the data pull the value up
+        step = -score[i] / gn[i]  # one Gauss–Newton step, internal units
+        at_zero_bound = kinds[i] == NONNEGATIVE and x[i] <= 0.0
+        passed = abs(z) <= PULL_Z or (at_zero_bound and z < 0)  # it cannot go below 0
+        records.append({"check": "fixed_pull", "subject": names[i], "value": float(z), "limit": PULL_Z,
+                        "passed": bool(passed)})
+        if not passed:
+            value = math.exp(x[i]) if kinds[i] == LOG else x[i]
+            moved = value * math.expm1(step) if kinds[i] == LOG else step
+            unit = TABLE[owners[i]].unit
+            warnings.append(
+                f"{names[i]} is fixed at {value:.4g} {unit}, but the data pull it {'up' if z > 0 else 'down'} "
+                f"(score test {abs(z):.1f} standard deviations, the limit is {PULL_Z:g}; one Gauss–Newton step "
+                f"moves it by {moved:+.3g} {unit}): the model with this value does not fit the log, and the "
+                "estimates that depend on it are biased; free it, or check the value")
+    return records, warnings
+
+
+def _plausibility(params, robot) -> tuple[list, list]:
+    value = {p.name: p.value for p in params}
+    reported = {p.name for p in params if p.free and p.identifiable}
+    records, warnings = [], []
+    mass = value.get("mass")
+    positions = np.asarray(robot.wheel_position, float)
+    reach = float(np.max(np.linalg.norm(positions, axis=-1)))
+    radii = np.atleast_1d(np.asarray(robot.wheel_radius, float))
+
+    def add(subject, ratio, low, high, text):
+        passed = low <= ratio <= high
+        records.append({"check": "plausibility", "subject": subject, "value": ratio, "limit": [low, high],
+                        "passed": passed})
+        if not passed:
+            warnings.append(text)
+
+    if "inertia" in reported and mass and reach > 0:
+        ratio = value["inertia"] / (mass * reach**2)
+        add("inertia", ratio, *INERTIA_RANGE,
+            f"inertia = {value['inertia']:.4g} kg·m² is {ratio:.3g}× M R² (M = {mass:.4g} kg, R = {reach:.4g} m, the "
+            f"farthest wheel): a robot's yaw inertia is {INERTIA_RANGE[0]:g}-{INERTIA_RANGE[1]:g}× that; check the "
+            "torque units, the geometry and the model")
+    for name in sorted(reported):
+        if name.startswith("rolling_friction"):
+            wheel = int(name[name.index("[") + 1:-1]) if "[" in name else None
+            r = float(radii[wheel]) if wheel is not None else float(radii.mean())
+            ratio = value[name] / r
+            add(name, ratio, 0.0, FRICTION_LEVER_MAX,
+                f"{name} = {value[name]:.4g} m is {ratio:.3g}× the wheel radius: a rolling-resistance lever is a small "
+                "fraction of it; the friction is standing in for something the model lacks")
+        if name.startswith("wheel_inertia") and mass:
+            wheel = int(name[name.index("[") + 1:-1]) if "[" in name else None
+            r = float(radii[wheel]) if wheel is not None else float(radii.mean())
+            ratio = value[name] / (mass * r**2)
+            add(name, ratio, 0.0, WHEEL_INERTIA_MAX,
+                f"{name} = {value[name]:.4g} kg·m² is {ratio:.3g}× M r², more than the robot's whole mass on one "
+                "wheel's rim: check the torque units and the model")
+    return records, warnings
+
+
+def checks(problem, outputs, names, kinds, owners, identified, params, robot) -> tuple[tuple[dict, ...], list[str]]:
+    """Every adequacy check of one fit: (records, warnings for those that failed).
+
+    Arguments:
+        problem: the fit's ``FitProblem``; outputs: its ``fit_core`` outputs (numpy);
+        names (P,), kinds (P,), owners (P,): the scalar names, transforms and parameter
+        names of θ; identified (P,) bool:
+        the entries reported with an error; params: the ``ParameterEstimate`` s; robot: the
+        fitted robot (numpy leaves).
+    """
+    records, warnings = [], []
+    for part in (_whiteness(problem, outputs), _stated_noise(problem, outputs),
+                 _split_halves(problem, outputs, names, kinds, identified),
+                 _fixed_pull(problem, outputs, names, kinds, owners, np.asarray(outputs["x"], float)),
+                 _plausibility(params, robot)):
+        records += part[0]
+        warnings += part[1]
+    return tuple(records), warnings
