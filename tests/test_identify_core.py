@@ -425,3 +425,14 @@ def test_a_mass_that_changes_halfway_fails_the_split_halves(spinning_wheels):
     result = fit(dataclasses.replace(log, joints=dataclasses.replace(j, effort=effort)), load_spec({"robot": ROBOT_GUESS}))
     assert "mass" in _failed(result, "split_halves")
     assert any(w.startswith("mass is ") and "first half" in w for w in result.identifiability.warnings)
+
+
+def test_a_prior_that_carries_the_estimate_is_named(spinning_wheels):
+    """A prior 40× tighter than the log's own error on M: the number is the prior's, and it says so;
+    the log's other parameters are not flagged."""
+    log, _ = spinning_wheels
+    result = fit(log, load_spec({"robot": ROBOT_GUESS,
+                                 "parameters": {"mass": {"prior_mean": 12.0, "prior_sd": 1e-4}}}))
+    shares = {a["subject"]: a for a in result.adequacy if a["check"] == "prior_share"}
+    assert set(shares) == {"mass"} and not shares["mass"]["passed"] and shares["mass"]["value"] > 0.9
+    assert any(w.startswith("mass: its prior carries") for w in result.identifiability.warnings)

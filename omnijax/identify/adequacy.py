@@ -21,6 +21,9 @@ the number that triggered it:
   its standard deviation. A fixed value the model needs changed (wheel spin inertia left at 0
   on a robot whose wheels have it, a friction width that is too wide) pulls at :data:`PULL_Z`
   or more, even where the cost and the validation barely notice.
+- **priors**: a parameter whose prior carries more than :data:`PRIOR_SHARE` of its
+  information (the diagonal of the information matrix) is mostly the prior's number, not the
+  log's.
 - **plausibility**: estimates far outside what a robot can be — the yaw inertia against
   M R² (R the farthest wheel), the rolling-friction lever against the wheel radius, the
   wheel spin inertia against M r².
@@ -52,6 +55,7 @@ SPLIT_Z = 4.0
 # 1-in-15 000 event per fixed parameter when the value is right).
 PULL_Z = 4.0
 MIN_PAIRS = 50  # fewer residual pairs than this: no whiteness verdict
+PRIOR_SHARE = 0.5  # a prior with more of an entry's information than the log has dominates it
 # Plausible ranges, as multiples of the scale each is compared with.
 INERTIA_RANGE = (0.05, 2.0)  # J / (M R²): mass concentrated at the centre ... beyond the wheels
 FRICTION_LEVER_MAX = 0.5  # η / r: a rolling-resistance lever is a small fraction of the radius
@@ -183,6 +187,24 @@ def _fixed_pull(problem, outputs, names, kinds, owners, x) -> tuple[list, list]:
     return records, warnings
 
 
+def _priors(outputs, names, identified) -> tuple[list, list]:
+    prior = outputs.get("prior_information")
+    if prior is None:
+        return [], []
+    prior = np.asarray(prior, float)
+    total = np.diag(np.asarray(outputs["information"], float))
+    records, warnings = [], []
+    for i in np.flatnonzero(identified & (prior > 0)):
+        share = float(prior[i] / total[i]) if total[i] > 0 else 1.0
+        passed = share <= PRIOR_SHARE
+        records.append({"check": "prior_share", "subject": names[i], "value": share, "limit": PRIOR_SHARE,
+                        "passed": passed})
+        if not passed:
+            warnings.append(f"{names[i]}: its prior carries {share:.0%} of its information, the log only "
+                            f"{1 - share:.0%}: the estimate is mostly the prior's, not a measurement")
+    return records, warnings
+
+
 def _plausibility(params, robot) -> tuple[list, list]:
     value = {p.name: p.value for p in params}
     reported = {p.name for p in params if p.free and p.identifiable}
@@ -237,7 +259,7 @@ def checks(problem, outputs, names, kinds, owners, identified, params, robot) ->
     for part in (_whiteness(problem, outputs), _stated_noise(problem, outputs),
                  _split_halves(problem, outputs, names, kinds, identified),
                  _fixed_pull(problem, outputs, names, kinds, owners, np.asarray(outputs["x"], float)),
-                 _plausibility(params, robot)):
+                 _priors(outputs, names, identified), _plausibility(params, robot)):
         records += part[0]
         warnings += part[1]
     return tuple(records), warnings

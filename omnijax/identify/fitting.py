@@ -152,8 +152,12 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
     g = sum((terms[name]["g"] for name in problem.config.streams), jnp.zeros_like(x))
     scores = [terms[name]["scores"] for name in problem.config.streams if REGISTRY[name].meat == "scores"]
     fixed_pull = uncertainty.score_test(h, g, scores, identified)
+    # What the priors (streams whose meat is their information) contribute to each entry's information.
+    prior_information = sum((jnp.diag(terms[name]["h"]) for name in problem.config.streams
+                             if REGISTRY[name].meat == "information"), jnp.zeros_like(x))
     return dict(covariance=cov, information=h, sensitivity=sensitivity, lags=lags, identified=identified,
-                statistics=_statistics(problem, terms), fixed_pull=fixed_pull, **ident)
+                statistics=_statistics(problem, terms), fixed_pull=fixed_pull,
+                prior_information=prior_information, **ident)
 
 
 def validation_weights_impl(problem: FitProblem, fraction, late=False) -> tuple:

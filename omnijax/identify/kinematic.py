@@ -2,7 +2,7 @@
 
 The pose samples are cut into *segments*: stretches over which both streams are continuous
 (a gap in the joint states or in the pose ends one: over 3 median sample intervals), further
-cut into ``kinematic_window`` seconds if that is set (0, the default: no cut). The wheel angles are resampled onto the
+cut into ``kinematic_window`` seconds (default 60; 0: no cut). The wheel angles are resampled onto the
 pose clock with the clock offset δ (joint clock minus pose clock, as ``omnijax.signals.resample``
 defines it; cubic, differentiable in δ), their increments mapped to body-frame increments by
 the least-squares twist estimator K⁺(r) (``omnijax.kinematics.twist_estimator``) and

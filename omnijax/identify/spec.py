@@ -119,7 +119,7 @@ class MethodSpec:
     """Options of the estimator (see ``fitting/README.md`` for each one's effect)."""
 
     dynamic: str = "impulse"
-    kinematic_window: float = 0.0
+    kinematic_window: float = 60.0
     covariance_block: float = 2.0
     dynamic_window: float = 0.3
     loss: str = "squared"
