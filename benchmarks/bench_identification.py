@@ -239,6 +239,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sets", default=None, help="comma-separated set names (default: all)")
     parser.add_argument("--crb-logs", type=int, default=20, help="logs per set whose Cramér–Rao bound is computed")
     parser.add_argument("--alternatives", action="store_true", help="also friction_speed = 'measured'")
+    parser.add_argument("--kinematic-window", type=float, default=None,
+                        help="s, the fit spec's [method] kinematic_window (default: the spec's; long logs)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_identification.json"))
     args = parser.parse_args(argv)
     n_logs = args.logs or (12 if args.quick else 100)
@@ -254,6 +256,7 @@ def main(argv=None) -> int:
                     "cpu_count": os.cpu_count(), "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
                     "load_average_1min": os.getloadavg()[0]},
         "settings": {"logs_per_set": n_logs, "duration_s": duration, "cramer_rao_logs": crb_logs,
+                     "kinematic_window": args.kinematic_window,
                      "targets": {"coverage_95": TARGET_COVERAGE, "bias_over_se_below": TARGET_BIAS,
                                  "se_over_crb_at_most": TARGET_EFFICIENCY}},
         "sets": {},
@@ -265,6 +268,8 @@ def main(argv=None) -> int:
     for index, (set_name, (sim, spec_name, overrides)) in enumerate(chosen.items()):
         for label, extra in variants:
             merged = copy.deepcopy(overrides)
+            if args.kinematic_window is not None:
+                merged.setdefault("method", {})["kinematic_window"] = args.kinematic_window
             for table, values in extra.items():
                 merged.setdefault(table, {}).update(values)
             spec = fit_spec(spec_name, merged)

@@ -15,6 +15,7 @@ import json
 import os
 import shutil
 import time
+from html.parser import HTMLParser
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -152,6 +153,75 @@ def test_folder_of_other_files_is_refused_and_left_alone(tmp_path, no_work, file
 
 
 # ---------------------------------------------------------------------------------------------
+# report.html, read with a real HTML parser
+# ---------------------------------------------------------------------------------------------
+
+class _Page(HTMLParser):
+    """The parts of report.html a test reads: section ids, table rows per section, embedded images."""
+
+    VOID = {"meta", "img", "br", "link", "hr"}  # elements without an end tag
+
+    def __init__(self):
+        super().__init__()
+        self.sections, self.rows, self.images, self.open = [], {}, [], []
+        self._section, self._row, self._cell = None, None, None
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag not in self.VOID:
+            self.open.append(tag)
+        if tag == "section":
+            self._section = attrs["id"]
+            self.sections.append(self._section)
+        elif tag == "tr":
+            self._row = []
+        elif tag in ("td", "th") and self._row is not None:
+            self._cell = ""
+        elif tag == "img":
+            self.images.append((attrs.get("alt"), attrs.get("src", "")))
+
+    def handle_endtag(self, tag):
+        assert self.open and self.open[-1] == tag, (self.open[-3:], tag)  # well formed
+        self.open.pop()
+        if tag in ("td", "th") and self._row is not None:
+            self._row.append(self._cell.strip())
+            self._cell = None
+        elif tag == "tr":
+            self.rows.setdefault(self._section, []).append(self._row)
+            self._row = None
+
+    def handle_startendtag(self, tag, attrs):  # <img ... /> is not used, but parse it right if it is
+        self.handle_starttag(tag, attrs)
+        if tag not in self.VOID:
+            self.open.pop()
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell += data
+
+
+def test_report_html_has_every_section_and_the_plots_embedded(first_fit):
+    from omnijax.identify.html import SECTIONS
+
+    page = _Page()
+    page.feed(first_fit.files["report.html"].decode("utf-8"))
+    page.close()
+    assert page.open == []  # every element closed
+    assert tuple(page.sections) == SECTIONS
+    report = json.loads(first_fit.files["report.json"])
+    estimates = {row[0]: row for row in page.rows["estimates"][1:]}
+    assert set(estimates) == {p["name"] for p in report["parameters"]}
+    mass = next(p for p in report["parameters"] if p["name"] == "mass")
+    assert float(estimates["mass"][1]) == pytest.approx(mass["value"], rel=1e-7)
+    assert float(estimates["mass"][4]) == mass["truth"]  # the truth column, as the sample has one
+    checks = page.rows["adequacy"][1:]
+    assert len(checks) == len(report["adequacy"]) and all(row[-1] == "pass" for row in checks)
+    assert sorted(alt for alt, _ in page.images) == sorted(report["plots"])
+    assert all(src.startswith("data:image/png;base64,iVBOR") for _, src in page.images)  # PNG magic, embedded
+    assert "page:   " + str(first_fit.out / "report.html") in first_fit.stdout.splitlines()
+
+
+# ---------------------------------------------------------------------------------------------
 # One run's outputs, moved into place at the end
 # ---------------------------------------------------------------------------------------------
 
@@ -159,7 +229,7 @@ def test_printed_and_listed_paths_are_the_final_ones(first_fit):
     out = first_fit.out
     report = json.loads((out / "report.json").read_text())
     assert len(report["plots"]) >= 4
-    assert sorted(first_fit.files) == sorted(["report.json", *report["plots"]])  # names relative to the folder
+    assert sorted(first_fit.files) == sorted(["report.json", "report.html", *report["plots"]])  # names relative to the folder
     assert f"report: {out / 'report.json'}" in first_fit.stdout.splitlines()
     plots_line = next(line for line in first_fit.stdout.splitlines() if line.startswith("plots:"))
     printed = [Path(p) for p in plots_line.removeprefix("plots:").strip().split(", ")]
@@ -178,7 +248,7 @@ def test_second_fit_without_plots_replaces_the_whole_folder(first_fit, tmp_path)
     shutil.copytree(first_fit.out, out)
     code, stdout, stderr = run_cli(SHORT_LOG, "--spec", SHORT_SPEC, "--out", out, "--no-plots", "--quiet")
     assert code == 0, stderr
-    assert os.listdir(out) == ["report.json"]
+    assert sorted(os.listdir(out)) == ["report.html", "report.json"]
     report = json.loads((out / "report.json").read_text())
     assert report["plots"] == []
     assert (out / "report.json").read_bytes() != first_fit.files["report.json"]  # this run's timings
@@ -252,7 +322,7 @@ def test_several_logs_each_get_their_folder(first_fit, tmp_path, canned, mode):
         folder = results / name
         on_disk = json.loads((folder / "report.json").read_text())
         assert on_disk["log"] == body["log"] and on_disk["plots"] == body["plots"]
-        assert sorted(os.listdir(folder)) == sorted(["report.json", *body["plots"]])
+        assert sorted(os.listdir(folder)) == sorted(["report.json", "report.html", *body["plots"]])
         first_plots = json.loads(first_fit.files["report.json"])["plots"]
         assert len(body["plots"]) == (0 if mode == "sequential" else len(first_plots))
     replaced = [line for line in stderr.splitlines() if line.startswith(REPLACED)]
@@ -268,7 +338,7 @@ def test_existing_empty_folder_is_written_in_place(tmp_path, canned):
     inode = out.stat().st_ino
     code, _, stderr = run_cli(SHORT_LOG, "--spec", SHORT_SPEC, "--out", out, "--no-plots", "--quiet")
     assert code == 0, stderr
-    assert os.listdir(out) == ["report.json"] and out.stat().st_ino == inode
+    assert sorted(os.listdir(out)) == ["report.html", "report.json"] and out.stat().st_ino == inode
     assert REPLACED not in stderr
     assert os.listdir(tmp_path) == ["empty"]
 
@@ -282,7 +352,7 @@ def test_fit_from_inside_its_output_folder_fills_it_in_place(first_fit, tmp_path
     monkeypatch.chdir(out)
     code, stdout, stderr = run_cli(SHORT_LOG, "--spec", SHORT_SPEC, "--out", ".", "--no-plots", "--quiet")
     assert code == 0, stderr
-    assert os.listdir(out) == ["report.json"] and out.stat().st_ino == inode  # no .omnijax-* staging left
+    assert sorted(os.listdir(out)) == ["report.html", "report.json"] and out.stat().st_ino == inode  # no staging left
     assert json.loads((out / "report.json").read_text())["plots"] == []
     assert f"{REPLACED} ." in stderr.splitlines()
     assert f"report: {Path('.') / 'report.json'}" in stdout.splitlines()

@@ -338,6 +338,7 @@ class Progress:
 # ---------------------------------------------------------------------------------------------
 
 REPORT_NAME = "report.json"
+HTML_NAME = "report.html"  # the page a person reads (omnijax.identify.html), beside report.json
 # Names of the staging folders made inside an output folder filled in place: one a killed run
 # left there is still ours, and does not make the folder look like the user's.
 _INSIDE_PREFIX = ".omnijax-"
@@ -365,11 +366,12 @@ def _holds(folder: Path) -> tuple[str, list[str]]:
     names = sorted(n for n in os.listdir(folder) if not n.startswith(_INSIDE_PREFIX))
     if not names:
         return "empty", names
-    ours = all(n == REPORT_NAME or (n.endswith(".png") and not (folder / n).is_symlink() and (folder / n).is_file())
+    ours = all(n in (REPORT_NAME, HTML_NAME) or (n.endswith(".png") and not (folder / n).is_symlink()
+                                                 and (folder / n).is_file())
                for n in names)
     if ours and REPORT_NAME in names and _is_omnijax_report(folder / REPORT_NAME):
         return "output", names
-    return "other", [n for n in names if n != REPORT_NAME and not n.endswith(".png")] or names
+    return "other", [n for n in names if n not in (REPORT_NAME, HTML_NAME) and not n.endswith(".png")] or names
 
 
 def _check_writable(folder: Path, label: str) -> None:
@@ -732,6 +734,9 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         if startup_s is not None:
             # process start to now: interpreter, `import jax`, the cache setup, then this function
             report["timings"]["total_s"] = (process_age_s() or startup_s + total)
+        from omnijax.identify.html import write_html
+
+        write_html(reporting.to_json_safe(report), staging / HTML_NAME, plots={p.name: p for p in written})
         reporting.write_report(report, staging / REPORT_NAME)
         replaced = folder.commit()
     except BaseException:
@@ -754,7 +759,7 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         lines = [f"omnijax fit: {log_path} with {spec_path}", reporting.format_summary(result, truth)]
         if warnings:
             lines += ["", "warnings:"] + [f"  - {w}" for w in warnings]
-        lines += ["", f"report: {report_path}"]
+        lines += ["", f"report: {report_path}", f"page:   {out_dir / HTML_NAME}"]
         if written:
             lines.append(f"plots:  {', '.join(str(p) for p in written)}")
         sys.stdout.write("\n".join(lines) + "\n")
