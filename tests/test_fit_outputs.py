@@ -19,6 +19,7 @@ from html.parser import HTMLParser
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from omnijax.cli import main
@@ -392,3 +393,44 @@ def test_outputs_are_kept_when_the_folder_changes_during_the_run(tmp_path):
     folder.discard()  # after a failed commit, nothing to discard: the outputs stay
     assert (staging / "report.json").read_text() == "{}\n"
     assert out.read_text() == "someone else's\n"
+
+
+def test_mcap_out_writes_the_fit_on_the_logs_clock(first_fit, tmp_path, canned):
+    """--mcap-out: fit.mcap beside the report, read back with the mcap library: the model and
+    residual channels stamped as the log is, the parameters as metadata, the report attached."""
+    from mcap.reader import make_reader
+
+    from omnijax.logs import read_log
+
+    out = tmp_path / "with_mcap"
+    code, stdout, stderr = run_cli(SHORT_LOG, "--spec", SHORT_SPEC, "--out", out, "--no-plots", "--quiet",
+                                   "--mcap-out")
+    assert code == 0, stderr
+    assert sorted(os.listdir(out)) == ["fit.mcap", "report.html", "report.json"]
+    assert f"mcap:   {out / 'fit.mcap'}" in stdout.splitlines()
+    log = read_log(SHORT_LOG)
+    series = first_fit.result.series
+    with open(out / "fit.mcap", "rb") as f:
+        reader = make_reader(f)
+        by_topic: dict = {}
+        for _, channel, message in reader.iter_messages():
+            by_topic.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+    speeds = by_topic["/omnijax/wheel_speed"]
+    assert len(speeds) == len(log.joints.time)
+    # the log's own stamps: the wheel messages carry the joint stamps
+    stamps = np.array([ns for ns, _ in speeds])
+    np.testing.assert_array_equal(stamps, log.time_origin_ns + np.round(log.joints.time * 1e9).astype(np.int64))
+    k = len(speeds) // 2
+    np.testing.assert_allclose(speeds[k][1]["measured"], series["wheel_speed_measured"][k], rtol=1e-15)
+    np.testing.assert_allclose(speeds[k][1]["model"], series["wheel_speed_model"][k], rtol=1e-15)
+    assert speeds[k][1]["joint_names"] == list(log.joints.names)
+    assert "/omnijax/wheel_torque" in by_topic
+    for s in first_fit.result.residuals:
+        rows = by_topic[f"/omnijax/residual/{s.name}"]
+        assert len(rows) == s.count // len(rows[0][1]["values"]) and rows[0][1]["unit"] == s.unit
+    report = json.loads(attachments["report.json"])
+    mass = json.loads(metadata["omnijax.fit"]["mass"])
+    assert mass["value"] == pytest.approx(first_fit.result.estimate("mass"), rel=1e-15)
+    assert mass["unit"] == "kg" and report["converged"] is True

@@ -94,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", "-q", action="store_true",
                         help="no progress and no reader notes on stderr (warnings and errors still show)")
     parser.add_argument("--no-plots", action="store_true", help="write report.json only, no PNG plots")
+    parser.add_argument("--mcap-out", action="store_true",
+                        help="also write fit.mcap into the output folder: model wheel speeds and torques, residuals "
+                             "and the fitted parameters on the log's own clock, to open beside the log (Foxglove)")
     parser.add_argument("--strict", action="store_true",
                         help="exit status 3 when the fit has any warning (a failed model-adequacy check, an "
                              "unidentifiable parameter, a suspicious estimate): for CI")
@@ -339,6 +342,8 @@ class Progress:
 
 REPORT_NAME = "report.json"
 HTML_NAME = "report.html"  # the page a person reads (omnijax.identify.html), beside report.json
+MCAP_NAME = "fit.mcap"  # --mcap-out: the fit on the log's clock (omnijax.identify.mcap_out)
+_OURS = (REPORT_NAME, HTML_NAME, MCAP_NAME)
 # Names of the staging folders made inside an output folder filled in place: one a killed run
 # left there is still ours, and does not make the folder look like the user's.
 _INSIDE_PREFIX = ".omnijax-"
@@ -366,12 +371,12 @@ def _holds(folder: Path) -> tuple[str, list[str]]:
     names = sorted(n for n in os.listdir(folder) if not n.startswith(_INSIDE_PREFIX))
     if not names:
         return "empty", names
-    ours = all(n in (REPORT_NAME, HTML_NAME) or (n.endswith(".png") and not (folder / n).is_symlink()
+    ours = all(n in _OURS or (n.endswith(".png") and not (folder / n).is_symlink()
                                                  and (folder / n).is_file())
                for n in names)
     if ours and REPORT_NAME in names and _is_omnijax_report(folder / REPORT_NAME):
         return "output", names
-    return "other", [n for n in names if n not in (REPORT_NAME, HTML_NAME) and not n.endswith(".png")] or names
+    return "other", [n for n in names if n not in _OURS and not n.endswith(".png")] or names
 
 
 def _check_writable(folder: Path, label: str) -> None:
@@ -621,7 +626,7 @@ def _say(text: str, stream=None) -> None:
 def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
             plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None,
             jax_import_s: float | None = None, out_label: str | None = None,
-            strict: bool = False) -> tuple[int, dict]:
+            strict: bool = False, mcap_out: bool = False) -> tuple[int, dict]:
     """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
 
     Arguments:
@@ -637,13 +642,14 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
         jax_import_s: seconds ``import jax`` took before this call, for the timings.
         out_label: how errors about ``out_dir`` name it (default ``--out OUT_DIR``).
         strict: a fit with warnings is exit status 3 (its report still written).
+        mcap_out: also write fit.mcap (``omnijax.identify.mcap_out``) into ``out_dir``.
     """
     check_out_dir(out_dir, out_label)
     progress = Progress(enabled=not quiet)
     try:
         return _fit_one(progress, log_path, spec_path, out_dir, as_json=as_json, quiet=quiet, plots=plots,
                         startup_s=startup_s, compile_cache=compile_cache, jax_import_s=jax_import_s,
-                        out_label=out_label, strict=strict)
+                        out_label=out_label, strict=strict, mcap_out=mcap_out)
     except BaseException:
         progress.abort()  # no redraw over the error line the CLI prints next
         raise
@@ -651,7 +657,8 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 
 def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool, quiet: bool,
              plots: bool, startup_s: float | None, compile_cache: str | None,
-             jax_import_s: float | None, out_label: str | None = None, strict: bool = False) -> tuple[int, dict]:
+             jax_import_s: float | None, out_label: str | None = None, strict: bool = False,
+             mcap_out: bool = False) -> tuple[int, dict]:
     job = _read_job(progress, log_path, spec_path, quiet=quiet, startup_s=startup_s, jax_import_s=jax_import_s)
     from omnijax.identify import fit
 
@@ -661,7 +668,8 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     result = fit(job["log"], job["spec"], progress=progress)
     job["timings"]["fit_total_s"] = time.perf_counter() - t
     return _write_job(progress, job, result, out_dir, as_json=as_json, plots=plots, preload=preload,
-                      compile_cache=compile_cache, startup_s=startup_s, out_label=out_label, strict=strict)
+                      compile_cache=compile_cache, startup_s=startup_s, out_label=out_label, strict=strict,
+                      mcap_out=mcap_out)
 
 
 def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: bool,
@@ -698,7 +706,7 @@ def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: boo
 
 def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json: bool, plots: bool,
                preload=None, compile_cache: str | None = None, startup_s: float | None = None,
-               out_label: str | None = None, strict: bool = False) -> tuple[int, dict]:
+               out_label: str | None = None, strict: bool = False, mcap_out: bool = False) -> tuple[int, dict]:
     """Plots, report.json and the printed table of one fit; (exit status, report).
 
     The files are written into a staging folder and moved to ``out_dir`` only once all are
@@ -736,7 +744,13 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
             report["timings"]["total_s"] = (process_age_s() or startup_s + total)
         from omnijax.identify.html import write_html
 
-        write_html(reporting.to_json_safe(report), staging / HTML_NAME, plots={p.name: p for p in written})
+        body = reporting.to_json_safe(report)
+        write_html(body, staging / HTML_NAME, plots={p.name: p for p in written})
+        if mcap_out:
+            progress.stage("writing fit.mcap")
+            from omnijax.identify.mcap_out import write_fit_mcap
+
+            write_fit_mcap(staging / MCAP_NAME, result, log, body)
         reporting.write_report(report, staging / REPORT_NAME)
         replaced = folder.commit()
     except BaseException:
@@ -760,6 +774,8 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         if warnings:
             lines += ["", "warnings:"] + [f"  - {w}" for w in warnings]
         lines += ["", f"report: {report_path}", f"page:   {out_dir / HTML_NAME}"]
+        if mcap_out:
+            lines.append(f"mcap:   {out_dir / MCAP_NAME}")
         if written:
             lines.append(f"plots:  {', '.join(str(p) for p in written)}")
         sys.stdout.write("\n".join(lines) + "\n")
@@ -842,7 +858,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
                               startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s,
-                              out_label=label, strict=args.strict)
+                              out_label=label, strict=args.strict, mcap_out=args.mcap_out)
         except (InputError, FitError) as error:
             if not several:
                 raise
@@ -906,7 +922,7 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
         try:
             code, _ = _write_job(Progress(enabled=not args.quiet), job, result, out, as_json=args.json,
                                  plots=not args.no_plots, compile_cache=cache, out_label=label,
-                                 strict=args.strict)
+                                 strict=args.strict, mcap_out=args.mcap_out)
         except InputError as error:
             # An output folder that changed during the batch: the other logs' reports still go out.
             _say(f"omnijax fit: error: {' '.join(str(error).split())}")

@@ -231,6 +231,9 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
                 noise_assumed=None if bool(numbers["estimated"]) else sigma,
                 lag1_autocorrelation=float(np.mean(lag1)) if lag1 else 0.0, lag1_per_axis=lag1))
             series[f"residual/{channel.name}"] = raw[valid][:, list(channel.components)].reshape(-1) / sigma
+            # Per row, on the stream's own clock (s): what --mcap-out writes beside the log.
+            series[f"residual_rows/{channel.name}"] = raw[valid][:, list(channel.components)]
+            series[f"residual_time/{channel.name}"] = np.asarray(problem.streams[name]["time"], float)[valid]
     series.update(series_stage(robot, float(extras.get("time_offset", 0.0)), *series_inputs(log, spec, robot.n_wheels)))
 
     # --- validation
