@@ -360,3 +360,31 @@ def test_exact_duplicates_are_dropped_with_a_note(tmp_path, log):
     got = read_log(path)
     np.testing.assert_array_equal(got.joints.position[:, 0], np.arange(30))
     assert any("dropped 1 duplicate messages (same stamp and values), the first at 1.070 s" in n for n in got.notes)
+
+
+def test_truncated_unchunked_file_says_what_it_kept(tmp_path, good, log):
+    """An unchunked file cut short keeps its messages before the cut, and the note says so (it once
+    said 'no intact messages before the cut' of a file whose first 4 s were all read)."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    plain = tmp_path / "plain.mcap"
+    with open(good, "rb") as f, open(plain, "wb") as g:
+        reader = make_reader(f)
+        writer = Writer(g, use_chunking=False, compression=CompressionType.NONE)
+        writer.start(profile="ros2", library="test")
+        ids = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    data = plain.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    got = read_log(cut, min_coverage=None)
+    note = next(n for n in got.notes if "file truncated" in n)
+    kept = len(got.joints.time) + len(got.pose.time)
+    assert 0 < kept < len(log.joints.time) + len(log.pose.time)
+    assert f"kept {kept} messages outside chunks up to log time" in note, note

@@ -410,14 +410,23 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
             pos = stop
         return starts
 
+    def cut_short(head) -> None:
+        # Messages outside chunks are gathered after the walk: count them (and their last
+        # log time) here, or the note would say nothing before the cut was kept.
+        last = last_ns
+        if loose:
+            times = _gather(file_view, np.asarray(loose, np.int64) + 15, 8, "<u8")
+            last = int(times.max()) if last is None else max(last, int(times.max()))
+        _truncated(scan, path, n, pos, head, chunks_ok, last, data_end, loose_count=len(loose))
+
     pos = 8
     while True:
         if pos == n:
             if not footer:
-                _truncated(scan, path, n, pos, None, chunks_ok, last_ns, data_end)
+                cut_short(None)
             break
         if pos + 9 > n:
-            _truncated(scan, path, n, pos, None, chunks_ok, last_ns, data_end)
+            cut_short(None)
             break
         op = data[pos]
         length = _U64.unpack_from(data, pos + 1)[0]
@@ -443,7 +452,7 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
             head = None
             if op == OP_CHUNK and pos + 9 + _CHUNK_HEAD.size <= n:
                 head = _CHUNK_HEAD.unpack_from(data, pos + 9)[:2]
-            _truncated(scan, path, n, pos, head, chunks_ok, last_ns, data_end)
+            cut_short(head)
             break
         if op == OP_CHUNK:
             chunks_here += 1
@@ -557,13 +566,16 @@ def scan_file(path, *, scan: Scan | None = None, keep=None) -> Scan:
     return scan
 
 
-def _truncated(scan: Scan, path, n: int, pos: int, head, chunks_ok: int, last_ns, data_end: bool = False) -> None:
+def _truncated(scan: Scan, path, n: int, pos: int, head, chunks_ok: int, last_ns, data_end: bool = False,
+               loose_count: int = 0) -> None:
     if data_end:
         scan.notes.append(f"{path}: file truncated at byte {n}, inside the summary section after the data: "
                           "all messages intact")
         scan.summary = False
         return
-    kept = (f"kept {chunks_ok} intact chunks up to log time {_fmt(last_ns)}" if last_ns is not None
+    parts = ([f"{chunks_ok} intact chunks"] if chunks_ok or not loose_count else []) + (
+        [f"{loose_count} messages outside chunks"] if loose_count else [])
+    kept = (f"kept {' and '.join(parts)} up to log time {_fmt(last_ns)}" if last_ns is not None
             else "no intact messages before the cut")
     lost = ""
     if head is not None:
