@@ -233,7 +233,9 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
             series[f"residual/{channel.name}"] = raw[valid][:, list(channel.components)].reshape(-1) / sigma
             # Per row, on the stream's own clock (s): what --mcap-out writes beside the log.
             series[f"residual_rows/{channel.name}"] = raw[valid][:, list(channel.components)]
-            series[f"residual_time/{channel.name}"] = np.asarray(problem.streams[name]["time"], float)[valid]
+            # (fit_many hands in outputs padded to its batch: the rows past this log's are not valid)
+            times = np.asarray(problem.streams[name]["time"], float)
+            series[f"residual_time/{channel.name}"] = times[valid[:len(times)]]
     series.update(series_stage(robot, float(extras.get("time_offset", 0.0)), *series_inputs(log, spec, robot.n_wheels)))
 
     # --- validation
