@@ -82,24 +82,8 @@ def cases(duration: float) -> dict:
     return out
 
 
-def fit_spec(name: str, overrides: dict):
-    import tomllib
-
-    from omnijax.identify import load_spec
-
-    raw = tomllib.load(open(ROOT / "fitting" / f"{name}.toml", "rb"))
-    raw["truth"] = None
-    for table, values in overrides.items():
-        if table == "parameters":
-            for key, value in values.items():
-                raw.setdefault("parameters", {}).setdefault(key, {}).update(value)
-        else:
-            raw.setdefault(table, {}).update(values)
-    return load_spec(raw)
-
-
 def run_case(name, sim, spec_name, overrides, transform, n_logs, first_seed) -> dict:
-    spec = fit_spec(spec_name, overrides)
+    spec = identification.fit_spec(spec_name, overrides)
     seeds = list(range(first_seed, first_seed + n_logs))
     flagged, per_check, failed_fits, values = 0, {}, 0, {}
     t0 = time.perf_counter()

@@ -98,10 +98,16 @@ def sets(duration: float) -> dict:
 
 
 def fit_spec(name: str, overrides: dict):
+    """The spec fitting/<name>.toml with ``overrides`` {table: {key: value}} merged in (a
+    [parameters] override merges into each parameter's own table)."""
     raw = tomllib.load(open(ROOT / "fitting" / f"{name}.toml", "rb"))
     raw["truth"] = None
     for table, values in overrides.items():
-        raw.setdefault(table, {}).update(values)
+        if table == "parameters":
+            for key, value in values.items():
+                raw.setdefault("parameters", {}).setdefault(key, {}).update(value)
+        else:
+            raw.setdefault(table, {}).update(values)
     return load_spec(raw)
 
 

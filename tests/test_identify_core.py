@@ -144,22 +144,30 @@ def test_vmapped_solver_equals_each_solve_and_a_stopped_problem_does_not_try_ste
 # ------------------------------------------------------------------------- the dynamic stream
 
 
+def _noise_free_log(robot, samples: int, pose_kept=None) -> Log:
+    """``omnijax.simulate``'s motion under smooth torques, every 1 ms, as a log (pose rows ``pose_kept``).
+
+    The torques are sampled finely: the impulse integrals (trapezoid on the samples) are then
+    exact to O(dt²) of a torque the rollout holds constant over each step; the wheel angles are
+    the speeds integrated by the trapezoid rule.
+    """
+    dt = 1e-3
+    t = np.arange(samples) * dt
+    torques = 0.3 * np.stack([np.sin(1.3 * t), np.sin(0.7 * t + 1.0), np.cos(0.9 * t)], axis=-1)
+    poses, rates = simulate(robot, jnp.zeros(3), jnp.zeros(3), jnp.asarray(torques), dt)
+    speeds = np.asarray(wheel_speeds_world(robot, poses, rates))
+    angles = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (speeds[1:] + speeds[:-1]) * dt, axis=0)])
+    kept = np.ones(samples, bool) if pose_kept is None else pose_kept(t)
+    return Log(joints=JointStates(time=t, position=angles, velocity=speeds, effort=torques, names=("a", "b", "c")),
+               pose=PoseTrack(time=t[kept], pose=np.asarray(poses)[kept]))
+
+
 def test_dynamic_residual_vanishes_at_the_truth_on_noise_free_motion():
     """The impulse wrench balance of ``omnijax.dynamics`` holds on ``omnijax.simulate``'s own motion."""
     with jax.enable_x64(True):
         robot = omni(3, [0.05, 0.0504, 0.0497], 0.2, 12.0, inertia=0.215, rolling_friction=1e-3,
                      wheel_inertia=2e-4, viscous_friction=1e-3, dtype=jnp.float64)
-        dt = 1e-3
-        t = np.arange(6000) * dt
-        # Smooth torques, sampled finely: the impulse integrals (trapezoid on the samples) are then
-        # exact to O(dt²) of a torque that the rollout holds constant over each step.
-        torques = 0.3 * np.stack([np.sin(1.3 * t), np.sin(0.7 * t + 1.0), np.cos(0.9 * t)], axis=-1)
-        poses, rates = simulate(robot, jnp.zeros(3), jnp.zeros(3), jnp.asarray(torques), dt)
-        speeds = np.asarray(wheel_speeds_world(robot, poses, rates))
-        angles = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (speeds[1:] + speeds[:-1]) * dt, axis=0)])
-        log = Log(joints=JointStates(time=t, position=angles, velocity=speeds, effort=torques,
-                                     names=("a", "b", "c")),
-                  pose=PoseTrack(time=t, pose=np.asarray(poses)))
+        log = _noise_free_log(robot, 6000)
         spec = load_spec({"robot": dict(SIM_ROBOT, viscous_friction=1e-3),
                           "parameters": {"time_offset": {"free": False}, "viscous_friction": {"free": True}},
                           "method": {"friction_speed": "measured"}})
@@ -185,16 +193,7 @@ def test_a_pose_gap_starts_a_new_odometry_segment():
     """
     with jax.enable_x64(True):
         robot = omni(3, [0.05, 0.0504, 0.0497], 0.2, 12.0, inertia=0.215, dtype=jnp.float64)
-        dt = 1e-3
-        t = np.arange(5000) * dt
-        torques = 0.3 * np.stack([np.sin(1.3 * t), np.sin(0.7 * t + 1.0), np.cos(0.9 * t)], axis=-1)
-        poses, rates = simulate(robot, jnp.zeros(3), jnp.zeros(3), jnp.asarray(torques), dt)
-        speeds = np.asarray(wheel_speeds_world(robot, poses, rates))
-        angles = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (speeds[1:] + speeds[:-1]) * dt, axis=0)])
-        kept = ~((t > 2.0) & (t < 3.0))  # 1 s of pose lost
-        log = Log(joints=JointStates(time=t, position=angles, velocity=speeds, effort=torques,
-                                     names=("a", "b", "c")),
-                  pose=PoseTrack(time=t[kept], pose=np.asarray(poses)[kept]))
+        log = _noise_free_log(robot, 5000, pose_kept=lambda t: ~((t > 2.0) & (t < 3.0)))  # 1 s of pose lost
         spec = load_spec({"robot": SIM_ROBOT, "parameters": {"time_offset": {"free": False}}})
         prepared = build_problem(log, spec)
         problem = prepared.problem

@@ -228,16 +228,14 @@ def _plausibility(params, robot) -> tuple[list, list]:
             f"farthest wheel): a robot's yaw inertia is {INERTIA_RANGE[0]:g}-{INERTIA_RANGE[1]:g}× that; check the "
             "torque units, the geometry and the model")
     for name in sorted(reported):
+        # "rolling_friction[2]" is wheel 2's, a shared "rolling_friction" every wheel's (their mean radius)
+        r = float(radii[int(name[name.index("[") + 1:-1])]) if "[" in name else float(radii.mean())
         if name.startswith("rolling_friction"):
-            wheel = int(name[name.index("[") + 1:-1]) if "[" in name else None
-            r = float(radii[wheel]) if wheel is not None else float(radii.mean())
             ratio = value[name] / r
             add(name, ratio, 0.0, FRICTION_LEVER_MAX,
                 f"{name} = {value[name]:.4g} m is {ratio:.3g}× the wheel radius: a rolling-resistance lever is a small "
                 "fraction of it; the friction is standing in for something the model lacks")
         if name.startswith("wheel_inertia") and mass:
-            wheel = int(name[name.index("[") + 1:-1]) if "[" in name else None
-            r = float(radii[wheel]) if wheel is not None else float(radii.mean())
             ratio = value[name] / (mass * r**2)
             add(name, ratio, 0.0, WHEEL_INERTIA_MAX,
                 f"{name} = {value[name]:.4g} kg·m² is {ratio:.3g}× M r², more than the robot's whole mass on one "

@@ -230,9 +230,10 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
                 mean=float(numbers["mean"]), noise_estimate=sigma,
                 noise_assumed=None if bool(numbers["estimated"]) else sigma,
                 lag1_autocorrelation=float(np.mean(lag1)) if lag1 else 0.0, lag1_per_axis=lag1))
-            series[f"residual/{channel.name}"] = raw[valid][:, list(channel.components)].reshape(-1) / sigma
+            rows = raw[valid][:, list(channel.components)]
+            series[f"residual/{channel.name}"] = rows.reshape(-1) / sigma
             # Per row, on the stream's own clock (s): what --mcap-out writes beside the log.
-            series[f"residual_rows/{channel.name}"] = raw[valid][:, list(channel.components)]
+            series[f"residual_rows/{channel.name}"] = rows
             # (fit_many hands in outputs padded to its batch: the rows past this log's are not valid)
             times = np.asarray(problem.streams[name]["time"], float)
             series[f"residual_time/{channel.name}"] = times[valid[:len(times)]]

@@ -74,8 +74,9 @@ def wheel_angle_signal(joints) -> tuple[np.ndarray, bool]:
     return np.concatenate([np.zeros((1, angle.shape[1])), np.cumsum(steps, axis=0)]), True
 
 
-def _segments(pose_time, wheel_time, offset_guess, window):
-    """(valid (K,) bool, segment key (K,) int): coverage by the wheel stream and the segment of each sample."""
+def _segments(pose_time, wheel_time, offset_guess, window, pose_gaps):
+    """(valid (K,) bool, segment key (K,) int): coverage by the wheel stream and the segment of each
+    sample; ``pose_gaps``: :func:`stream_gaps` of the pose."""
     wheel_t = pose_time + offset_guess
     valid = (wheel_t >= wheel_time[0] + COVERAGE_MARGIN_S) & (wheel_t <= wheel_time[-1] - COVERAGE_MARGIN_S)
     gaps = wheel_gaps(wheel_time)
@@ -86,7 +87,6 @@ def _segments(pose_time, wheel_time, offset_guess, window):
     # A pose gap starts a segment at the first sample after it (both counts never decrease in
     # time, so their sum steps at every gap of either stream).
     after_pose_gap = np.zeros(len(pose_time), np.int64)
-    pose_gaps = stream_gaps(pose_time)
     after_pose_gap[pose_gaps + 1] = 1
     key = after_gap.astype(np.int64) + np.cumsum(after_pose_gap)
     if window > 0:
@@ -110,8 +110,8 @@ def _prepare(context: PrepareContext):
     angle, integrated = wheel_angle_signal(joints)
     if integrated:
         context.notes.append("wheel angles missing: integrated the wheel speeds instead")
-    valid, key = _segments(pose_time, wheel_time, context.offset_guess, spec.method.kinematic_window)
     pose_gaps = stream_gaps(pose_time)
+    valid, key = _segments(pose_time, wheel_time, context.offset_guess, spec.method.kinematic_window, pose_gaps)
     if len(pose_gaps):
         steps = np.diff(pose_time)[pose_gaps]
         worst = int(pose_gaps[np.argmax(steps)])
