@@ -150,7 +150,15 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
         lag, flat = REGISTRY[name].lags(problem.config, problem.streams[name])
         lags[name] = (jnp.asarray(lag), jnp.asarray(flat))
     g = sum((terms[name]["g"] for name in problem.config.streams), jnp.zeros_like(x))
-    scores = [terms[name]["scores"] for name in problem.config.streams if REGISTRY[name].meat == "scores"]
+    scores = []
+    for name in problem.config.streams:
+        if REGISTRY[name].meat != "scores":
+            continue
+        data, own = problem.streams[name], terms[name]["scores"]
+        if "cluster" in data:  # the same units the covariance uses
+            units, _, clustered = uncertainty.cluster_scores(data, own, terms[name]["information"])
+            own = jnp.where(clustered, units, own)
+        scores.append(own)
     fixed_pull = uncertainty.score_test(h, g, scores, identified)
     # What the priors (streams whose meat is their information) contribute to each entry's information.
     prior_information = sum((jnp.diag(terms[name]["h"]) for name in problem.config.streams

@@ -130,6 +130,10 @@ def _prepare(context: PrepareContext):
     within = np.floor((pose_time - start[segment]) / spec.method.covariance_block).astype(np.int64)
     chunk = _consecutive_ids(segment.astype(np.int64) * (int(within.max()) + 1) + within)
     n_chunks = int(chunk[-1]) + 1
+    # Each window is its own cluster for the covariance: the path drifts inside it (encoder
+    # noise in the heading that rotates every later step), which correlates its chunks.
+    cluster = np.zeros(n_chunks, np.int32)
+    cluster[chunk] = segment
 
     k = bucket(len(pose_time))
     t = bucket(len(wheel_time))
@@ -143,6 +147,7 @@ def _prepare(context: PrepareContext):
         "segments": np.zeros(bucket(n_segments)),
         "chunk": pad_rows(chunk, k),
         "chunks": np.zeros(bucket(n_chunks)),
+        "cluster": pad_rows(cluster, bucket(n_chunks)),  # padded chunks hold no rows: any cluster
         "wheel_time": pad_rows(wheel_time, t, "linear"),
         "wheel_angle": pad_rows(angle, t, "linear"),
     }
@@ -247,6 +252,6 @@ KINEMATIC = register(Stream(
     lags=_lags,
     channel_noise=lambda noise: ((noise["position"], noise["estimate"][0]), (noise["heading"], noise["estimate"][1])),
     absolute_scale=True,
-    padding={"time": "linear", "pose": "edge", "segment": "edge", "chunk": "edge", "wheel_time": "linear",
+    padding={"time": "linear", "pose": "edge", "segment": "edge", "chunk": "edge", "cluster": "edge", "wheel_time": "linear",
              "wheel_angle": "linear", "wheel_slope": "edge", "lookup": "edge"},
 ))

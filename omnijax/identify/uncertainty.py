@@ -24,7 +24,12 @@ import jax.numpy as jnp
 from omnijax.identify import linalg
 from omnijax.identify.streams import REGISTRY
 
-__all__ = ["masked_inverse", "newey_west", "covariance", "identifiability"]
+__all__ = ["masked_inverse", "newey_west", "covariance", "cluster_scores", "identifiability", "score_test"]
+
+# Independent clusters needed before their spread replaces the chunks' (the cluster estimate's
+# variance is about 2/G for G clusters: 10 give ±45 % in the variance at 95 %, and its bias
+# after the jackknife is small; fewer would trade a known optimism for noise).
+MIN_CLUSTERS = 10
 
 
 
@@ -126,19 +131,56 @@ def covariance(problem, terms, free):
         if entry.meat == "information":
             meat = meat + blocks.sum(axis=0)
             continue
-        adjusted = _leave_one_out(scores, blocks, scaled_h, free)
         lag, flat = entry.lags(config, data)
+        adjusted = _leave_one_out(scores, blocks, scaled_h, free)
+        used = _used_units(blocks)
+        if "cluster" in data:
+            units, unit_blocks, clustered = cluster_scores(data, scores, blocks)
+            # Clusters are independent: their scores are uncorrelated at every lag.
+            adjusted = jnp.where(clustered, _leave_one_out(units, unit_blocks, scaled_h, free), adjusted)
+            used = jnp.where(clustered, _used_units(unit_blocks), used)
+            lag = jnp.where(clustered, 0, lag)
         if config.covariance == "bootstrap":
-            boot.append((adjusted, lag, jnp.sum(data["valid"] > 0)))
+            boot.append((adjusted, lag, used))
             continue
         max_lag = config.hac_lag if config.hac_lag is not None else _static_lag_bound(data)
-        meat = meat + newey_west(adjusted, lag, flat, max_lag)
+        hac = newey_west(adjusted, lag, flat, max_lag)
+        if "cluster" in data and flat:
+            hac = jnp.where(clustered, adjusted.T @ adjusted, hac)
+        meat = meat + hac
     if config.covariance == "bootstrap":
         cov = _bootstrap(inverse, boot, config.bootstrap_samples, config.seed) + inverse @ meat @ inverse
     else:
         cov = inverse @ meat @ inverse
     cov = 0.5 * (cov + cov.T)
     return jnp.where(both, cov, 0.0) * jnp.outer(d, d), h
+
+
+def cluster_scores(data, scores, blocks):
+    """A stream's chunk scores (C, P) and information (C, P, P) summed per cluster, and whether
+    the sandwich uses them.
+
+    A stream whose data hold ``cluster`` (C,) int — the independent unit each chunk belongs to
+    (the odometry's windows, each with its own start pose, so that errors drifting inside a
+    window never reach the next) — is clustered when it has at least ``MIN_CLUSTERS`` units that
+    hold data. Then the spread of whole windows' scores measures what correlates the chunks of
+    one window (a dead-reckoned path's drift), which the chunks' own spread misses.
+
+    Returns:
+        (scores (C, P), information (C, P, P), clustered: bool scalar): the per-cluster sums,
+        padded with zeros to C rows.
+    """
+    c = scores.shape[0]
+    units = jax.ops.segment_sum(scores, data["cluster"], num_segments=c)
+    unit_blocks = jax.ops.segment_sum(blocks, data["cluster"], num_segments=c)
+    clustered = jnp.sum(jnp.trace(unit_blocks, axis1=1, axis2=2) > 0) >= MIN_CLUSTERS
+    return units, unit_blocks, clustered
+
+
+def _used_units(blocks):
+    """How many leading rows of time-ordered units (C, P, P) reach the last one with data."""
+    holds = jnp.trace(blocks, axis1=1, axis2=2) > 0
+    return jnp.max(jnp.where(holds, jnp.arange(blocks.shape[0]), -1)) + 1
 
 
 def _static_lag_bound(data) -> int:
