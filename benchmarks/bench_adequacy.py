@@ -102,7 +102,7 @@ def run_case(name, sim, spec_name, overrides, transform, n_logs, first_seed) -> 
         for check in failed:
             per_check[check] = per_check.get(check, 0) + 1
         for a in result.adequacy:
-            if a["check"] in ("whiteness", "split_halves", "fixed_pull"):
+            if a["check"] in ("whiteness", "split_halves", "fixed_pull", "free_run"):
                 key = f"{a['check']}:{a['subject']}"
                 values.setdefault(key, []).append(abs(float(a["value"])))
         flagged += bool(failed)

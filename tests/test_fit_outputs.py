@@ -217,6 +217,11 @@ def test_report_html_has_every_section_and_the_plots_embedded(first_fit):
     assert float(estimates["mass"][4]) == mass["truth"]  # the truth column, as the sample has one
     checks = page.rows["adequacy"][1:]
     assert len(checks) == len(report["adequacy"]) and all(row[-1] == "pass" for row in checks)
+    # the 15 s sample is predicted 0.5, 1 and 2 s ahead (too short for 5 s), every channel
+    runs = [a for a in report["adequacy"] if a["check"] == "free_run"]
+    assert [row[0] for row in page.rows["free_run"][1:]] == [a["subject"] for a in runs]
+    assert {a["subject"].split(" ", 1)[1] for a in runs} == {"0.5 s ahead", "1 s ahead", "2 s ahead"}
+    assert float(page.rows["free_run"][1][2]) == pytest.approx(runs[0]["rms"], rel=1e-2)
     assert sorted(alt for alt, _ in page.images) == sorted(report["plots"])
     assert all(src.startswith("data:image/png;base64,iVBOR") for _, src in page.images)  # PNG magic, embedded
     assert "page:   " + str(first_fit.out / "report.html") in first_fit.stdout.splitlines()

@@ -424,6 +424,10 @@ def test_a_mass_that_changes_halfway_fails_the_split_halves(spinning_wheels):
     result = fit(dataclasses.replace(log, joints=dataclasses.replace(j, effort=effort)), load_spec({"robot": ROBOT_GUESS}))
     assert "mass" in _failed(result, "split_halves")
     assert any(w.startswith("mass is ") and "first half" in w for w in result.identifiability.warnings)
+    # one mass for both halves predicts neither: the open-loop rollout misses the pose 2 s ahead
+    # (a 25 s log has too few 5 s stretches: it is checked up to 2 s)
+    assert "pose_position 2 s ahead" in _failed(result, "free_run")
+    assert sum("run open-loop" in w for w in result.identifiability.warnings) == 1
 
 
 def test_a_prior_that_carries_the_estimate_is_named(spinning_wheels):

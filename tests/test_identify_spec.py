@@ -92,6 +92,7 @@ def test_minimal_spec_defaults(tmp_path):
         ("[torque]\ngear_ratio = 20\nresistance = 1.0\n", "[torque] resistance: not used by an effort of kind 'torque'"),
         ("[torque]\nsource = 'pwm'\n", "[torque] source: expected one of 'effort', 'torque', 'current', 'voltage', 'duty'"),
         ("[method]\nconsistency = 'yes'\n", "[method] consistency: expected true or false"),
+        ("[method]\nfree_run = 1\n", "[method] free_run: expected true or false"),
     ],
 )
 def test_bad_values_name_the_key(tmp_path, extra, fragment):

@@ -24,6 +24,10 @@ the number that triggered it:
 - **priors**: a parameter whose prior carries more than :data:`PRIOR_SHARE` of its
   information (the diagonal of the information matrix) is mostly the prior's number, not the
   log's.
+- **free run** (``omnijax.identify.freerun``): the fitted model rolled out open-loop from
+  measured states under the logged torques, 0.5–5 s ahead; a pose or wheel-speed prediction
+  that misses by more than twice what the noise alone would give (rms) is a model that fits
+  the log's short stretches without predicting its motion.
 - **plausibility**: estimates far outside what a robot can be — the yaw inertia against
   M R² (R the farthest wheel), the rolling-friction lever against the wheel radius, the
   wheel spin inertia against M r².
@@ -39,7 +43,7 @@ from omnijax.identify.fitting import channels_of
 from omnijax.identify.parameters import LOG, NONNEGATIVE, TABLE
 from omnijax.identify.streams import REGISTRY
 
-__all__ = ["WHITENESS_LIMIT", "NOISE_RATIO_LIMIT", "SPLIT_Z", "PULL_Z", "MIN_PAIRS", "checks"]
+__all__ = ["WHITENESS_LIMIT", "NOISE_RATIO_LIMIT", "SPLIT_Z", "PULL_Z", "MIN_PAIRS", "checks", "free_run_checks"]
 
 # |autocorrelation| at the independent lag beyond WHITENESS_Z of its sampling error (Bartlett's
 # (1 + 2 Σ_{k<L} ρ_k²)/n, which counts the overlap of neighbouring rows), and beyond
@@ -241,6 +245,37 @@ def _plausibility(params, robot) -> tuple[list, list]:
                 f"{name} = {value[name]:.4g} kg·m² is {ratio:.3g}× M r², more than the robot's whole mass on one "
                 "wheel's rim: check the torque units and the model")
     return records, warnings
+
+
+def free_run_checks(runs) -> tuple[list, list]:
+    """Records and warnings of the free-run predictions (``freerun.free_run``'s rows): one record
+    per horizon and channel, and one warning naming, per channel, the horizon whose error is the
+    largest multiple of what the noise alone gives, where that is over ``FREE_RUN_LIMIT``."""
+    from omnijax.identify.freerun import FREE_RUN_LIMIT
+
+    records, worst = [], {}
+    for run in runs:
+        # one start alone does not fail it (freerun's module docstring)
+        passed = run["ratio"] <= FREE_RUN_LIMIT or run["ratio_without_worst"] <= FREE_RUN_LIMIT
+        records.append({"check": "free_run", "subject": f"{run['channel']} {run['horizon_s']:g} s ahead",
+                        "value": run["ratio"], "limit": FREE_RUN_LIMIT, "passed": passed, "rms": run["rms"],
+                        "floor": run["floor"], "unit": run["unit"], "starts": run["starts"],
+                        "without_worst": run["ratio_without_worst"]})
+        if not passed and run["ratio"] > worst.get(run["channel"], {"ratio": -1.0})["ratio"]:
+            worst[run["channel"]] = run
+    if not worst:
+        return records, []
+    if any(math.isinf(run["ratio"]) for run in worst.values()):
+        return records, ["the fitted model, run open-loop from measured states under the logged torques, diverges "
+                         "(its rollout overflows): the estimates do not describe a robot that moves as this one does"]
+    misses = "; ".join(
+        f"{run['channel'].replace('_', ' ')} {run['horizon_s']:g} s ahead by {run['rms']:.3g} {run['unit']} rms, "
+        f"{run['ratio']:.2f}× what the noise alone would give ({run['floor']:.3g})" for run in worst.values())
+    starts = next(iter(worst.values()))["starts"]
+    return records, [
+        f"the fitted model, run open-loop from measured states under the logged torques ({starts} starts), misses "
+        f"the log: {misses} (the limit is {FREE_RUN_LIMIT:g}×): it does not predict the robot's motion (a missing "
+        "term, wrong geometry, slip, or torques that are not the wheels')"]
 
 
 def checks(problem, outputs, names, kinds, owners, identified, params, robot) -> tuple[tuple[dict, ...], list[str]]:

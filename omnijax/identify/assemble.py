@@ -18,6 +18,7 @@ from omnijax.identify.parameters import LOG, TABLE
 from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
 from omnijax.identify import adequacy
+from omnijax.identify.freerun import free_run
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 
@@ -237,7 +238,17 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
             # (fit_many hands in outputs padded to its batch: the rows past this log's are not valid)
             times = np.asarray(problem.streams[name]["time"], float)
             series[f"residual_time/{channel.name}"] = times[valid[:len(times)]]
-    series.update(series_stage(robot, float(extras.get("time_offset", 0.0)), *series_inputs(log, spec, robot.n_wheels)))
+    measured = series_inputs(log, spec, robot.n_wheels)
+    offset = float(extras.get("time_offset", 0.0))
+    series.update(series_stage(robot, offset, *measured))
+    adequacy_records = list(adequacy_records)
+    noise = {s.name: s.noise_estimate for s in stats}
+    if spec.method.free_run and measured[1] is not None and "pose_position" in noise and "pose_heading" in noise:
+        runs = free_run(robot, offset, measured[0], measured[1], (noise["pose_position"], noise["pose_heading"]),
+                        spec.noise.torque)
+        records, run_warnings = adequacy.free_run_checks(runs)
+        adequacy_records += records
+        warnings.extend(run_warnings)
 
     # --- validation
     validation = None
@@ -271,7 +282,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
         converged=status in CONVERGED_STATUS, iterations=int(sum(int(i) for i in outputs["joint_iterations"])),
         cost=float(outputs["cost"]),
         message=message, method=method, validation=validation, timings=timings, series=series,
-        adequacy=adequacy_records)
+        adequacy=tuple(adequacy_records))
 
 
 # Before any fit a robot's mass is known to a factor 2 (anyone who lifted it), its yaw inertia

@@ -375,11 +375,17 @@ def _compile_ahead(program: Stages, problem: FitProblem, free, also_ahead=None) 
             compile_weights()
             if config.validation_fraction > 0:
                 program.prediction_program.ahead(problem, solution.aux, span)[1]()
-        compile_also = also_ahead() if also_ahead is not None else None
+
+    def the_extras() -> None:
+        compile_also = also_ahead()
         if compile_also is not None:
             compile_also()
 
     programs.in_background(the_rest)
+    if also_ahead is not None:
+        # The report's programs (plot series, free run) in a thread of their own: they wait for
+        # nothing of the fit's, and compiling beside the stages ends sooner than after them.
+        programs.in_background(the_extras)
     compile_stage()
 
 
@@ -503,14 +509,28 @@ _SERIES = _SeriesPrograms()
 
 
 def _series_ahead(prepared, log, spec):
-    """The plot series' program for this fit, traced on the fitted robot's shapes; its compile thunk."""
+    """The plot series' and the free run's programs for this fit, traced on the fitted robot's
+    shapes; one compile thunk for both, or None."""
     from omnijax.identify.assemble import series_inputs
     from omnijax.identify.parameters import robot_of
 
     problem = prepared.problem
     robot = jax.eval_shape(lambda x: robot_of(problem.robot, problem.config.layout, x)[0],
                            jax.ShapeDtypeStruct(np.shape(problem.x0), np.float64))
-    return series_ahead(robot, *series_inputs(log, spec, problem.robot.n_wheels))
+    measured = series_inputs(log, spec, problem.robot.n_wheels)
+    thunks = [series_ahead(robot, *measured)]
+    if spec.method.free_run and measured[1] is not None:
+        from omnijax.identify.freerun import free_run_ahead
+
+        offset = float(robot_of(problem.robot, problem.config.layout, problem.x0)[1].get("time_offset", 0.0))
+        thunks.append(free_run_ahead(robot, offset, *measured, spec.noise.torque))
+    thunks = [thunk for thunk in thunks if thunk is not None]
+
+    def compile_all():
+        for thunk in thunks:
+            thunk()
+
+    return compile_all if thunks else None
 
 
 def fit(log, spec, *, progress=None, streams=None):

@@ -3,7 +3,7 @@
 Built from the report body (``report.build_report``, the same dict as ``report.json``), so the
 page and the JSON never disagree. Sections, in the order a person needs them: the verdict and
 the warnings, the estimates (with errors, and the truth where known), the model-adequacy
-checks, the residuals per stream, the validation, the correlations of the free parameters,
+checks, the residuals per stream, the validation, the free run, the correlations of the free parameters,
 the plots (PNG, base64-embedded: the file can be mailed or attached to a ticket on its own),
 and the log and spec it came from.
 """
@@ -18,8 +18,8 @@ from typing import Mapping
 
 __all__ = ["render", "write_html", "SECTIONS"]
 
-SECTIONS = ("verdict", "warnings", "estimates", "adequacy", "residuals", "validation", "correlation", "plots",
-            "source")
+SECTIONS = ("verdict", "warnings", "estimates", "adequacy", "residuals", "validation", "free_run", "correlation",
+            "plots", "source")
 
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 70em; color: #222; }
@@ -118,6 +118,17 @@ def render(report: Mapping, plots: Mapping[str, Path] | None = None) -> str:
     else:
         content = "<p>no validation (validation_fraction = 0)</p>"
     parts.append(_section("validation", "Validation", content))
+
+    runs = [a for a in checks if a.get("check") == "free_run"]
+    rows = [[_e(a.get("subject")), _e(a.get("unit", "")), _num(a.get("rms"), 3), _num(a.get("floor"), 3),
+             _num(a.get("value"), 3), '<span class="ok">pass</span>' if a.get("passed") else '<span class="bad">FAIL</span>']
+            for a in runs]
+    content = ((f"<p>the fitted model run open-loop from measured states under the logged torques, from "
+                f"{_num(runs[0].get('starts'))} starts; the noise alone is what the start state's, the torques' and "
+                "the measurement's noise would give</p>"
+                + _table(["prediction", "unit", "error rms", "noise alone", "ratio", "verdict"], rows, numeric={2, 3, 4}))
+               if rows else "<p>no free run (the log has too few stretches without a gap, or no pose)</p>")
+    parts.append(_section("free_run", "Free run", content))
 
     names = report.get("free_names") or []
     matrix = report.get("correlation") or []

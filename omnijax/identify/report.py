@@ -289,7 +289,7 @@ def format_warnings(result) -> list[str]:
 
 
 def format_summary(result, truth: Mapping[str, float] | None = None) -> str:
-    """The full text report: convergence line, the estimates table, residuals, validation."""
+    """The full text report: convergence line, the estimates table, residuals, validation, free run."""
     ident = result.identifiability
     head = (
         f"{'converged' if result.converged else 'NOT CONVERGED'} after {result.iterations} iterations "
@@ -315,6 +315,14 @@ def format_summary(result, truth: Mapping[str, float] | None = None) -> str:
                          "" if floor is None else f"{floor:.3g}", ratio])
         if len(rows) > 1:
             parts.append(_table(rows, {2, 3, 4}))
+    runs = [a for a in result.adequacy if a.get("check") == "free_run"]
+    if runs:
+        parts += ["", f"free run: the model open-loop from measured states under the logged torques "
+                      f"({runs[0]['starts']} starts)"]
+        rows = [["prediction", "unit", "error rms", "noise alone", "ratio"]]
+        rows += [[a["subject"], a["unit"], f"{a['rms']:.3g}", f"{a['floor']:.3g}",
+                  f"{a['value']:.2f}" + ("" if a["passed"] else " !")] for a in runs]
+        parts.append(_table(rows, {2, 3, 4}))
     return "\n".join(parts)
 
 

@@ -131,6 +131,7 @@ class MethodSpec:
     bootstrap_samples: int = 200
     validation_fraction: float = 0.3
     consistency: bool = True
+    free_run: bool = True
     offset_search: float = 0.25
     identifiable_threshold: float = 0.5
     seed: int = 0
@@ -337,10 +338,11 @@ def _method(where, table: dict) -> MethodSpec:
         kw["tolerance"] = float(_number(where, t, "tolerance", table["tolerance"], positive=True, high=1e-2))
     if "validation_fraction" in table:
         kw["validation_fraction"] = float(_number(where, t, "validation_fraction", table["validation_fraction"], low=0.0, high=0.7))
-    if "consistency" in table:
-        if not isinstance(table["consistency"], bool):
-            raise where.error(t, "consistency", "true or false", table["consistency"])
-        kw["consistency"] = table["consistency"]
+    for key in ("consistency", "free_run"):
+        if key in table:
+            if not isinstance(table[key], bool):
+                raise where.error(t, key, "true or false", table[key])
+            kw[key] = table[key]
     for key, low in (("max_iterations", 1), ("bootstrap_samples", 10), ("seed", 0)):
         if key in table:
             kw[key] = _number(where, t, key, table[key], integer=True, low=low)
