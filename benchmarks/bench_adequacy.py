@@ -19,7 +19,7 @@ matching spec of ``fitting/``, then ``FitResult.adequacy`` is read (``omnijax.id
 Prints a JSON document (per case: logs, logs with a failed check, per check) and writes it to
 benchmarks/results/bench_adequacy.json.
 
-    python benchmarks/bench_adequacy.py [--clean 34] [--mismatch 20] [--duration 30]
+    python benchmarks/bench_adequacy.py [--clean 34] [--mismatch 20] [--duration 30] [--consistency-blocks 4]
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def run_case(name, sim, spec_name, overrides, transform, n_logs, first_seed) -> 
         for check in failed:
             per_check[check] = per_check.get(check, 0) + 1
         for a in result.adequacy:
-            if a["check"] in ("whiteness", "split_halves", "fixed_pull", "free_run"):
+            if a["check"] in ("whiteness", "split_halves", "split_blocks", "fixed_pull", "free_run"):
                 key = f"{a['check']}:{a['subject']}"
                 values.setdefault(key, []).append(abs(float(a["value"])))
         flagged += bool(failed)
@@ -117,6 +117,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mismatch", type=int, default=20, help="logs per mismatch case")
     parser.add_argument("--duration", type=float, default=30.0, help="s per simulated log")
     parser.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
+    parser.add_argument("--consistency-blocks", type=int, default=None,
+                        help="the fit specs' [method] consistency_blocks (default: theirs, 2: the halves)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_adequacy.json"))
     args = parser.parse_args(argv)
     chosen = cases(args.duration)
@@ -127,12 +129,16 @@ def main(argv=None) -> int:
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "python": platform.python_version(), "cpu_count": os.cpu_count(), "jax": jax.__version__},
         "settings": {"clean_logs_per_robot": args.clean, "mismatch_logs": args.mismatch, "duration_s": args.duration,
+                     "consistency_blocks": args.consistency_blocks,
                      "targets": {"false_alarms_at_most": TARGET_FALSE_ALARMS, "detection_at_least": TARGET_DETECTION}},
         "cases": {},
     }
     started = time.perf_counter()
     for index, (name, (sim, spec_name, overrides, transform, mismatch)) in enumerate(chosen.items()):
         n = args.mismatch if mismatch else args.clean
+        if args.consistency_blocks is not None:
+            overrides = copy.deepcopy(overrides)
+            overrides.setdefault("method", {})["consistency_blocks"] = args.consistency_blocks
         out = run_case(name, copy.deepcopy(sim), spec_name, overrides, transform, n, 5000 + 1000 * index)
         out["mismatch"] = mismatch
         out["meets_target"] = (out["rate"] >= TARGET_DETECTION) if mismatch else (out["rate"] <= TARGET_FALSE_ALARMS)

@@ -10,6 +10,7 @@ shapes, so the compiled stages are shared with that module.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,7 @@ import pytest
 
 from omnijax import omni, simulate, synthetic, wheel_speeds_world
 from omnijax.errors import FitError, InputError
-from omnijax.identify import fit, fitting, load_spec, objective, register, unregister
+from omnijax.identify import adequacy, fit, fitting, load_spec, objective, register, unregister
 from omnijax.identify.kinematic import KINEMATIC
 from omnijax.identify.problem import build_problem
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, levenberg_marquardt
@@ -428,6 +429,28 @@ def test_a_mass_that_changes_halfway_fails_the_split_halves(spinning_wheels):
     # (a 25 s log has too few 5 s stretches: it is checked up to 2 s)
     assert "pose_position 2 s ahead" in _failed(result, "free_run")
     assert sum("run open-loop" in w for w in result.identifiability.warnings) == 1
+
+
+def test_four_blocks_name_a_mass_that_changes_at_a_quarter(spinning_wheels):
+    """A payload added after the first quarter: Cochran's Q over 4 blocks, on 3 degrees of freedom."""
+    log, _ = spinning_wheels
+    j = log.joints
+    quarter = j.time[0] + 0.25 * (j.time[-1] - j.time[0])
+    effort = np.where((j.time > quarter)[:, None], 1.3 * j.effort, j.effort)
+    result = fit(dataclasses.replace(log, joints=dataclasses.replace(j, effort=effort)),
+                 load_spec({"robot": ROBOT_GUESS, "method": {"consistency_blocks": 4, "free_run": False}}))
+    records = {a["subject"]: a for a in result.adequacy if a["check"] == "split_blocks"}
+    assert records["mass"]["blocks"] == 4 and not records["mass"]["passed"]
+    assert records["mass"]["limit"] == pytest.approx(adequacy.chi2_limit(3, math.erfc(adequacy.SPLIT_Z / math.sqrt(2))))
+    assert any(w.startswith("mass differs between the log's 4 blocks") for w in result.identifiability.warnings)
+    assert not any(a["check"] in ("split_halves", "free_run") for a in result.adequacy)
+
+
+def test_chi_square_tails_match_closed_forms():
+    assert adequacy.chi2_sf(16.0, 1) == pytest.approx(math.erfc(4.0 / math.sqrt(2.0)), rel=1e-12)  # |z| > 4
+    assert adequacy.chi2_sf(5.0, 2) == pytest.approx(math.exp(-2.5), rel=1e-12)
+    assert adequacy.chi2_sf(7.815, 3) == pytest.approx(0.05, abs=1e-4)  # the table's 95 % point
+    assert adequacy.chi2_limit(1, math.erfc(4.0 / math.sqrt(2.0))) == pytest.approx(16.0, rel=1e-9)
 
 
 def test_a_prior_that_carries_the_estimate_is_named(spinning_wheels):

@@ -93,6 +93,8 @@ def test_minimal_spec_defaults(tmp_path):
         ("[torque]\nsource = 'pwm'\n", "[torque] source: expected one of 'effort', 'torque', 'current', 'voltage', 'duty'"),
         ("[method]\nconsistency = 'yes'\n", "[method] consistency: expected true or false"),
         ("[method]\nfree_run = 1\n", "[method] free_run: expected true or false"),
+        ("[method]\nconsistency_blocks = 1\n", "[method] consistency_blocks: expected an integer from 2 to 12"),
+        ("[method]\nconsistency_blocks = 3.0\n", "[method] consistency_blocks: expected an integer from 2 to 12"),
     ],
 )
 def test_bad_values_name_the_key(tmp_path, extra, fragment):

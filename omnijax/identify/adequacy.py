@@ -13,9 +13,11 @@ the number that triggered it:
   longer times than a window, so it shows there.
 - **stated noise**: where the spec gave a channel's noise, the residual rms against it (the
   whitened cost per degree of freedom, per channel). Estimated noise matches by construction.
-- **split halves**: the joint fit of each half of the log on its own; a parameter whose two
-  estimates differ by more than :data:`SPLIT_Z` combined standard errors is not constant
-  over the log, or the model misses something that differs between the halves.
+- **split halves** (or **blocks**): the joint fit of each half of the log on its own (of each
+  of ``[method] consistency_blocks`` equal stretches); a parameter whose two estimates differ
+  by more than :data:`SPLIT_Z` combined standard errors (whose k estimates have a Cochran's Q
+  beyond the χ²(k − 1) quantile of the same tail) is not constant over the log, or the model
+  misses something that differs along it.
 - **fixed values**: the score test of every parameter the spec holds fixed — the gradient
   the data put on it at the optimum (projected off what the free parameters absorb) against
   its standard deviation. A fixed value the model needs changed (wheel spin inertia left at 0
@@ -132,29 +134,78 @@ def _stated_noise(problem, outputs) -> tuple[list, list]:
     return records, warnings
 
 
+def chi2_sf(x: float, dof: int) -> float:
+    """P(χ² > x) for an integer ``dof`` ≥ 1 (the recurrence over dof − 2 from 1 or 2)."""
+    if x <= 0:
+        return 1.0
+    half = 0.5 * x
+    if dof % 2:
+        value, k = math.erfc(math.sqrt(half)), 1
+    else:
+        value, k = math.exp(-half), 2
+    while k < dof:  # Q(k + 2) = Q(k) + (x/2)^(k/2) e^(−x/2) / Γ(k/2 + 1)
+        value += math.exp(0.5 * k * math.log(half) - half - math.lgamma(0.5 * k + 1.0))
+        k += 2
+    return value
+
+
+def chi2_limit(dof: int, tail: float) -> float:
+    """The x with P(χ² > x) = ``tail`` for ``dof`` degrees of freedom (bisection)."""
+    low, high = 0.0, 1.0
+    while chi2_sf(high, dof) > tail:
+        high *= 2.0
+    for _ in range(200):
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if chi2_sf(middle, dof) > tail else (low, middle)
+    return 0.5 * (low + high)
+
+
 def _split_halves(problem, outputs, names, kinds, identified_full) -> tuple[list, list]:
+    """Blocks of the log fitted on their own: for two (the halves), each parameter's distance
+    in combined standard errors against :data:`SPLIT_Z`; for k > 2, Cochran's
+    Q = Σ_b (x_b − x̄)² / v_b (x̄ the inverse-variance mean) against the χ²(k − 1) quantile of the
+    same tail as SPLIT_Z (for k = 2, Q is the distance squared)."""
     held = outputs.get("consistency")
     if not held:
         return [], []
     records, warnings = [], []
-    halves = held["halves"]
-    split = float(np.asarray(held["span"])[1])
-    xa, xb = (np.asarray(h["x"], float) for h in halves)
-    va, vb = (np.diag(np.asarray(h["covariance"], float)) for h in halves)
-    ok = identified_full & np.asarray(halves[0]["identified"], bool) & np.asarray(halves[1]["identified"], bool)
+    blocks = held["blocks"]
+    k = len(blocks)
+    xs = np.stack([np.asarray(b["x"], float) for b in blocks])
+    vs = np.stack([np.diag(np.asarray(b["covariance"], float)) for b in blocks])
+    ok = identified_full.copy()
+    for b in blocks:
+        ok &= np.asarray(b["identified"], bool)
+    tail = math.erfc(SPLIT_Z / math.sqrt(2.0))
+    limit_q = chi2_limit(k - 1, tail)
     for i in np.flatnonzero(ok):
-        spread = math.sqrt(max(va[i] + vb[i], 0.0))
-        if not spread > 0:
+        v = vs[:, i]
+        if not np.all(v > 0):
             continue
-        z = abs(xa[i] - xb[i]) / spread  # internal units: for a log-parametrised value, of its logarithm
-        passed = z <= SPLIT_Z
-        records.append({"check": "split_halves", "subject": names[i], "value": z, "limit": SPLIT_Z, "passed": passed})
+        mean = np.sum(xs[:, i] / v) / np.sum(1.0 / v)
+        q = float(np.sum((xs[:, i] - mean) ** 2 / v))  # internal units: of the logarithm for a log-parametrised value
+        values = [math.exp(x) if kinds[i] == LOG else x for x in xs[:, i]]
+        if k == 2:
+            z = math.sqrt(q)
+            passed = z <= SPLIT_Z
+            records.append({"check": "split_halves", "subject": names[i], "value": z, "limit": SPLIT_Z,
+                            "passed": passed})
+            if not passed:
+                first, _, last = (float(v) for v in np.asarray(held["span"]))
+                split = 0.5 * (first + last)
+                warnings.append(
+                    f"{names[i]} is {values[0]:.6g} on the log's first half and {values[1]:.6g} on the second (split at "
+                    f"{split:.1f} s; {z:.1f} combined standard errors apart, the limit is {SPLIT_Z:g}): it is not constant "
+                    "over the log, or the model misses something that differs between the halves")
+            continue
+        passed = q <= limit_q
+        records.append({"check": "split_blocks", "subject": names[i], "value": q, "limit": limit_q, "passed": passed,
+                        "blocks": k})
         if not passed:
-            a, b = (math.exp(v) if kinds[i] == LOG else v for v in (xa[i], xb[i]))
             warnings.append(
-                f"{names[i]} is {a:.6g} on the log's first half and {b:.6g} on the second (split at {split:.1f} s; "
-                f"{z:.1f} combined standard errors apart, the limit is {SPLIT_Z:g}): it is not constant over the log, "
-                "or the model misses something that differs between the halves")
+                f"{names[i]} differs between the log's {k} blocks ({', '.join(f'{v:.6g}' for v in values)}; "
+                f"Cochran's Q = {q:.1f} on {k - 1} degrees of freedom, the limit is {limit_q:.1f}): it is not constant "
+                "over the log, or the model misses something that differs along it")
     return records, warnings
 
 

@@ -168,9 +168,10 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
                 prior_information=prior_information, **ident)
 
 
-def validation_weights_impl(problem: FitProblem, fraction, late=False) -> tuple:
-    """(span (3,) [first, split, last] s, {stream: its weights for fitting the part before the split,
-    or with ``late`` the part from the split on}); streams that do not validate (priors) keep theirs."""
+def validation_weights_impl(problem: FitProblem, start, end) -> tuple:
+    """(span (3,) [first, split, last] s, {stream: its weights for fitting the stretch from
+    ``start`` to ``end`` (fractions of the log's span; ``end`` ≥ 1 includes the last sample)});
+    ``split`` is the stretch's end. Streams that do not validate (priors) keep their weights."""
     lo, hi = jnp.inf, -jnp.inf
     for name in problem.config.streams:
         if REGISTRY[name].validates:
@@ -178,11 +179,11 @@ def validation_weights_impl(problem: FitProblem, fraction, late=False) -> tuple:
             on = data["valid"] > 0
             lo = jnp.minimum(lo, jnp.min(jnp.where(on, data["time"], jnp.inf)))
             hi = jnp.maximum(hi, jnp.max(jnp.where(on, data["time"], -jnp.inf)))
-    split = lo + (1.0 - fraction) * (hi - lo)
+    first, split = lo + start * (hi - lo), lo + end * (hi - lo)
     weights = {}
     for name in problem.config.streams:
         data = problem.streams[name]
-        part = jnp.where(late, data["time"] >= split, data["time"] < split)
+        part = (data["time"] >= first) & ((data["time"] < split) | (end >= 1.0))
         weights[name] = data["valid"] * (part if REGISTRY[name].validates else 1.0)
     return jnp.stack([lo, split, hi]), weights
 
@@ -319,7 +320,7 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
     if config.validation_fraction > 0:
         if progress is not None:
             progress("validation", 0, None, None)
-        span, weights = program.validation_weights(problem, np.float64(config.validation_fraction), np.bool_(False))
+        span, weights = program.validation_weights(problem, np.float64(0.0), np.float64(1.0 - config.validation_fraction))
         early = problem.replace(streams={name: dict(data, weight=weights[name])
                                          for name, data in problem.streams.items()})
         held, noise = run(None, early, x, use, joint_free)
@@ -328,24 +329,27 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
                                      iterations=held.iterations, status=held.status)
     outputs["consistency"] = None
     if config.consistency:
-        # The split-sample check: the joint fit of each half on its own, from the full fit's
-        # optimum, with its own noise and covariance (the same compiled programs: only weights
-        # change). Parameters that differ by more than their combined errors are not constant
-        # over the log, or the model misses something (``adequacy``).
+        # The split-sample check: the joint fit of each block (the halves by default) on its own,
+        # from the full fit's optimum, with its own noise and covariance (the same compiled
+        # programs: only weights change). Parameters whose blocks disagree beyond their errors
+        # are not constant over the log, or the model misses something (``adequacy``).
+        k = config.consistency_blocks
         if progress is not None:
-            progress("consistency", 0, None, None)
-        halves = []
-        for late in (False, True):
-            span, weights = program.validation_weights(problem, np.float64(0.5), np.bool_(late))
+            progress("consistency", 0, k, None)
+        blocks = []
+        for b in range(k):
+            span, weights = program.validation_weights(problem, np.float64(b / k), np.float64((b + 1) / k))
             part = problem.replace(streams={name: dict(data, weight=weights[name])
                                             for name, data in problem.streams.items()})
             solution, noise = run(None, part, x, use, joint_free)
             part = part.replace(noise=noise)
             last, _ = run(None, part, solution.x, use, joint_free, max_iterations=np.int32(0), blocks=True)
             finish = program.finish_program(part, solution.x, put(joint_free), scale_mask(problem), last.aux)
-            halves.append(dict(x=solution.x, covariance=finish["covariance"], identified=finish["identified"],
+            blocks.append(dict(x=solution.x, covariance=finish["covariance"], identified=finish["identified"],
                                status=solution.status))
-        outputs["consistency"] = dict(span=span, halves=halves)
+            if progress is not None:
+                progress("consistency", b + 1, k, None)
+        outputs["consistency"] = dict(span=span, blocks=blocks)
     return outputs
 
 
@@ -370,8 +374,7 @@ def _compile_ahead(program: Stages, problem: FitProblem, free, also_ahead=None) 
         _, compile_finish = program.finish_program.ahead(problem, x, free, scale_mask(problem), solution.aux)
         compile_finish()
         if config.validation_fraction > 0 or config.consistency:
-            (span, _), compile_weights = program.validation_weights.ahead(
-                problem, np.float64(config.validation_fraction or 0.5), np.bool_(False))
+            (span, _), compile_weights = program.validation_weights.ahead(problem, np.float64(0.0), np.float64(0.5))
             compile_weights()
             if config.validation_fraction > 0:
                 program.prediction_program.ahead(problem, solution.aux, span)[1]()

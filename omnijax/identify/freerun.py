@@ -211,8 +211,9 @@ def _inputs(offset, joints, pose, pose_noise, torque_noise, horizons):
     window = padded[:, None] + np.arange(span + 2)[None, :]
     pose0 = _pose_at(pose_time, poses, t[padded] - offset)
     pose_var = np.maximum(np.array([pose_noise[0], pose_noise[0], pose_noise[1]]), RESOLUTION) ** 2
-    args = (pose0, speed[padded], torque[window], np.float64(dt), pose_var, np.maximum(speed_sigma, RESOLUTION) ** 2,
-            torque_sigma**2)
+    # (clipped far above any sensor's noise: an absurd log's squares stay finite)
+    speed_var, torque_var = (np.clip(v, RESOLUTION, 1e100) ** 2 for v in (speed_sigma, torque_sigma))
+    args = (pose0, speed[padded], torque[window], np.float64(dt), pose_var, speed_var, torque_var)
     return _program(steps), args, starts, horizons, steps, (t, speed, pose_time, poses)
 
 

@@ -40,7 +40,8 @@ class FitConfig:
         bootstrap_samples, seed: of the bootstrap.
         max_iterations, tolerance: the solver's stopping rules.
         validation_fraction: the held-out tail of the log (0: no validation).
-        consistency: also fit each half of the log on its own (the split-sample check).
+        consistency: also fit each of ``consistency_blocks`` equal stretches of the log on its
+            own (the split-sample check; 2: the halves).
     """
 
     layout: Layout
@@ -54,6 +55,7 @@ class FitConfig:
     tolerance: float
     validation_fraction: float
     consistency: bool = True
+    consistency_blocks: int = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,7 +241,8 @@ def _config(spec, layout: Layout, streams: tuple[str, ...]) -> FitConfig:
     return FitConfig(layout=layout, streams=streams, dynamic=m.dynamic, hac_lag=m.hac_lag, covariance=m.covariance,
                      bootstrap_samples=int(m.bootstrap_samples), seed=int(m.seed),
                      max_iterations=int(m.max_iterations), tolerance=float(m.tolerance),
-                     validation_fraction=float(m.validation_fraction), consistency=bool(m.consistency))
+                     validation_fraction=float(m.validation_fraction), consistency=bool(m.consistency),
+                     consistency_blocks=int(m.consistency_blocks))
 
 
 @dataclasses.dataclass

@@ -114,6 +114,9 @@ _ACTUATOR_KEYS = ("torque_constant", "gear_ratio", "efficiency", "resistance", "
                   "offset", "direction")
 
 
+MAX_BLOCKS = 12  # consistency blocks: each is one more joint solve
+
+
 @dataclasses.dataclass(frozen=True)
 class MethodSpec:
     """Options of the estimator (see ``fitting/README.md`` for each one's effect)."""
@@ -131,6 +134,7 @@ class MethodSpec:
     bootstrap_samples: int = 200
     validation_fraction: float = 0.3
     consistency: bool = True
+    consistency_blocks: int = 2
     free_run: bool = True
     offset_search: float = 0.25
     identifiable_threshold: float = 0.5
@@ -338,6 +342,11 @@ def _method(where, table: dict) -> MethodSpec:
         kw["tolerance"] = float(_number(where, t, "tolerance", table["tolerance"], positive=True, high=1e-2))
     if "validation_fraction" in table:
         kw["validation_fraction"] = float(_number(where, t, "validation_fraction", table["validation_fraction"], low=0.0, high=0.7))
+    if "consistency_blocks" in table:
+        value = table["consistency_blocks"]
+        if isinstance(value, bool) or not isinstance(value, int) or not 2 <= value <= MAX_BLOCKS:
+            raise where.error(t, "consistency_blocks", f"an integer from 2 to {MAX_BLOCKS}", value)
+        kw["consistency_blocks"] = value
     for key in ("consistency", "free_run"):
         if key in table:
             if not isinstance(table[key], bool):
