@@ -346,6 +346,8 @@ def _unit_costs(fitting, problem, out) -> dict:
 def machine() -> dict:
     import jax
 
+    from omnijax.cpu import cpu_info
+
     cpu = ""
     try:
         cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
@@ -353,7 +355,8 @@ def machine() -> dict:
         pass
     return {"cpu": cpu, "platform": platform.platform(), "cpu_count": os.cpu_count(),
             "load_average_1_5_15": list(os.getloadavg()), "python": platform.python_version(),
-            "jax": jax.__version__, "jax_devices": [str(d) for d in jax.devices()]}
+            "jax": jax.__version__, "jax_devices": [str(d) for d in jax.devices()],
+            "cpu_detected": cpu_info().as_dict()}
 
 
 def main(argv=None) -> int:

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from omnijax.commands import positive_int
+from omnijax.cpu import cpu_info
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "bench_fleet.json"
@@ -162,7 +163,8 @@ def main(argv=None) -> int:
         "benchmark": "bench_fleet",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
                     "cpu_count": os.cpu_count(), "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
-                    "cpu_devices": cpu_devices, "load_average_start": load_start, "load_average_end": load_average()},
+                    "cpu_devices": cpu_devices, "load_average_start": load_start, "load_average_end": load_average(),
+                    "cpu_detected": cpu_info().as_dict()},
         "logs": {"count": len(logs), "seconds": seconds, "rate_hz": 100.0, "drives": drives,
                  "spec": "fitting/omni3_short.toml"},
         "sequential": {"first_call_s": first, "total_s": sequential, "per_fit_median_s": float(np.median(times))},

@@ -272,10 +272,12 @@ def main() -> int:
             totals[outcome] = totals.get(outcome, 0) + n
     import jax
 
+    from omnijax.cpu import cpu_info
+
     result = {
         "benchmark": "bench_fuzz",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__},
+                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "cpu_detected": cpu_info().as_dict()},
         "files": len(corpus), "seed": args.seed, "timeout_s": args.timeout, "z_limit": Z_LIMIT,
         "totals": totals, "by_mutation_and_layout": counts,
         "bugs": sum(totals.get(k, 0) for k in ("traceback", "hang", "died", "silent_wrong")),

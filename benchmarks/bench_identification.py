@@ -55,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax import synthetic
+from omnijax.cpu import cpu_info
 from omnijax.dynamics import wheel_torques_body
 from omnijax.identify import fit, load_spec, objective
 from omnijax.identify.problem import build_problem
@@ -260,7 +261,7 @@ def main(argv=None) -> int:
         "benchmark": "bench_identification",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
                     "cpu_count": os.cpu_count(), "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
-                    "load_average_1min": os.getloadavg()[0]},
+                    "load_average_1min": os.getloadavg()[0], "cpu_detected": cpu_info().as_dict()},
         "settings": {"logs_per_set": n_logs, "duration_s": duration, "cramer_rao_logs": crb_logs,
                      "kinematic_window": args.kinematic_window,
                      "targets": {"coverage_95": TARGET_COVERAGE, "bias_over_se_below": TARGET_BIAS,

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from omnijax.cpu import cpu_info
 from omnijax.logs import JointStates, Log, PoseTrack, read_log, write_log
 
 JOINT_HZ, POSE_HZ, WHEELS = 1000, 200, 4
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpu_count": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()],
                     # other jobs share this machine: the 1-minute load average at the end of the run
-                    "load_average_1min": round(os.getloadavg()[0], 2)},
+                    "load_average_1min": round(os.getloadavg()[0], 2), "cpu_detected": cpu_info().as_dict()},
     }
     text = json.dumps(report, indent=2)
     print(text)

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import omnijax as oj
+from omnijax.cpu import cpu_info
 
 GRAVITY = 9.80665
 REUSE_ENVIRONMENT = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 40)}
@@ -172,7 +173,7 @@ def main(argv=None) -> dict:
         "allocator": args.allocator,
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()]},
+                    "devices": [str(d) for d in jax.devices()], "cpu_detected": cpu_info().as_dict()},
         "config": {"trajectories": args.trajectories, "samples": args.samples, "wheels": n,
                    "dtype": "float32", "repeats": args.repeats},
         "copy_bandwidth": bandwidth,

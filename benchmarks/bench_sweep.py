@@ -51,6 +51,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
 from omnijax import sharding  # noqa: E402
+from omnijax.cpu import cpu_info  # noqa: E402
 from omnijax.robot import STANDARD_GRAVITY, omni  # noqa: E402
 from omnijax.sweep import Trajectories, core, stack_robots, trajectory_features  # noqa: E402
 
@@ -82,6 +83,8 @@ def machine() -> dict:
         "jax": jax.__version__,
         "devices": [str(d) for d in jax.devices()],
         "load_average_start": os.getloadavg(),
+        "cpu_detected": cpu_info().as_dict(),
+        "xla_cpu_options": core.CPU_COMPILER_OPTIONS,  # what the kernel was compiled with here
     }
 
 

@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax import sharding
+from omnijax.cpu import xla_cpu_options
 from omnijax.dynamics import fast_tanh
 from omnijax.errors import InputError
 from omnijax.frames import world_to_body
@@ -359,12 +360,14 @@ def _chunk(robot: Robot, mask, features, max_speed, max_torque):
 # XLA:CPU's newer (MLIR) fusion emitters compile the variadic time reduction of pair_metrics to
 # scalar code; its classic emitters vectorise it: 2.6–3.4× the float32 throughput on this
 # project's CPU, the same results to rounding (benchmarks/bench_sweep.py, tests/test_sweep.py).
-# XLA:CPU also
-# prefers 256-bit vectors by default; where the CPU has 512-bit ones (AVX-512) the arithmetic-
-# bound kernel runs 1.2–1.3× faster with them (a preference: narrower CPUs keep their width).
+# XLA:CPU also prefers 256-bit vectors by default; where the CPU has 512-bit ones (AVX-512) the
+# arithmetic-bound kernel runs 1.2–1.3× faster with them. Whether it has them is detected when
+# this module is imported (omnijax.cpu: /proc/cpuinfo, sysctl), never assumed: the 512-bit
+# preference is asked for only where avx512f is found, and any other CPU (AVX2, NEON, or one
+# whose flags cannot be read) keeps XLA's default width.
 # The options are passed to these jitted functions only, and only when the sweep runs on CPU
 # devices; nothing global changes.
-CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
+CPU_COMPILER_OPTIONS = xla_cpu_options()
 
 
 def _summary_only(*args):
