@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_identification as identification  # noqa: E402  (the sets and specs of the calibration benchmark)
 
 from omnijax import synthetic  # noqa: E402
+from omnijax.cpu import cpu_info  # noqa: E402
 from omnijax.errors import FitError, InputError  # noqa: E402
 from omnijax.identify import fit  # noqa: E402
 
@@ -127,7 +128,8 @@ def main(argv=None) -> int:
     results = {
         "benchmark": "bench_adequacy",
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "python": platform.python_version(), "cpu_count": os.cpu_count(), "jax": jax.__version__},
+                    "python": platform.python_version(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+                    "cpu_detected": cpu_info().as_dict()},
         "settings": {"clean_logs_per_robot": args.clean, "mismatch_logs": args.mismatch, "duration_s": args.duration,
                      "consistency_blocks": args.consistency_blocks,
                      "targets": {"false_alarms_at_most": TARGET_FALSE_ALARMS, "detection_at_least": TARGET_DETECTION}},
