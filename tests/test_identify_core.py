@@ -220,7 +220,9 @@ def test_a_new_stream_is_one_registry_entry():
         channels=(Channel("copy_position", "m", (0, 1)), Channel("copy_heading", "rad", (2,))),
         initial_noise=lambda context, data: {"position": np.float64(4e-3), "heading": np.float64(4e-3),
                                              "estimate": np.array([True, True])})
-    spec = load_spec({"robot": ROBOT_GUESS})
+    # (the registry is the point here: no validation, consistency or free run to compile twice)
+    spec = load_spec({"robot": ROBOT_GUESS, "method": {"validation_fraction": 0.0, "consistency": False,
+                                                       "free_run": False}})
     alone = fit(log, spec)
     register(copy)
     try:
