@@ -246,6 +246,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sets", default=None, help="comma-separated set names (default: all)")
     parser.add_argument("--crb-logs", type=int, default=20, help="logs per set whose Cramér–Rao bound is computed")
     parser.add_argument("--alternatives", action="store_true", help="also friction_speed = 'measured'")
+    parser.add_argument("--first-seed", type=int, default=1000,
+                        help="the first set's first log seed (each later set starts 1000 further on)")
     parser.add_argument("--kinematic-window", type=float, default=None,
                         help="s, the fit spec's [method] kinematic_window (default: the spec's; long logs)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_identification.json"))
@@ -263,6 +265,7 @@ def main(argv=None) -> int:
                     "cpu_count": os.cpu_count(), "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
                     "load_average_1min": os.getloadavg()[0], "cpu_detected": cpu_info().as_dict()},
         "settings": {"logs_per_set": n_logs, "duration_s": duration, "cramer_rao_logs": crb_logs,
+                     "first_seed": args.first_seed,
                      "kinematic_window": args.kinematic_window,
                      "targets": {"coverage_95": TARGET_COVERAGE, "bias_over_se_below": TARGET_BIAS,
                                  "se_over_crb_at_most": TARGET_EFFICIENCY}},
@@ -281,7 +284,8 @@ def main(argv=None) -> int:
                 merged.setdefault(table, {}).update(values)
             spec = fit_spec(spec_name, merged)
             t0 = time.perf_counter()
-            out = run_set(set_name, sim, spec, n_logs, 1000 + 1000 * index, crb_logs if label == "default" else 0)
+            out = run_set(set_name, sim, spec, n_logs, args.first_seed + 1000 * index,
+                          crb_logs if label == "default" else 0)
             key = f"{set_name}/{label}"
             results["sets"][key] = out
             print(f"{key}: {n_logs} logs in {time.perf_counter() - t0:.1f} s"
