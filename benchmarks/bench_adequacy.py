@@ -20,6 +20,7 @@ Prints a JSON document (per case: logs, logs with a failed check, per check) and
 benchmarks/results/bench_adequacy.json.
 
     python benchmarks/bench_adequacy.py [--clean 34] [--mismatch 20] [--duration 30] [--consistency-blocks 4]
+    python benchmarks/bench_adequacy.py --quick     # 6 clean logs per robot, 4 per mismatch (≤ 2 min)
 """
 
 from __future__ import annotations
@@ -114,14 +115,19 @@ def run_case(name, sim, spec_name, overrides, transform, n_logs, first_seed) -> 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clean", type=int, default=34, help="clean logs per sample robot (3 robots)")
-    parser.add_argument("--mismatch", type=int, default=20, help="logs per mismatch case")
+    parser.add_argument("--clean", type=int, default=None, help="clean logs per sample robot (3 robots; default 34)")
+    parser.add_argument("--mismatch", type=int, default=None, help="logs per mismatch case (default 20)")
+    parser.add_argument("--quick", action="store_true",
+                        help="6 clean logs per robot, 4 per mismatch (a smoke run, ≤ 2 min; to *_quick.json)")
     parser.add_argument("--duration", type=float, default=30.0, help="s per simulated log")
     parser.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
     parser.add_argument("--consistency-blocks", type=int, default=None,
                         help="the fit specs' [method] consistency_blocks (default: theirs, 2: the halves)")
-    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_adequacy.json"))
+    parser.add_argument("--out", default=None, help="the JSON results (default benchmarks/results/bench_adequacy.json)")
     args = parser.parse_args(argv)
+    args.clean = args.clean or (6 if args.quick else 34)
+    args.mismatch = args.mismatch or (4 if args.quick else 20)
+    args.out = args.out or str(ROOT / "benchmarks" / "results" / f"bench_adequacy{'_quick' if args.quick else ''}.json")
     chosen = cases(args.duration)
     if args.cases:
         chosen = {k: v for k, v in chosen.items() if k in args.cases.split(",")}

@@ -28,6 +28,7 @@ Prints one JSON document (counts per mutation and layout, every non-passing file
 it to benchmarks/results/bench_fuzz.json.
 
     python benchmarks/bench_fuzz.py [--files 240] [--seed 0] [--timeout 180]
+    python benchmarks/bench_fuzz.py --quick     # 24 files (≤ 2 min)
 """
 
 from __future__ import annotations
@@ -232,12 +233,15 @@ def judge(record: dict, clean: dict) -> tuple[str, str]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--files", type=int, default=240)
+    parser.add_argument("--files", type=int, default=None, help="damaged files (default 240)")
+    parser.add_argument("--quick", action="store_true", help="24 files (a smoke run, ≤ 2 min; to bench_fuzz_quick.json)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timeout", type=float, default=180.0, help="s per file before it counts as a hang")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_fuzz.json"))
+    parser.add_argument("--out", default=None, help="the JSON results (default benchmarks/results/bench_fuzz.json)")
     args = parser.parse_args()
+    args.files = args.files or (24 if args.quick else 240)
+    args.out = args.out or str(ROOT / "benchmarks" / "results" / f"bench_fuzz{'_quick' if args.quick else ''}.json")
     if args.worker:
         worker()
         return 0

@@ -18,7 +18,7 @@ Two settings change the figures on a CPU and are measured side by side:
     runs itself again in a child process with that environment (``--allocator reuse``) and
     reports both.
 
-Usage: python benchmarks/bench_models.py [--trajectories 4096] [--samples 1000] [--repeats 5]
+Usage: python benchmarks/bench_models.py [--trajectories 4096] [--samples 1000] [--repeats 5] [--quick]
 Writes benchmarks/results/bench_models.json and prints it.
 """
 
@@ -114,15 +114,22 @@ def numpy_model(robot):
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--trajectories", type=int, default=4096)
+    parser.add_argument("--trajectories", type=int, default=None, help="(default 4096)")
+    parser.add_argument("--quick", action="store_true",
+                        help="512 trajectories, 2 repeats, this process only (a smoke run; to bench_models_quick.json)")
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--wheels", type=int, default=4)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_models.json"),
-                        help="where to write the JSON ('-': print it only)")
+    parser.add_argument("--repeats", type=int, default=None, help="(default 5)")
+    parser.add_argument("--out", default=None,
+                        help="where to write the JSON ('-': print it only; default results/bench_models.json)")
     parser.add_argument("--allocator", choices=["both", "default", "reuse"], default="both",
                         help="both: this process, then a child with REUSE_ENVIRONMENT")
     args = parser.parse_args(argv)
+    args.trajectories = args.trajectories or (512 if args.quick else 4096)
+    args.repeats = args.repeats or (2 if args.quick else 5)
+    if args.quick:
+        args.allocator = "default"
+    args.out = args.out or str(Path(__file__).parent / "results" / f"bench_models{'_quick' if args.quick else ''}.json")
 
     robot = oj.omni(args.wheels, 0.05, 0.2, 12.0, rolling_friction=1e-3, wheel_inertia=2e-4,
                     dtype=jnp.float32)
