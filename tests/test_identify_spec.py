@@ -68,6 +68,28 @@ def test_minimal_spec_defaults(tmp_path):
     assert np.asarray(spec.robot.mass).dtype == np.float64
 
 
+def test_the_auto_odometry_window_follows_the_log_length(tmp_path):
+    """60 s windows up to 10 minutes, then shorter as 1/T, 20 s from 30 minutes on; a number or
+    "auto" in the spec."""
+    from types import SimpleNamespace
+
+    from omnijax.identify.kinematic import DEFAULT_WINDOW_S, LONG_LOG_S, LONG_WINDOW_S, kinematic_window
+
+    auto = load_spec(_write(tmp_path, MINIMAL))
+    assert auto.method.kinematic_window is None
+    assert load_spec(_write(tmp_path, MINIMAL + "[method]\nkinematic_window = 'auto'\n")).method == auto.method
+    fixed = load_spec(_write(tmp_path, MINIMAL + "[method]\nkinematic_window = 45\n"))
+
+    def log(seconds):
+        return SimpleNamespace(pose=SimpleNamespace(time=np.linspace(3.0, 3.0 + seconds, 50)), joints=None)
+
+    assert kinematic_window(auto, log(600.0)) == DEFAULT_WINDOW_S
+    assert kinematic_window(auto, log(1200.0)) == pytest.approx(30.0)
+    assert kinematic_window(auto, log(LONG_LOG_S)) == pytest.approx(LONG_WINDOW_S)
+    assert kinematic_window(auto, log(3 * LONG_LOG_S)) == LONG_WINDOW_S
+    assert kinematic_window(fixed, log(LONG_LOG_S * 3)) == 45.0
+
+
 @pytest.mark.parametrize(
     "extra, fragment",
     [
@@ -75,7 +97,8 @@ def test_minimal_spec_defaults(tmp_path):
         ("[method]\nmax_iterations = 'ten'\n", "[method] max_iterations: expected an integer >= 1, got 'ten'"),
         ("[method]\nmax_iteration = 10\n", "[method] max_iteration: unknown key"),
         ("[method]\ndynamic = 'magic'\n", "[method] dynamic: expected one of 'impulse', 'savgol'"),
-        ("[method]\nkinematic_window = 0.001\n", "[method] kinematic_window: expected 0 (the whole log) or a number >= 0.02"),
+        ("[method]\nkinematic_window = 0.001\n", "[method] kinematic_window: expected \"auto\", 0 (the whole log) or a number >= 0.02"),
+        ("[method]\nkinematic_window = 'long'\n", "[method] kinematic_window: expected \"auto\", 0 (the whole log) or a number >= 0.02"),
         ("[noise]\ntorque = 'guess'\n", "[noise] torque: expected one of 'estimate'"),
         ("[noise]\ntorque = -0.1\n", "[noise] torque: expected a number > 0"),
         ("[parameters.mass]\nfree = 'yes'\n", "[parameters.mass] free: expected true or false"),

@@ -19,6 +19,7 @@ from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
 from omnijax.identify import adequacy
 from omnijax.identify.freerun import free_run
+from omnijax.identify.kinematic import kinematic_window
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 
@@ -266,7 +267,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     status = int(outputs["status"])
     titles = ", ".join(REGISTRY[name].title for name in config.streams if channels_of(REGISTRY[name], config))
     method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
-              f"odometry segments ({spec.method.kinematic_window or 'whole'} s); streams: {titles}; "
+              f"odometry segments ({kinematic_window(spec, log) or 'whole'} s); streams: {titles}; "
               f"Levenberg–Marquardt, {'Huber' if spec.method.loss == 'huber' else 'least squares'}")
     message = STATUS[status] + "".join(f"; {note}" for note in prepared.notes)
     timings = dict(timings)

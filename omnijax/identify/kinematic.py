@@ -2,7 +2,8 @@
 
 The pose samples are cut into *segments*: stretches over which both streams are continuous
 (a gap in the joint states or in the pose ends one: over 3 median sample intervals), further
-cut into ``kinematic_window`` seconds (default 60; 0: no cut). The wheel angles are resampled onto the
+cut into ``kinematic_window`` seconds (default "auto": 60 on logs up to 10 minutes, shorter on
+longer ones, 20 from 30 minutes on — see :func:`kinematic_window`; 0: no cut). The wheel angles are resampled onto the
 pose clock with the clock offset δ (joint clock minus pose clock, as ``omnijax.signals.resample``
 defines it; cubic, differentiable in δ), their increments mapped to body-frame increments by
 the least-squares twist estimator K⁺(r) (``omnijax.kinematics.twist_estimator``) and
@@ -37,7 +38,7 @@ from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pa
 from omnijax.kinematics import integrate_twist, twist_estimator
 from omnijax.signals import interval_lookup, resample
 
-__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps", "stream_gaps"]
+__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps", "stream_gaps", "kinematic_window"]
 
 COVERAGE_MARGIN_S = 0.02  # s kept clear of the wheel stream's ends and gaps: room for the offset to move
 MIN_SEGMENT_SAMPLES = 3  # a segment with fewer valid samples carries no information beyond its start pose
@@ -45,6 +46,31 @@ DEFAULT_POSE_NOISE = 1e-3  # m and rad: the first weighting, before the noise is
 
 
 GAP_INTERVALS = 3.0  # a step over this many median sample intervals is a gap (one or two lost samples are not)
+
+# The "auto" window. Long windows use many samples per start pose (precise radii) but leave the
+# radii's errors too small on long logs. Measured on omni3 logs, each its own trajectory: on 32
+# of 10 min, 60 s windows cover the truth in 91-94 % per radius (rms error/SE 1.12-1.30) and 20 s
+# ones no better (91 %, 1.10-1.13) at errors 50 % larger; on 48 of 30 min, 60 s windows cover it
+# in 83-94 % and 20 s ones in 94-96 % (1.06-1.09), at errors about 25 % larger. Between the two
+# the window shrinks as 1/T, 60 s at 10 min to 20 s at 30 min.
+DEFAULT_WINDOW_S = 60.0
+LONG_WINDOW_S = 20.0
+LONG_LOG_S = 1800.0  # from here on: LONG_WINDOW_S
+_SHRINK_FROM_S = 600.0  # up to here: DEFAULT_WINDOW_S
+
+
+def kinematic_window(spec, log) -> float:
+    """s, the odometry window a fit of ``log`` uses: the spec's ``[method] kinematic_window``, or
+    for "auto" (the default) 60 s on logs whose pose spans up to 10 minutes, 60 s × 10 min / T
+    on a log of T beyond, 20 s from 30 minutes on."""
+    given = spec.method.kinematic_window
+    if given is not None:
+        return float(given)
+    time = log.pose.time if log.pose is not None and len(log.pose.time) else getattr(log.joints, "time", [0.0])
+    span = float(time[-1] - time[0]) if len(time) else 0.0
+    if span <= _SHRINK_FROM_S:
+        return DEFAULT_WINDOW_S
+    return max(LONG_WINDOW_S, DEFAULT_WINDOW_S * _SHRINK_FROM_S / span)
 
 
 def stream_gaps(time: np.ndarray) -> np.ndarray:
@@ -111,7 +137,7 @@ def _prepare(context: PrepareContext):
     if integrated:
         context.notes.append("wheel angles missing: integrated the wheel speeds instead")
     pose_gaps = stream_gaps(pose_time)
-    valid, key = _segments(pose_time, wheel_time, context.offset_guess, spec.method.kinematic_window, pose_gaps)
+    valid, key = _segments(pose_time, wheel_time, context.offset_guess, kinematic_window(spec, log), pose_gaps)
     if len(pose_gaps):
         steps = np.diff(pose_time)[pose_gaps]
         worst = int(pose_gaps[np.argmax(steps)])

@@ -122,7 +122,7 @@ class MethodSpec:
     """Options of the estimator (see ``fitting/README.md`` for each one's effect)."""
 
     dynamic: str = "impulse"
-    kinematic_window: float = 60.0
+    kinematic_window: float | None = None  # None: "auto", by the log's length (kinematic.kinematic_window)
     covariance_block: float = 2.0
     dynamic_window: float = 0.3
     loss: str = "squared"
@@ -328,10 +328,12 @@ def _method(where, table: dict) -> MethodSpec:
         kw["covariance"] = _choice(where, t, "covariance", table["covariance"], COVARIANCE_METHODS)
     if "friction_speed" in table:
         kw["friction_speed"] = _choice(where, t, "friction_speed", table["friction_speed"], FRICTION_SPEEDS)
-    if "kinematic_window" in table:
-        value = float(_number(where, t, "kinematic_window", table["kinematic_window"], nonnegative=True))
-        if 0 < value < 0.02:
-            raise where.error(t, "kinematic_window", "0 (the whole log) or a number >= 0.02", table["kinematic_window"])
+    if "kinematic_window" in table and table["kinematic_window"] != "auto":
+        raw = table["kinematic_window"]
+        value = None if isinstance(raw, (str, bool)) else float(_number(where, t, "kinematic_window", raw, nonnegative=True))
+        if value is None or 0 < value < 0.02:
+            raise where.error(t, "kinematic_window", "\"auto\", 0 (the whole log) or a number >= 0.02",
+                              table["kinematic_window"])
         kw["kinematic_window"] = value
     for key, low, high in (("covariance_block", 0.05, 600.0), ("dynamic_window", 0.02, 60.0),
                            ("huber_threshold", 0.5, 100.0), ("offset_search", 0.0, 5.0),
