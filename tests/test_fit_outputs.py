@@ -215,6 +215,7 @@ def test_report_html_has_every_section_and_the_plots_embedded(first_fit):
     mass = next(p for p in report["parameters"] if p["name"] == "mass")
     assert float(estimates["mass"][1]) == pytest.approx(mass["value"], rel=1e-7)
     assert float(estimates["mass"][4]) == mass["truth"]  # the truth column, as the sample has one
+    assert "standard errors from so few" not in report["message"]  # the 15 s sample is long enough
     checks = page.rows["adequacy"][1:]
     assert len(checks) == len(report["adequacy"]) and all(row[-1] == "pass" for row in checks)
     # the 15 s sample is predicted 0.5, 1 and 2 s ahead (too short for 5 s), every channel

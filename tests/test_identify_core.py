@@ -396,6 +396,8 @@ def test_adequacy_checks_stay_quiet_on_a_log_from_the_model(zero_spin_inertia_fi
                               "impulse_force (y)", "impulse_moment"}
     assert whiteness["impulse_moment"]["lag"] == 4 and whiteness["pose_heading"]["lag"] == 1  # past the overlap
     assert [a for a in result.adequacy if not a["passed"]] == []
+    # a 10 s log: its standard errors are said to be approximate (measured 10-40 % small there)
+    assert "the log spans only 9.9 s: standard errors from so few independent windows are approximate" in result.message
 
 
 @pytest.fixture(scope="module")

@@ -26,6 +26,10 @@ from omnijax.identify.streams import REGISTRY
 __all__ = ["assemble", "LOW_ROTATION", "BOUND_TOLERANCE"]
 
 LOW_ROTATION = 0.05  # rad/s: below this yaw rate (95th percentile) a log "has no rotation"
+# s: below this a fit's standard errors are noted as approximate. Measured on omni3 logs, each its
+# own trajectory (benchmarks/bench_identification.py --duration D --logs 60): 95 % coverage
+# 73-92 % at 4 s (sd/SE up to 1.39), 87-92 % at 8 s, 83-97 % at 12 s, 91-96 % at 30 s (100 logs).
+SHORT_LOG_S = 10.0
 BOUND_TOLERANCE = 1e-9  # of an entry's scale: an estimate this close to a bound sits on it
 
 
@@ -36,6 +40,15 @@ def _excitation(log, robot) -> tuple[float, float]:
 
     twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(np.asarray(wheel_jacobian(robot), float)).T
     return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
+
+
+def _span(log) -> float:
+    """s, the time the log's pose (else its joint states) spans."""
+    for stream in (log.pose, log.joints):
+        time = getattr(stream, "time", None)
+        if time is not None and len(time) > 1:
+            return float(time[-1] - time[0])
+    return 0.0
 
 
 def _direction_words(names, present, yaw_rate) -> str:
@@ -269,7 +282,13 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
               f"odometry segments ({kinematic_window(spec, log) or 'whole'} s); streams: {titles}; "
               f"Levenberg–Marquardt, {'Huber' if spec.method.loss == 'huber' else 'least squares'}")
-    message = STATUS[status] + "".join(f"; {note}" for note in prepared.notes)
+    notes = list(prepared.notes)
+    span = _span(log)
+    if 0 < span < SHORT_LOG_S:
+        notes.append(f"the log spans only {math.floor(span * 10) / 10:.1f} s: standard errors from so few independent windows are "
+                     f"approximate (on simulated logs under {SHORT_LOG_S:g} s they came out 10-40 % too small; "
+                     "a longer log, or several, gives honest ones)")
+    message = STATUS[status] + "".join(f"; {note}" for note in notes)
     timings = dict(timings)
     timings["assemble"] = time.perf_counter() - t0
     if t_start is not None:
