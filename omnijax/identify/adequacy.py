@@ -160,7 +160,7 @@ def chi2_limit(dof: int, tail: float) -> float:
     return 0.5 * (low + high)
 
 
-def _split_halves(problem, outputs, names, kinds, identified_full) -> tuple[list, list]:
+def _split_blocks(problem, outputs, names, kinds, identified_full) -> tuple[list, list]:
     """Blocks of the log fitted on their own: for two (the halves), each parameter's distance
     in combined standard errors against :data:`SPLIT_Z`; for k > 2, Cochran's
     Q = Σ_b (x_b − x̄)² / v_b (x̄ the inverse-variance mean) against the χ²(k − 1) quantile of the
@@ -341,7 +341,7 @@ def checks(problem, outputs, names, kinds, owners, identified, params, robot) ->
     """
     records, warnings = [], []
     for part in (_whiteness(problem, outputs), _stated_noise(problem, outputs),
-                 _split_halves(problem, outputs, names, kinds, identified),
+                 _split_blocks(problem, outputs, names, kinds, identified),
                  _fixed_pull(problem, outputs, names, kinds, owners, np.asarray(outputs["x"], float)),
                  _priors(outputs, names, identified), _plausibility(params, robot)):
         records += part[0]

@@ -19,7 +19,7 @@ from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
 from omnijax.identify import adequacy
 from omnijax.identify.freerun import free_run
-from omnijax.identify.kinematic import kinematic_window
+from omnijax.identify.kinematic import kinematic_window, log_span
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 
@@ -40,15 +40,6 @@ def _excitation(log, robot) -> tuple[float, float]:
 
     twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(np.asarray(wheel_jacobian(robot), float)).T
     return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
-
-
-def _span(log) -> float:
-    """s, the time the log's pose (else its joint states) spans."""
-    for stream in (log.pose, log.joints):
-        time = getattr(stream, "time", None)
-        if time is not None and len(time) > 1:
-            return float(time[-1] - time[0])
-    return 0.0
 
 
 def _direction_words(names, present, yaw_rate) -> str:
@@ -283,7 +274,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
               f"odometry segments ({kinematic_window(spec, log) or 'whole'} s); streams: {titles}; "
               f"Levenberg–Marquardt, {'Huber' if spec.method.loss == 'huber' else 'least squares'}")
     notes = list(prepared.notes)
-    span = _span(log)
+    span = log_span(log)
     if 0 < span < SHORT_LOG_S:
         notes.append(f"the log spans only {math.floor(span * 10) / 10:.1f} s: standard errors from so few independent windows are "
                      f"approximate (on simulated logs under {SHORT_LOG_S:g} s they came out 10-40 % too small; "

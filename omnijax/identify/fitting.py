@@ -150,15 +150,9 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
         lag, flat = REGISTRY[name].lags(problem.config, problem.streams[name])
         lags[name] = (jnp.asarray(lag), jnp.asarray(flat))
     g = sum((terms[name]["g"] for name in problem.config.streams), jnp.zeros_like(x))
-    scores = []
-    for name in problem.config.streams:
-        if REGISTRY[name].meat != "scores":
-            continue
-        data, own = problem.streams[name], terms[name]["scores"]
-        if "cluster" in data:  # the same units the covariance uses
-            units, _, clustered = uncertainty.cluster_scores(data, own, terms[name]["information"])
-            own = jnp.where(clustered, units, own)
-        scores.append(own)
+    # the same units the covariance uses (a stream's chunks, or its clusters)
+    scores = [uncertainty.cluster_scores(problem.streams[name], terms[name]["scores"], terms[name]["information"])[0]
+              for name in problem.config.streams if REGISTRY[name].meat == "scores"]
     fixed_pull = uncertainty.score_test(h, g, scores, identified)
     # What the priors (streams whose meat is their information) contribute to each entry's information.
     prior_information = sum((jnp.diag(terms[name]["h"]) for name in problem.config.streams
@@ -525,8 +519,7 @@ def _series_ahead(prepared, log, spec):
     if spec.method.free_run and measured[1] is not None:
         from omnijax.identify.freerun import free_run_ahead
 
-        offset = float(robot_of(problem.robot, problem.config.layout, problem.x0)[1].get("time_offset", 0.0))
-        thunks.append(free_run_ahead(robot, offset, *measured, spec.noise.torque))
+        thunks.append(free_run_ahead(robot, prepared.offset_guess, *measured, spec.noise.torque))
     thunks = [thunk for thunk in thunks if thunk is not None]
 
     def compile_all():

@@ -96,6 +96,7 @@ def _starts(joint_time, pose_time, offset, span_steps):
     dt = float(np.median(steps))
     joint_gap = np.zeros(n, bool)
     joint_gap[:-1] = np.abs(steps - dt) > UNIFORM * dt
+    irregular = np.concatenate([[0], np.cumsum(joint_gap)])  # steps g < k that are irregular, O(1) per window
     candidates = []
     k = 0
     pose_gaps = stream_gaps(pose_time)
@@ -103,7 +104,7 @@ def _starts(joint_time, pose_time, offset, span_steps):
     while k <= last:
         t0 = joint_time[k] - offset
         t1 = joint_time[k + span_steps + 1] - offset
-        window_ok = not joint_gap[k:k + span_steps + 1].any()  # an irregular step between g and g + 1 inside
+        window_ok = irregular[k + span_steps + 1] == irregular[k]  # no irregular step between g and g + 1 inside
         inside = t0 >= pose_time[0] and t1 <= pose_time[-1]
         crosses = np.any((gap_hi > t0) & (gap_lo < t1))
         if window_ok and inside and not crosses:

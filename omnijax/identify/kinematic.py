@@ -28,7 +28,6 @@ segments' nuisances counted (n − 1 degrees of freedom per segment and coordina
 
 from __future__ import annotations
 
-import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -38,7 +37,7 @@ from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pa
 from omnijax.kinematics import integrate_twist, twist_estimator
 from omnijax.signals import interval_lookup, resample
 
-__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps", "stream_gaps", "kinematic_window"]
+__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps", "stream_gaps", "kinematic_window", "log_span"]
 
 COVERAGE_MARGIN_S = 0.02  # s kept clear of the wheel stream's ends and gaps: room for the offset to move
 MIN_SEGMENT_SAMPLES = 3  # a segment with fewer valid samples carries no information beyond its start pose
@@ -55,8 +54,17 @@ GAP_INTERVALS = 3.0  # a step over this many median sample intervals is a gap (o
 # the window shrinks as 1/T, 60 s at 10 min to 20 s at 30 min.
 DEFAULT_WINDOW_S = 60.0
 LONG_WINDOW_S = 20.0
-LONG_LOG_S = 1800.0  # from here on: LONG_WINDOW_S
 _SHRINK_FROM_S = 600.0  # up to here: DEFAULT_WINDOW_S
+LONG_LOG_S = _SHRINK_FROM_S * DEFAULT_WINDOW_S / LONG_WINDOW_S  # 30 min: from here on LONG_WINDOW_S
+
+
+def log_span(log) -> float:
+    """s, the time the log's pose (else its joint states) spans; 0 for fewer than two samples."""
+    for stream in (log.pose, log.joints):
+        time = getattr(stream, "time", None)
+        if time is not None and len(time) > 1:
+            return float(time[-1] - time[0])
+    return 0.0
 
 
 def kinematic_window(spec, log) -> float:
@@ -66,8 +74,7 @@ def kinematic_window(spec, log) -> float:
     given = spec.method.kinematic_window
     if given is not None:
         return float(given)
-    time = log.pose.time if log.pose is not None and len(log.pose.time) else getattr(log.joints, "time", [0.0])
-    span = float(time[-1] - time[0]) if len(time) else 0.0
+    span = log_span(log)
     if span <= _SHRINK_FROM_S:
         return DEFAULT_WINDOW_S
     return max(LONG_WINDOW_S, DEFAULT_WINDOW_S * _SHRINK_FROM_S / span)

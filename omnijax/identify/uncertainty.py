@@ -132,20 +132,17 @@ def covariance(problem, terms, free):
             meat = meat + blocks.sum(axis=0)
             continue
         lag, flat = entry.lags(config, data)
+        scores, blocks, clustered = cluster_scores(data, scores, blocks)
+        # Clusters are independent: their scores are uncorrelated at every lag.
+        lag = jnp.where(clustered, 0, lag)
         adjusted = _leave_one_out(scores, blocks, scaled_h, free)
         used = _used_units(blocks)
-        if "cluster" in data:
-            units, unit_blocks, clustered = cluster_scores(data, scores, blocks)
-            # Clusters are independent: their scores are uncorrelated at every lag.
-            adjusted = jnp.where(clustered, _leave_one_out(units, unit_blocks, scaled_h, free), adjusted)
-            used = jnp.where(clustered, _used_units(unit_blocks), used)
-            lag = jnp.where(clustered, 0, lag)
         if config.covariance == "bootstrap":
             boot.append((adjusted, lag, used))
             continue
         max_lag = config.hac_lag if config.hac_lag is not None else _static_lag_bound(data)
         hac = newey_west(adjusted, lag, flat, max_lag)
-        if "cluster" in data and flat:
+        if flat and "cluster" in data:  # the flat part of the kernel would correlate clusters
             hac = jnp.where(clustered, adjusted.T @ adjusted, hac)
         meat = meat + hac
     if config.covariance == "bootstrap":
@@ -157,8 +154,8 @@ def covariance(problem, terms, free):
 
 
 def cluster_scores(data, scores, blocks):
-    """A stream's chunk scores (C, P) and information (C, P, P) summed per cluster, and whether
-    the sandwich uses them.
+    """The units a stream's sandwich sums: its chunk scores (C, P) and information (C, P, P), or
+    their sums per cluster where it has enough clusters; and whether it does.
 
     A stream whose data hold ``cluster`` (C,) int — the independent unit each chunk belongs to
     (the odometry's windows, each with its own start pose, so that errors drifting inside a
@@ -167,14 +164,17 @@ def cluster_scores(data, scores, blocks):
     one window (a dead-reckoned path's drift), which the chunks' own spread misses.
 
     Returns:
-        (scores (C, P), information (C, P, P), clustered: bool scalar): the per-cluster sums,
-        padded with zeros to C rows.
+        (scores (C, P), information (C, P, P), clustered): the per-cluster sums padded with
+        zeros to C rows where ``clustered`` (a traced bool), else the chunks' own; a stream
+        without clusters gets its chunks and False.
     """
+    if "cluster" not in data:
+        return scores, blocks, False
     c = scores.shape[0]
     units = jax.ops.segment_sum(scores, data["cluster"], num_segments=c)
     unit_blocks = jax.ops.segment_sum(blocks, data["cluster"], num_segments=c)
     clustered = jnp.sum(jnp.trace(unit_blocks, axis1=1, axis2=2) > 0) >= MIN_CLUSTERS
-    return units, unit_blocks, clustered
+    return jnp.where(clustered, units, scores), jnp.where(clustered, unit_blocks, blocks), clustered
 
 
 def _used_units(blocks):
