@@ -586,3 +586,37 @@ def test_default_sample_found_from_any_directory(tmp_path):
     log, spec = fit_command.find_sample(cwd=tmp_path)
     assert log.resolve() == (ROOT / "data" / "omni3.mcap").resolve()
     assert spec.resolve() == (ROOT / "fitting" / "omni3.toml").resolve()
+
+
+# ---------------------------------------------------------------------------------------------
+# --export
+# ---------------------------------------------------------------------------------------------
+
+def test_unknown_export_format_is_exit_2_before_reading(tmp_path):
+    code, _, err = run_cli("fit", str(SHORT_LOG), "--spec", str(SHORT_SPEC), "--out", str(tmp_path / "o"),
+                           "--export", "urdf,ros2")
+    assert_one_line_error(code, err, "--export", "ros2_control, urdf, sysid", "'ros2'")
+    assert not (tmp_path / "o").exists()
+
+
+@needs_sample
+def test_export_writes_the_three_files_and_the_folder_stays_ours(tmp_path):
+    from omnijax.commands.fit import check_out_dir
+
+    out = tmp_path / "o"
+    code, stdout, stderr = run_cli("fit", str(SHORT_LOG), "--spec", str(SHORT_SPEC), "--out", str(out),
+                                   "--no-plots", "--export", "ros2_control", "--export", "urdf,sysid")
+    assert code == 0, stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["exports"] == ["ros2_control.yaml", "inertial.urdf", "sysid.json"]
+    assert "export: " in stdout
+    # omni3's wheels roll anticlockwise for a positive speed; omni_wheel_drive_controller's clockwise
+    assert any(w.startswith("--export ros2_control: joint(s)") for w in report["warnings"])
+    yaml = (out / "ros2_control.yaml").read_text()
+    radii = [p["value"] for p in report["parameters"] if p["name"].startswith("wheel_radius")]
+    assert f"wheel_radius: {float(np.mean(radii))!r}" in yaml
+    gains = json.loads((out / "sysid.json").read_text())
+    mass = next(p["value"] for p in report["parameters"] if p["name"] == "mass")
+    assert "<mass value=\"" + repr(mass) + "\"/>" in (out / "inertial.urdf").read_text()
+    assert gains["effort_unit"] == "N·m" and len(gains["axes"]["x"]["kA"]["standard_error"]) == 3
+    assert check_out_dir(out) == "output"  # a rerun may replace it

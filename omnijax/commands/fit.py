@@ -68,6 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from omnijax.commands import add_cpu_devices
+from omnijax.export import FILE_NAMES as EXPORT_FILE_NAMES  # light: no JAX
 from omnijax.errors import FitError, InputError, SpecError
 
 SAMPLE_LOG = Path("data") / "omni3.mcap"
@@ -97,6 +98,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mcap-out", action="store_true",
                         help="also write fit.mcap into the output folder: model wheel speeds and torques, residuals "
                              "and the fitted parameters on the log's own clock, to open beside the log (Foxglove)")
+    parser.add_argument("--export", action="append", metavar="FORMAT",
+                        help="also write what a robot's software reads, into the output folder: ros2_control "
+                             "(ros2_control.yaml: mecanum_drive_controller or omni_wheel_drive_controller "
+                             "parameters), urdf (inertial.urdf: the base link's <inertial>, the wheel joints' "
+                             "<dynamics>), sysid (sysid.json: kS/kV/kA feedforward gains per axis and wheel, with "
+                             "standard errors); comma-separated or repeated (omnijax.export)")
     parser.add_argument("--strict", action="store_true",
                         help="exit status 3 when the fit has any warning (a failed model-adequacy check, an "
                              "unidentifiable parameter, a suspicious estimate): for CI")
@@ -343,7 +350,7 @@ class Progress:
 REPORT_NAME = "report.json"
 HTML_NAME = "report.html"  # the page a person reads (omnijax.identify.html), beside report.json
 MCAP_NAME = "fit.mcap"  # --mcap-out: the fit on the log's clock (omnijax.identify.mcap_out)
-_OURS = (REPORT_NAME, HTML_NAME, MCAP_NAME)
+_OURS = (REPORT_NAME, HTML_NAME, MCAP_NAME) + tuple(EXPORT_FILE_NAMES.values())  # --export's files too
 # Names of the staging folders made inside an output folder filled in place: one a killed run
 # left there is still ours, and does not make the folder look like the user's.
 _INSIDE_PREFIX = ".omnijax-"
@@ -626,7 +633,7 @@ def _say(text: str, stream=None) -> None:
 def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = False, quiet: bool = False,
             plots: bool = True, startup_s: float | None = None, compile_cache: str | None = None,
             jax_import_s: float | None = None, out_label: str | None = None,
-            strict: bool = False, mcap_out: bool = False) -> tuple[int, dict]:
+            strict: bool = False, mcap_out: bool = False, exports: tuple[str, ...] = ()) -> tuple[int, dict]:
     """Fit one log with one spec, print the result, write report.json and plots; (exit status, report).
 
     Arguments:
@@ -643,13 +650,14 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
         out_label: how errors about ``out_dir`` name it (default ``--out OUT_DIR``).
         strict: a fit with warnings is exit status 3 (its report still written).
         mcap_out: also write fit.mcap (``omnijax.identify.mcap_out``) into ``out_dir``.
+        exports: formats of :mod:`omnijax.export` to write into ``out_dir`` ("ros2_control", "urdf", "sysid").
     """
     check_out_dir(out_dir, out_label)
     progress = Progress(enabled=not quiet)
     try:
         return _fit_one(progress, log_path, spec_path, out_dir, as_json=as_json, quiet=quiet, plots=plots,
                         startup_s=startup_s, compile_cache=compile_cache, jax_import_s=jax_import_s,
-                        out_label=out_label, strict=strict, mcap_out=mcap_out)
+                        out_label=out_label, strict=strict, mcap_out=mcap_out, exports=exports)
     except BaseException:
         progress.abort()  # no redraw over the error line the CLI prints next
         raise
@@ -658,8 +666,9 @@ def fit_one(log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool = F
 def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path, *, as_json: bool, quiet: bool,
              plots: bool, startup_s: float | None, compile_cache: str | None,
              jax_import_s: float | None, out_label: str | None = None, strict: bool = False,
-             mcap_out: bool = False) -> tuple[int, dict]:
-    job = _read_job(progress, log_path, spec_path, quiet=quiet, startup_s=startup_s, jax_import_s=jax_import_s)
+             mcap_out: bool = False, exports: tuple[str, ...] = ()) -> tuple[int, dict]:
+    job = _read_job(progress, log_path, spec_path, quiet=quiet, startup_s=startup_s, jax_import_s=jax_import_s,
+                    exports=exports)
     from omnijax.identify import fit
 
     preload = _preload_matplotlib() if plots else None
@@ -669,12 +678,15 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     job["timings"]["fit_total_s"] = time.perf_counter() - t
     return _write_job(progress, job, result, out_dir, as_json=as_json, plots=plots, preload=preload,
                       compile_cache=compile_cache, startup_s=startup_s, out_label=out_label, strict=strict,
-                      mcap_out=mcap_out)
+                      mcap_out=mcap_out, exports=exports)
 
 
 def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: bool,
-              startup_s: float | None = None, jax_import_s: float | None = None) -> dict:
-    """Read a spec, its log and its truth file: the inputs of one fit, with their timings."""
+              startup_s: float | None = None, jax_import_s: float | None = None, exports: tuple[str, ...] = ()) -> dict:
+    """Read a spec, its log and its truth file: the inputs of one fit, with their timings.
+
+    An export the spec's layout cannot have (``omnijax.export.check_exportable``) is refused here,
+    before the fit."""
     timings: dict[str, float] = {}
     if startup_s is not None:
         timings["startup_s"] = startup_s
@@ -698,6 +710,10 @@ def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: boo
         for note in log.notes:
             progress.note(f"note: {note}")
     _check_wheel_count(log, spec, log_path, spec_path)
+    if exports:
+        from omnijax.export import check_exportable
+
+        check_exportable(spec.robot, exports)
     truth_path = _resolve_truth(getattr(spec, "truth", None), spec_path)
     truth = reporting.load_truth(truth_path) if truth_path is not None else None
     return {"log_path": log_path, "spec_path": spec_path, "spec": spec, "log": log, "truth": truth,
@@ -706,7 +722,8 @@ def _read_job(progress: Progress, log_path: Path, spec_path: Path, *, quiet: boo
 
 def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json: bool, plots: bool,
                preload=None, compile_cache: str | None = None, startup_s: float | None = None,
-               out_label: str | None = None, strict: bool = False, mcap_out: bool = False) -> tuple[int, dict]:
+               out_label: str | None = None, strict: bool = False, mcap_out: bool = False,
+               exports: tuple[str, ...] = ()) -> tuple[int, dict]:
     """Plots, report.json and the printed table of one fit; (exit status, report).
 
     The files are written into a staging folder and moved to ``out_dir`` only once all are
@@ -722,13 +739,13 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
     try:
         t = time.perf_counter()
         written = []
+        names = getattr(log.joints, "names", None) if log.joints is not None else None
         if plots:
             progress.stage("writing plots")
             if preload is not None:
                 preload.join()
             from omnijax.identify.plots import write_plots
 
-            names = getattr(log.joints, "names", None) if log.joints is not None else None
             written = write_plots(result, staging, joint_names=names, parallel=True)
         timings["plots_s"] = time.perf_counter() - t
         progress.stage("writing report")
@@ -736,6 +753,16 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         report = reporting.build_report(result, spec=spec, log_path=log_path, log_notes=log.notes, truth=truth,
                                         timings=timings, plots=[p.name for p in written])
         timings["report_s"] = time.perf_counter() - t
+        exported = []
+        if exports:
+            progress.stage("writing exports")
+            from omnijax.export import write_exports
+
+            exported, export_warnings = write_exports(
+                staging, exports, result, joint_names=names,
+                actuator=spec.torque.actuator(result.robot.n_wheels), source=str(log_path))
+            report["warnings"] = list(report["warnings"]) + export_warnings
+            report["exports"] = [p.name for p in exported]
         total = time.perf_counter() - progress.start
         report["timings"].update({"report_s": timings["report_s"], "command_s": total})
         report["compile_cache"] = compile_cache
@@ -776,6 +803,8 @@ def _write_job(progress: Progress, job: dict, result, out_dir: Path, *, as_json:
         lines += ["", f"report: {report_path}", f"page:   {out_dir / HTML_NAME}"]
         if mcap_out:
             lines.append(f"mcap:   {out_dir / MCAP_NAME}")
+        if exported:
+            lines.append(f"export: {', '.join(str(out_dir / p.name) for p in exported)}")
         if written:
             lines.append(f"plots:  {', '.join(str(p) for p in written)}")
         sys.stdout.write("\n".join(lines) + "\n")
@@ -809,6 +838,9 @@ def run(args: argparse.Namespace) -> int:
             jobs.append((log, Path(args.spec) if args.spec else None))
     if args.spec and not Path(args.spec).is_file():
         raise SpecError(f"fit spec {args.spec}: no such file")
+    from omnijax.export import parse_formats
+
+    args.export = parse_formats(args.export)
     several = len(jobs) > 1
     status = 0
     used: set[str] = set()
@@ -858,7 +890,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             code, _ = fit_one(log, spec, out, as_json=args.json, quiet=args.quiet, plots=not args.no_plots,
                               startup_s=startup_s, compile_cache=cache, jax_import_s=jax_import_s,
-                              out_label=label, strict=args.strict, mcap_out=args.mcap_out)
+                              out_label=label, strict=args.strict, mcap_out=args.mcap_out, exports=args.export)
         except (InputError, FitError) as error:
             if not several:
                 raise
@@ -883,7 +915,7 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
         for log_path, spec_path, out, label in planned:
             try:
                 job = _read_job(progress, log_path, spec_path, quiet=args.quiet,
-                                startup_s=startup_s, jax_import_s=jax_import_s)
+                                startup_s=startup_s, jax_import_s=jax_import_s, exports=args.export)
             except InputError as error:
                 progress.abort()
                 _say(f"omnijax fit: error: {' '.join(str(error).split())}")
@@ -922,7 +954,7 @@ def _run_batched(args: argparse.Namespace, planned, cache, startup_s, jax_import
         try:
             code, _ = _write_job(Progress(enabled=not args.quiet), job, result, out, as_json=args.json,
                                  plots=not args.no_plots, compile_cache=cache, out_label=label,
-                                 strict=args.strict, mcap_out=args.mcap_out)
+                                 strict=args.strict, mcap_out=args.mcap_out, exports=args.export)
         except InputError as error:
             # An output folder that changed during the batch: the other logs' reports still go out.
             _say(f"omnijax fit: error: {' '.join(str(error).split())}")
