@@ -226,3 +226,49 @@ def test_a_log_with_another_wheel_count_is_an_input_error(short):
                                names=log.joints.names + ("extra",))
     with pytest.raises(InputError, match="the joint states have 4 wheels, the spec's robot has 3"):
         fit(dataclasses.replace(log, joints=four), spec)
+
+
+def _odometry_pose_log(log, robot):
+    """The short log with its pose replaced by the wheel odometry of ``robot`` at the pose's own stamps
+    (a controller's /odom taken for a tracker): same shapes, so the fit reuses its programs."""
+    from omnijax.kinematics import odometry
+
+    joints = log.joints
+    angles = np.stack([np.interp(log.pose.time, joints.time, joints.position[:, i])
+                       for i in range(joints.position.shape[1])], axis=1)
+    with jax.enable_x64(True):
+        track = np.asarray(odometry(robot, angles - angles[0], jnp.asarray(log.pose.pose[0])))
+    return dataclasses.replace(log, pose=dataclasses.replace(log.pose, pose=track))
+
+
+# The odometry is sampled at the pose stamps by interpolating wheel angles logged 4 ms apart in
+# phase: the fitted radii follow its radii to that interpolation, ~2e-5 relative here.
+ODOMETRY_RADIUS_TOLERANCE = 2e-4
+
+
+def test_a_pose_from_the_wheels_reports_no_radii(short):
+    log, spec, _, result = short
+    record = next(a for a in result.adequacy if a["check"] == "pose_source")
+    assert record["passed"] and record["value"] > 10 * record["limit"]  # the sample's tracker: 0.1-0.2
+    controller = spec.robot.replace(wheel_radius=np.asarray(spec.robot.wheel_radius) * 1.03)
+    derived = fit(_odometry_pose_log(log, controller), spec)
+    blind = [p for p in derived.parameters if p.name.startswith("wheel_radius") or p.name == "time_offset"]
+    assert blind and all(not p.identifiable and p.standard_error is None for p in blind)
+    assert not any(n.startswith("wheel_radius") or n == "time_offset" for n in derived.free_names)
+    assert any("wheel odometry or a filter fed by it" in w and "cannot tell the wheel radii" in w
+               for w in derived.identifiability.warnings)
+    # declared a tracker: kept as the reference (the radii are the odometry's), and said
+    kept = fit(_odometry_pose_log(log, controller), dataclasses.replace(spec, pose_source="tracker"))
+    radius = kept.parameter("wheel_radius[0]")
+    assert radius.identifiable and radius.value == pytest.approx(0.05 * 1.03, rel=ODOMETRY_RADIUS_TOLERANCE)
+    assert any(w.startswith("the spec says the pose is an independent tracker") for w in kept.identifiability.warnings)
+
+
+def test_pose_source_declared_and_checked_in_the_spec():
+    from omnijax.errors import SpecError
+
+    raw = {"robot": ROBOT_GUESS, "log": {"pose_source": "wheels", "joint_topic": "/joint_states"}}
+    spec = load_spec(raw)
+    assert spec.pose_source == "wheels" and "pose_source" not in spec.mapping
+    with pytest.raises(SpecError, match=r"\[log\] pose_source: expected one of 'auto', 'tracker', 'wheels', got 'ekf'"):
+        load_spec(dict(raw, log={"pose_source": "ekf"}))

@@ -18,6 +18,7 @@ from omnijax.identify.parameters import LOG, TABLE
 from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
 from omnijax.identify import adequacy
+from omnijax.identify.derived import DERIVED_LIMIT, derived_warning, increment_agreement, is_derived
 from omnijax.identify.freerun import free_run
 from omnijax.identify.kinematic import kinematic_window, log_span
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
@@ -166,6 +167,10 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
                     "(the log barely excites it); not reported")
         if text not in warnings:
             warnings.append(text)
+    pose_record, pose_warning, blind = _pose_source(log, spec, robot, float(extras.get("time_offset", 0.0)), layout)
+    if pose_warning:
+        warnings.append(pose_warning)
+    unidentified = unidentified | (blind & free & joint_free)
     identifiable = ~free | (joint_free & ~unidentified)
     final = free & joint_free & ~unidentified
     idx = np.nonzero(final)[0]
@@ -246,7 +251,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     measured = series_inputs(log, spec, robot.n_wheels)
     offset = float(extras.get("time_offset", 0.0))
     series.update(series_stage(robot, offset, *measured))
-    adequacy_records = list(adequacy_records)
+    adequacy_records = list(adequacy_records) + ([pose_record] if pose_record else [])
     noise = {s.name: s.noise_estimate for s in stats}
     if spec.method.free_run and measured[1] is not None and "pose_position" in noise and "pose_heading" in noise:
         runs = free_run(robot, offset, measured[0], measured[1], (noise["pose_position"], noise["pose_heading"]),
@@ -294,6 +299,30 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
         cost=float(outputs["cost"]),
         message=message, method=method, validation=validation, timings=timings, series=series,
         adequacy=tuple(adequacy_records))
+
+
+def _pose_source(log, spec, robot, offset: float, layout):
+    """(adequacy record or None, warning or None, mask of θ the pose cannot tell): a wheel-derived pose
+    (``omnijax.identify.derived``) tells neither the radii nor the clock offset."""
+    none = np.zeros(len(layout.scalar_names()), bool)
+    if log.pose is None or log.joints is None:
+        return None, None, none
+    agreement = increment_agreement(log.pose.time, log.pose.pose, log.joints.time, log.joints.position, robot, offset)
+    detected = is_derived(agreement)
+    record = None
+    if agreement is not None:
+        ratios = [agreement[k] for k in ("position", "heading") if agreement[k] is not None]
+        record = {"check": "pose_source", "subject": "pose", "value": float(min(ratios)), "limit": DERIVED_LIMIT,
+                  "passed": not detected}
+    declared = spec.pose_source == "wheels"
+    if declared or (detected and spec.pose_source == "auto"):
+        radii_free = bool(spec.parameters["wheel_radius"].free)
+        return record, derived_warning(agreement, declared, radii_free), layout.mask(["wheel_radius", "time_offset"])
+    if detected:  # the spec says "tracker": kept as a reference, but said
+        return record, ("the spec says the pose is an independent tracker ([log] pose_source = \"tracker\"), but "
+                        + derived_warning(agreement, False, True).split(", so it", 1)[0]
+                        + "; the radii fitted against it are the radii its odometry used"), none
+    return record, None, none
 
 
 # Before any fit a robot's mass is known to a factor 2 (anyone who lifted it), its yaw inertia

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax.errors import InputError, SpecError
+from omnijax.identify.derived import POSE_SOURCES
 from omnijax.identify.parameters import TABLE
 from omnijax.robot import Robot
 from omnijax.robot_table import robot_from_table
@@ -155,6 +156,9 @@ class FitSpec:
         source: the spec's path ("" for a dict).
         torque, noise, method: see their classes.
         description: free text.
+        pose_source: what the pose is ([log] pose_source): "auto" (judged from the data,
+            ``omnijax.identify.derived``), "tracker" (an independent absolute pose) or "wheels" (wheel
+            odometry, or a filter fed by it: no reference for the radii).
     """
 
     robot: Robot
@@ -166,6 +170,7 @@ class FitSpec:
     noise: NoiseSpec
     method: MethodSpec
     description: str = ""
+    pose_source: str = "auto"
 
 
 class _Where:
@@ -405,6 +410,9 @@ def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
     robot = _robot(where, _table(where, "", "robot", raw["robot"]), notes)
     parameters = _parameters(where, _table(where, "", "parameters", raw.get("parameters", {})))
     mapping = dict(_table(where, "", "log", raw.get("log", {})))
+    pose_source = mapping.pop("pose_source", "auto")  # the fit's, not the reader's
+    if pose_source not in POSE_SOURCES:
+        raise where.error("log", "pose_source", f"one of {', '.join(map(repr, POSE_SOURCES))}", pose_source)
     torque = _torque(where, _table(where, "", "torque", raw.get("torque", {})), robot.n_wheels)
     noise = _noise(where, _table(where, "", "noise", raw.get("noise", {})))
     method = _method(where, _table(where, "", "method", raw.get("method", {})))
@@ -425,4 +433,4 @@ def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
                               f"bounds that hold the initial value {value.ravel().tolist()} from [robot]",
                               p.lower if p.lower is not None and np.any(value < p.lower) else p.upper)
     return FitSpec(robot=robot, parameters=parameters, mapping=mapping, truth=truth, source=source,
-                   torque=torque, noise=noise, method=method, description=description)
+                   torque=torque, noise=noise, method=method, description=description, pose_source=pose_source)
