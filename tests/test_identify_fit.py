@@ -272,3 +272,19 @@ def test_pose_source_declared_and_checked_in_the_spec():
     assert spec.pose_source == "wheels" and "pose_source" not in spec.mapping
     with pytest.raises(SpecError, match=r"\[log\] pose_source: expected one of 'auto', 'tracker', 'wheels', got 'ekf'"):
         load_spec(dict(raw, log={"pose_source": "ekf"}))
+
+
+def test_a_free_wheel_distance_is_fitted_from_a_wrong_start(short):
+    # 2 cm too far out (0.22 m for 0.20): held, the radii and the inertia take up the lever's error;
+    # freed, it comes back to the truth within its standard error.
+    log, spec, truth, _ = short
+    raw = {"robot": dict(ROBOT_GUESS, wheel_distance=0.22), "log": spec.mapping,
+           "parameters": {"wheel_distance": {"free": True}}}
+    result = fit(log, load_spec(raw))
+    distance = result.parameter("wheel_distance")
+    assert distance.identifiable and distance.unit == "m"
+    assert abs(distance.value - 0.2) < Z_LIMIT * distance.standard_error, distance
+    for name in ("mass", "inertia", "wheel_radius[1]"):
+        p = result.parameter(name)
+        assert abs(p.value - true_value(truth, name)) < Z_LIMIT * p.standard_error, p
+    np.testing.assert_allclose(np.hypot(*np.asarray(result.robot.wheel_position).T), distance.value, rtol=1e-12)

@@ -181,3 +181,35 @@ def test_not_toml_and_missing_file(tmp_path):
         load_spec(broken)
     with pytest.raises(SpecError, match="no such file"):
         load_spec(tmp_path / "absent.toml")
+
+
+def test_geometry_lengths_are_parameters_only_where_freed():
+    import jax
+
+    from omnijax.identify.parameters import robot_of
+    from omnijax.identify.problem import layout_of
+
+    base = {"robot": {"layout": "mecanum", "half_length": 0.2, "half_width": 0.15, "wheel_radius": 0.05, "mass": 9.0}}
+    held = load_spec(base)
+    assert not any(name in ("wheel_distance", "half_length", "half_width") for name, _ in layout_of(held).entries)
+    freed = load_spec(dict(base, parameters={"half_width": {"free": True}}))
+    layout = layout_of(freed)
+    values = {name: np.full(size, 1.0) for name, size in layout.entries}
+    values["half_width"] = np.array([0.17])
+    with jax.enable_x64(True):
+        robot, _ = robot_of(freed.robot, layout, layout.to_internal(layout.flatten(values)))
+    np.testing.assert_allclose(np.abs(np.asarray(robot.wheel_position)), [[0.2, 0.17]] * 4, rtol=1e-12)
+    with pytest.raises(SpecError, match=r"\[parameters.half_width\] free: expected false while half_length is free"):
+        load_spec(dict(base, parameters={"half_width": {"free": True}, "half_length": {"free": True}}))
+    with pytest.raises(SpecError, match=r"\[parameters.wheel_distance\] free: expected false while half_length"):
+        load_spec(dict(base, parameters={"wheel_distance": {"free": True}, "half_length": {"free": True}}))
+
+
+def test_truth_of_the_layout_lengths_from_wheel_positions(tmp_path):
+    from omnijax.identify.report import load_truth
+
+    path = tmp_path / "truth.json"
+    path.write_text('{"robot": {"mass": 9.0, "wheel_position": [[0.2, 0.15], [0.2, -0.15], [-0.2, 0.15], [-0.2, -0.15]]}}')
+    truth = load_truth(path)
+    assert truth["half_length"] == pytest.approx(0.2) and truth["half_width"] == pytest.approx(0.15)
+    assert truth["wheel_distance[3]"] == pytest.approx(0.25)

@@ -42,6 +42,7 @@ import numpy as np
 from omnijax.dynamics import coriolis_of_second_moment, friction_torque, mass_matrix, smooth_sign, torque_wrench
 from omnijax.identify import linalg
 from omnijax.identify.kinematic import wheel_angle_signal
+from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register
 from omnijax.kinematics import twist_estimator
 from omnijax.robot import geometry_numpy
@@ -288,7 +289,7 @@ DYNAMIC = register(Stream(
     channels=(Channel("impulse_force", "N·s", (0, 1)), Channel("impulse_moment", "N·m·s", (2,))),
     owns=("mass", "inertia", "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width"),
     depends_on=("mass", "inertia", "wheel_radius", "rolling_friction", "wheel_inertia", "viscous_friction",
-                "friction_width"),
+                "friction_width", *GEOMETRY),
     order=1,
     prepare=_prepare,
     residuals=_residuals,

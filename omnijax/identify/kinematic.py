@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax.frames import rotate_components
+from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register, segment_mean
 from omnijax.kinematics import integrate_twist, twist_estimator
 from omnijax.signals import interval_lookup, resample
@@ -274,8 +275,8 @@ KINEMATIC = register(Stream(
     title="kinematic odometry (wheel angles against the tracked pose)",
     needs="tracked pose",
     channels=(Channel("pose_position", "m", (0, 1)), Channel("pose_heading", "rad", (2,))),
-    owns=("wheel_radius", "time_offset"),
-    depends_on=("wheel_radius", "time_offset"),
+    owns=("wheel_radius", *GEOMETRY, "time_offset"),
+    depends_on=("wheel_radius", *GEOMETRY, "time_offset"),
     order=0,
     prepare=_prepare,
     residuals=_residuals,

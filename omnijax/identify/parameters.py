@@ -32,7 +32,8 @@ import numpy as np
 
 from omnijax.robot import STANDARD_GRAVITY, Robot
 
-__all__ = ["LOG", "NONNEGATIVE", "SIGNED", "Parameter", "TABLE", "Layout", "robot_of"]
+__all__ = ["LOG", "NONNEGATIVE", "SIGNED", "Parameter", "TABLE", "GEOMETRY", "Layout", "robot_of", "geometry_values",
+           "initial_value"]
 
 LOG = "log"
 NONNEGATIVE = "nonnegative"
@@ -61,7 +62,8 @@ class Parameter:
         can_be_per_wheel: whether one value per wheel is allowed.
         typical: robot -> a magnitude of the physical value that counts as large (the scale of
             a ``NONNEGATIVE`` or ``SIGNED`` parameter; unused for ``LOG``).
-        robot_field: whether it is a field of ``Robot`` (else an extra of the fit).
+        robot_field: whether it is a field of ``Robot`` (else an extra of the fit, or geometry).
+        geometry: a length of the layout that scales the wheel positions (:data:`GEOMETRY`).
     """
 
     name: str
@@ -72,6 +74,7 @@ class Parameter:
     can_be_per_wheel: bool
     typical: Callable[[Robot], float]
     robot_field: bool = True
+    geometry: bool = False
 
 
 # The order of this table is the order of θ and of the report.
@@ -87,8 +90,46 @@ TABLE: dict[str, Parameter] = {p.name: p for p in (
     Parameter("viscous_friction", "N·m·s/rad", NONNEGATIVE, False, False, True,
               lambda robot: 1e-3 * _wheel_load_torque(robot)),
     Parameter("friction_width", "rad/s", LOG, False, False, False, lambda robot: float(robot.friction_width)),
+    # The layout's lengths (held unless freed): they scale the wheel positions of [robot] about
+    # the centre of mass. Kinematics sees each wheel's lever L_i = (p_i × l_i)_z, so a per-wheel
+    # distance is identifiable, and of a mecanum X only half_length + half_width.
+    Parameter("wheel_distance", "m", LOG, False, False, True, lambda robot: 1.0, robot_field=False, geometry=True),
+    Parameter("half_length", "m", LOG, False, False, False, lambda robot: 1.0, robot_field=False, geometry=True),
+    Parameter("half_width", "m", LOG, False, False, False, lambda robot: 1.0, robot_field=False, geometry=True),
     Parameter("time_offset", "s", SIGNED, True, False, False, lambda robot: 0.01, robot_field=False),
 )}
+GEOMETRY = tuple(name for name, p in TABLE.items() if p.geometry)
+
+
+def geometry_values(robot: Robot) -> dict[str, np.ndarray]:
+    """The layout's lengths of a robot's wheel positions (host): "wheel_distance" (N,) |p_i|,
+    "half_length" () mean |x_i|, "half_width" () mean |y_i| (m)."""
+    position = np.asarray(robot.wheel_position, float)
+    return {"wheel_distance": np.hypot(position[:, 0], position[:, 1]),
+            "half_length": np.mean(np.abs(position[:, 0])), "half_width": np.mean(np.abs(position[:, 1]))}
+
+
+def initial_value(robot: Robot, name: str) -> np.ndarray:
+    """The physical value of parameter ``name`` in ``robot`` (host): a field, or a layout length."""
+    if TABLE[name].geometry:
+        return np.asarray(geometry_values(robot)[name], float)
+    return np.asarray(getattr(robot, name), float)
+
+
+def _scaled_positions(base: Robot, geometry: dict):
+    """``base``'s wheel positions (N, 2) scaled to the layout lengths ``geometry`` (traceable)."""
+    position = jnp.asarray(base.wheel_position)
+    if "wheel_distance" in geometry:
+        distance = jnp.hypot(position[:, 0], position[:, 1])
+        value = geometry["wheel_distance"]
+        # a shared distance scales every wheel alike (the layout's shape kept), per wheel each its own
+        scale = value[0] / jnp.mean(distance) if value.shape[0] == 1 else value / distance
+        position = position * scale[..., None] if value.shape[0] > 1 else position * scale
+    columns = [position[:, 0], position[:, 1]]
+    for axis, name in ((0, "half_length"), (1, "half_width")):
+        if name in geometry:
+            columns[axis] = columns[axis] * (geometry[name][0] / jnp.mean(jnp.abs(columns[axis])))
+    return jnp.stack(columns, axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,10 +225,12 @@ def robot_of(base: Robot, layout: Layout, x):
     physical = layout.to_physical(x)
     values = layout.unflatten(physical)
     n = layout.n_wheels
-    fields, extras = {}, {}
+    fields, extras, geometry = {}, {}, {}
     for name, size in layout.entries:
         value = values[name]
-        if not TABLE[name].robot_field:
+        if TABLE[name].geometry:
+            geometry[name] = value
+        elif not TABLE[name].robot_field:
             extras[name] = value[0]
         elif name in ("mass", "inertia", "friction_width"):
             fields[name] = value[0]
@@ -195,6 +238,8 @@ def robot_of(base: Robot, layout: Layout, x):
             fields[name] = jnp.broadcast_to(value, (n,))
         else:  # rolling and viscous friction: shared () or per wheel (N,), as Robot takes them
             fields[name] = value[0] if size == 1 else value
+    if geometry:
+        fields["wheel_position"] = _scaled_positions(base, geometry)
     return _replace(base, fields), extras
 
 

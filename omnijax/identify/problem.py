@@ -19,7 +19,7 @@ import numpy as np
 
 from omnijax.errors import InputError
 from omnijax.identify import dynamic, kinematic, prior  # noqa: F401  (they register the built-in streams)
-from omnijax.identify.parameters import LOG, NONNEGATIVE, TABLE, Layout
+from omnijax.identify.parameters import LOG, NONNEGATIVE, TABLE, Layout, initial_value
 from omnijax.identify.streams import REGISTRY, PrepareContext
 from omnijax.robot import Robot, geometry_numpy
 
@@ -126,9 +126,14 @@ def check_log_matches_spec(log, spec) -> None:
 
 
 def layout_of(spec) -> Layout:
-    """The parameter layout of a spec: one entry per parameter of the table, per wheel or shared."""
+    """The parameter layout of a spec: one entry per parameter of the table, per wheel or shared.
+
+    A layout length (``wheel_distance``, ``half_length``, ``half_width``) is an entry only where the
+    spec frees it: held, it is the [robot] geometry itself, and neither θ nor the report carries it.
+    """
     n = spec.robot.n_wheels
-    return Layout(tuple((name, n if spec.parameters[name].per_wheel else 1) for name in TABLE), n)
+    return Layout(tuple((name, n if spec.parameters[name].per_wheel else 1) for name in TABLE
+                        if not TABLE[name].geometry or spec.parameters[name].free), n)
 
 
 def offset_guess(log, robot, search: float) -> float:
@@ -201,7 +206,7 @@ def _initial_values(spec, layout: Layout, offset: float) -> np.ndarray:
         if name == "time_offset":
             values[name] = offset
         else:
-            value = np.asarray(getattr(robot, name), float)
+            value = initial_value(robot, name)
             values[name] = np.full(size, float(np.mean(value))) if size == 1 else np.broadcast_to(value, (size,))
     return layout.flatten(values)
 

@@ -100,6 +100,18 @@ def load_truth(path) -> dict[str, float]:
         raise InputError(f"truth file {path}: expected an object with a \"parameters\" (or \"robot\") "
                          f"object, got {got}")
     flat = flatten_parameters(table)
+    import types
+
+    from omnijax.identify.parameters import geometry_values
+
+    position = table.get("wheel_position")
+    try:  # the layout lengths of the true wheel positions, for a fit that frees them
+        lengths = geometry_values(types.SimpleNamespace(wheel_position=np.asarray(position, float)))
+    except (TypeError, ValueError, IndexError):
+        lengths = {}
+    for name, value in lengths.items():
+        if name not in table and np.ndim(position) == 2 and np.shape(position)[1] == 2:
+            flat.update(flatten_parameters({name: np.asarray(value).tolist()}))
     # synthetic's truth.json keeps the clock offset apart: joint clock minus pose clock, the
     # sign of the fit's time_offset (omnijax.identify.kinematic, omnijax.signals.resample).
     offset = body.get("clock_offset_s")

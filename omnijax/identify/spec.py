@@ -21,8 +21,8 @@ import numpy as np
 
 from omnijax.errors import InputError, SpecError
 from omnijax.identify.derived import POSE_SOURCES
-from omnijax.identify.parameters import TABLE
-from omnijax.robot import Robot
+from omnijax.identify.parameters import GEOMETRY, TABLE, geometry_values, initial_value
+from omnijax.robot import Robot, geometry_numpy
 from omnijax.robot_table import robot_from_table
 
 __all__ = ["FitSpec", "ParameterSpec", "NoiseSpec", "MethodSpec", "TorqueSpec", "load_spec", "PARAMETERS"]
@@ -372,6 +372,35 @@ def _method(where, table: dict) -> MethodSpec:
 _TOP_KEYS = {"description", "truth", "robot", "parameters", "log", "torque", "noise", "method"}
 
 
+def _check_geometry(where, robot: Robot, parameters: dict) -> None:
+    """A free layout length needs wheels it can scale, and one way of scaling them."""
+    free = [name for name in GEOMETRY if parameters[name].free]
+    if "wheel_distance" in free and len(free) > 1:
+        raise where.error("parameters.wheel_distance", "free",
+                          "false while half_length or half_width is free (both scale the wheel positions)", True)
+    lengths = geometry_values(robot)
+    for name in free:
+        value = np.atleast_1d(lengths[name])
+        if not np.all(value > 0):
+            raise where.error(f"parameters.{name}", "free", f"false: [robot] puts a wheel at {name} 0, which no "
+                              "scale moves", True)
+    if "half_length" in free and "half_width" in free:
+        # Kinematics and dynamics see the geometry only through the levers L_i = x_i l_y,i − y_i l_x,i:
+        # where dL/d(half_length) and dL/d(half_width) are parallel (a mecanum X: |l_x| = |l_y|),
+        # only one combination of the two is in the data.
+        wrench, _ = geometry_numpy(robot)
+        position = np.asarray(robot.wheel_position, float)
+        by_length = position[:, 0] / lengths["half_length"] * wrench[1]
+        by_width = -position[:, 1] / lengths["half_width"] * wrench[0]
+        cosine = abs(by_length @ by_width) / max(np.linalg.norm(by_length) * np.linalg.norm(by_width), 1e-300)
+        if cosine > 1 - 1e-9:
+            raise where.error("parameters.half_width", "free",
+                              "false while half_length is free: this layout's wheel levers (all that the "
+                              "kinematics and the dynamics see of its geometry) change with the two only through "
+                              "one combination (for a mecanum X, half_length + half_width), so they cannot both be "
+                              "found; free one of them, or wheel_distance", True)
+
+
 def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
     """Read and check a fit spec.
 
@@ -427,10 +456,11 @@ def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
     for name, p in parameters.items():
         if name == "time_offset" or p.lower is None and p.upper is None:
             continue
-        value = np.asarray(getattr(robot, name), float)
+        value = initial_value(robot, name)
         if (p.lower is not None and np.any(value < p.lower)) or (p.upper is not None and np.any(value > p.upper)):
             raise where.error(f"parameters.{name}", "lower" if p.lower is not None and np.any(value < p.lower) else "upper",
                               f"bounds that hold the initial value {value.ravel().tolist()} from [robot]",
                               p.lower if p.lower is not None and np.any(value < p.lower) else p.upper)
+    _check_geometry(where, robot, parameters)
     return FitSpec(robot=robot, parameters=parameters, mapping=mapping, truth=truth, source=source,
                    torque=torque, noise=noise, method=method, description=description, pose_source=pose_source)
