@@ -23,9 +23,12 @@ Every layout also takes ``wheel_radius`` (m), ``mass`` (kg), ``inertia`` (kg·m�
 ½ M R² with R the farthest wheel, eq 2.2), ``roller_angle`` (rad, |δ| < π/2; default the
 layout's: 0, mecanum ±π/4; one value for mecanum sets |δ| of its X pattern (−δ, +δ, +δ, −δ)),
 ``rolling_friction`` (m, default 0), ``wheel_inertia`` (kg·m², default 0),
-``viscous_friction`` (N·m·s/rad, default 0) and ``friction_width`` (rad/s, default 0.05).
-Per-wheel values (``wheel_radius``, ``roller_angle``, ``rolling_friction``, ``wheel_inertia``,
-``viscous_friction``, and ``wheel_distance`` of seed) are one number or a list of N.
+``viscous_friction`` (N·m·s/rad, default 0), ``friction_width`` (rad/s, default 0.05) and
+``wheel_direction`` (+1 or −1 per wheel, default +1: −1 for a wheel whose joint is mounted the
+other way round, so that its positive speed rolls it backwards; its rolling direction α_i is
+turned by π). Per-wheel values (``wheel_radius``, ``roller_angle``, ``rolling_friction``,
+``wheel_inertia``, ``viscous_friction``, ``wheel_direction``, and ``wheel_distance`` of seed)
+are one number or a list of N.
 
 Required keys and defaults
 --------------------------
@@ -81,7 +84,7 @@ __all__ = [
 
 LAYOUTS = ("omni", "mecanum", "custom", "seed")
 _COMMON_KEYS = ("wheel_radius", "mass", "inertia", "roller_angle", "rolling_friction", "wheel_inertia",
-                "viscous_friction", "friction_width")
+                "viscous_friction", "friction_width", "wheel_direction")
 # Each layout's keys in the order a checked table lists them (and a sweep grids them).
 LAYOUT_KEYS: dict[str, tuple[str, ...]] = {
     "omni": ("n_wheels", "wheel_distance", "angle_offset") + _COMMON_KEYS,
@@ -101,8 +104,9 @@ _NONNEGATIVE = ("a number >= 0", lambda v: v >= 0)
 _ROLLER = ("an angle in rad with |δ| < π/2", lambda v: abs(v) < math.pi / 2)
 _SCALARS = {"wheel_distance": _POSITIVE, "angle_offset": _ANY, "half_length": _POSITIVE, "half_width": _POSITIVE,
             "mass": _POSITIVE, "inertia": _POSITIVE, "friction_width": _POSITIVE}
+_DIRECTION = ("+1 or -1", lambda v: v in (1, -1))
 _PER_WHEEL = {"wheel_radius": _POSITIVE, "roller_angle": _ROLLER, "rolling_friction": _NONNEGATIVE,
-              "wheel_inertia": _NONNEGATIVE, "viscous_friction": _NONNEGATIVE}
+              "wheel_inertia": _NONNEGATIVE, "viscous_friction": _NONNEGATIVE, "wheel_direction": _DIRECTION}
 
 
 def robot_from_table(
@@ -326,8 +330,18 @@ def _positions(prefix: str, key: str, value, n: int) -> list[list[float]]:
 def _build(table: dict, dtype) -> Robot:
     """The Robot of a checked table (ValueError from the builders' and Robot's own checks)."""
     layout, n = table["layout"], wheel_count(table)
-    if layout == "custom":
-        return _custom(table, n, dtype)
+    robot = _custom(table, n, dtype) if layout == "custom" else _from_builder(table, n, dtype)
+    if "wheel_direction" not in table:
+        return robot
+    # A joint mounted the other way round: its positive speed rolls the wheel backwards, which is
+    # the same wheel with its rolling direction τ_i turned by π (the roller axis's line is kept).
+    reversed_ = np.broadcast_to(np.asarray(table["wheel_direction"], float) < 0, (n,))
+    return robot.replace(wheel_angle=robot.wheel_angle + jnp.asarray(np.where(reversed_, math.pi, 0.0),
+                                                                      robot.wheel_angle.dtype))
+
+
+def _from_builder(table: dict, n: int, dtype) -> Robot:
+    layout = table["layout"]
     common = dict(
         inertia=table.get("inertia"),
         rolling_friction=table.get("rolling_friction", 0.0),

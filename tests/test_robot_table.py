@@ -39,7 +39,7 @@ def test_the_key_sets():
     assert ROBOT_KEYS == {
         "layout", "n_wheels", "wheel_distance", "angle_offset", "half_length", "half_width", "wheel_position",
         "wheel_angle", "alpha", "roller_angle", "wheel_radius", "mass", "inertia", "rolling_friction",
-        "wheel_inertia", "viscous_friction", "friction_width",
+        "wheel_inertia", "viscous_friction", "friction_width", "wheel_direction",
     }
     assert REQUIRED <= ROBOT_KEYS and all(set(keys) <= ROBOT_KEYS for keys in LAYOUT_KEYS.values())
 
@@ -117,12 +117,12 @@ def test_parse_table_fills_the_callers_defaults_for_its_layout_only():
     "change, message",
     [
         ({"masss": 3.0}, "robot.masss: unknown key (expected one of angle_offset, friction_width, inertia, layout, "
-                         "mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_distance, "
-                         "wheel_inertia, wheel_radius)"),
+                         "mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_direction, "
+                         "wheel_distance, wheel_inertia, wheel_radius)"),
         ({"alpha": [0.0, 2.0, 4.0]}, "robot.alpha: unknown key for layout 'omni' (expected one of angle_offset, "
                                      "friction_width, inertia, layout, mass, n_wheels, roller_angle, "
-                                     "rolling_friction, viscous_friction, wheel_distance, wheel_inertia, "
-                                     "wheel_radius)"),
+                                     "rolling_friction, viscous_friction, wheel_direction, wheel_distance, "
+                                     "wheel_inertia, wheel_radius)"),
         ({"layout": "tank"}, "robot.layout: expected one of 'omni', 'mecanum', 'custom', 'seed', got 'tank'"),
         ({"mass": -1.0}, "robot.mass: expected a number > 0, got -1.0"),
         ({"mass": "heavy"}, "robot.mass: expected a number > 0, got 'heavy'"),
@@ -211,11 +211,11 @@ SAME_MISTAKES = [
     ({"wheel_radius": [0.05, 0.05]}, {"wheel_radius": [[0.05, 0.05]]},
      "wheel_radius: expected one value or 3 (one per wheel), got 2"),
     ({"masss": 3.0}, {"masss": 3.0}, "masss: unknown key (expected one of angle_offset, friction_width, inertia, "
-     "layout, mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_distance, wheel_inertia, "
-     "wheel_radius)"),
+     "layout, mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_direction, wheel_distance, "
+     "wheel_inertia, wheel_radius)"),
     ({"half_width": 0.15}, {"half_width": 0.15}, "half_width: unknown key for layout 'omni' (expected one of "
      "angle_offset, friction_width, inertia, layout, mass, n_wheels, roller_angle, rolling_friction, "
-     "viscous_friction, wheel_distance, wheel_inertia, wheel_radius)"),
+     "viscous_friction, wheel_direction, wheel_distance, wheel_inertia, wheel_radius)"),
     ({"n_wheels": 2}, {"n_wheels": [2, 3]}, "n_wheels: expected an integer >= 3, got 2"),
     ({"layout": "tank"}, {"layout": "tank"}, "layout: expected one of 'omni', 'mecanum', 'custom', 'seed', got 'tank'"),
 ]
@@ -236,3 +236,22 @@ def test_the_three_spec_kinds_give_the_same_error_text(robot, robots, message):
     with pytest.raises(SpecError) as sweep_error:
         load_sweep_spec({"robots": {**base, **robots}})
     assert str(sweep_error.value) == f"sweep spec <dict>: robots.{message}"
+
+
+def test_wheel_direction_reverses_a_wheels_speed_and_torque_only():
+    from omnijax.dynamics import wheel_torques_body
+    from omnijax.kinematics import wheel_jacobian
+
+    table = {"layout": "mecanum", "half_length": 0.2, "half_width": 0.15, "wheel_radius": 0.05, "mass": 9.0,
+             "rolling_friction": 0.002, "wheel_inertia": 2e-4}
+    plain = robot_from_table(table, prefix="robot.")
+    flipped = robot_from_table(dict(table, wheel_direction=[1, -1, 1, 1]), prefix="robot.")
+    sign = np.array([1.0, -1.0, 1.0, 1.0])
+    # exact up to sin/cos of α + π: a few ulp
+    np.testing.assert_allclose(np.asarray(wheel_jacobian(flipped)), sign[:, None] * np.asarray(wheel_jacobian(plain)),
+                               rtol=1e-12, atol=1e-12)
+    twist, rate = np.array([0.4, -0.3, 0.8]), np.array([1.0, 0.5, -2.0])
+    np.testing.assert_allclose(np.asarray(wheel_torques_body(flipped, twist, rate)),
+                               sign * np.asarray(wheel_torques_body(plain, twist, rate)), rtol=1e-6, atol=1e-9)
+    with pytest.raises(SpecError, match=r"robot\.wheel_direction\[2\]: expected \+1 or -1, got 0"):
+        robot_from_table(dict(table, wheel_direction=[1, 1, 0, 1]), prefix="robot.")
