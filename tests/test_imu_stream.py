@@ -1,0 +1,58 @@
+"""The IMU yaw stream (omnijax.identify.imu): the gyro fixes the radii where no pose is logged.
+
+Logs from omnijax.synthetic with an [imu] table (its gyro is the simulated body's yaw rate plus
+a bias and white noise, sampled on its own clock); the fit is told nothing about the IMU.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omnijax import synthetic
+from omnijax.identify import fit, load_spec
+from omnijax.identify.imu import IMU_YAW
+from omnijax.identify.problem import build_problem
+from omnijax.identify.streams import Point
+
+ROBOT = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.0503, "mass": 12.0,
+         "inertia": 0.215, "rolling_friction": 1e-3, "wheel_inertia": 2e-4}
+GUESS = dict(ROBOT, wheel_radius=0.05, mass=11.0, inertia=0.25)
+BIAS = 0.01  # rad/s: a MEMS gyro's, 10x the noise per window
+# A unit test must not fail by chance: 3.5 standard errors (as test_identify_fit).
+Z_LIMIT = 3.5
+
+
+def _log(seed, **noise):
+    spec = {"duration_s": 20.0, "robot": ROBOT, "imu": {"rate_hz": 200.0, "yaw_rate_bias_rad_s": BIAS, **noise},
+            "log": {"write_pose": False}}
+    return synthetic.make_log(spec, seed)
+
+
+def test_residuals_vanish_at_the_truth_without_noise():
+    log, _ = _log(1, gyro_noise_rad_s=0.0)
+    spec = load_spec({"robot": ROBOT, "parameters": {"time_offset": {"free": False}}})
+    prepared = build_problem(log, spec, streams=("imu_yaw",))
+    data = prepared.problem.streams["imu_yaw"]
+    raw = np.asarray(IMU_YAW.residuals(data, Point(robot=spec.robot, extras={}, values={})))[:, 0]
+    valid = np.asarray(data["valid"]) > 0
+    turned = np.abs(np.asarray(data["heading"])[valid]).mean()
+    # what is left is the wheel-angle noise of the simulation (5e-4 rad per sample) through e:
+    # against heading changes of ~1e-2 rad a window
+    assert np.sqrt(np.mean(raw[valid] ** 2)) < 0.05 * turned
+    wrong = spec.robot.replace(wheel_radius=np.full(3, 0.0503 * 1.02))
+    raw_wrong = np.asarray(IMU_YAW.residuals(data, Point(robot=wrong, extras={}, values={})))[:, 0]
+    assert np.sqrt(np.mean(raw_wrong[valid] ** 2)) > 3 * np.sqrt(np.mean(raw[valid] ** 2))
+
+
+def test_gyro_and_torques_without_a_pose_give_the_radius_and_the_inertia():
+    log, truth = _log(3)
+    assert log.pose is None and log.imu is not None
+    result = fit(log, load_spec({"robot": GUESS, "parameters": {"wheel_radius": {"per_wheel": False},
+                                                                "time_offset": {"free": False}}}))
+    assert result.converged, result.message
+    for name, true in (("wheel_radius", 0.0503), ("mass", 12.0), ("inertia", 0.215)):
+        p = result.parameter(name)
+        assert p.identifiable and abs(p.value - true) < Z_LIMIT * p.standard_error, p
+    assert not any("r–M–J" in w for w in result.identifiability.warnings)
+    assert any(s.name == "imu_yaw" for s in result.residuals)
