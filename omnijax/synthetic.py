@@ -44,6 +44,28 @@ How a log is made
    same motion and noise that differs only in scale.
 6. Dropouts remove messages: each independently with probability ``*_fraction``, and all
    whose true time falls in one of the ``*_windows``.
+7. Optional streams, each where the spec has its table (they leave the rest of the log as it
+   would be without them: their noise comes from random streams of their own):
+   - ``[imu]``: sampled at the middle of a step (t = k / rate_hz + sim_dt_s/2), like the
+     joints, from the state there and its acceleration under the held torque. Angular
+     velocity (0, 0, ω + yaw-rate bias) + noise; specific force at the lever arm r in body
+     axes, R(φ)ᵀ q̈ + α (−r_y, r_x) − ω² (r_x, r_y) + biases + noise on x, y and +g on z
+     (planar: gravity along −z only); orientation the yaw quaternion of φ + offset + noise,
+     or "not measured" (covariance[0] = −1). Stamped on the joint clock (or the pose clock).
+   - ``[wheel_odometry]``: what the robot's drive controller publishes, on the joint clock at
+     every encoder reading (no dropouts): the logged (noisy, quantised) wheel angles
+     dead-reckoned with the kinematics of the controller's robot (radii and wheel positions
+     scaled by its factors), from the zero pose in its ``odom`` frame (the frame's world pose is
+     the true pose at the first reading, in the truth), and the body twist K⁺Δθ / Δt of
+     each step (zero at the first reading).
+   - ``[fused_pose]``: an EKF-like estimate on the same stamps: the wheel odometry's body
+     velocity, the heading rate blended from the IMU's yaw rate (integrated at the IMU's rate,
+     bias and noise kept) and the wheels' (``imu_weight``), and, every
+     ``correction_period_s``, a pull of ``correction_gain`` toward a noisy true pose (an
+     occasional absolute fix), the rest of the path carried along.
+   An absolute pose at a low rate (a lidar localisation) is the tracked pose itself, with
+   ``rates.pose_hz`` and ``[noise]`` set to it; ``log.write_pose = false`` leaves the tracked pose
+   out of the log (wheels and IMU only).
 
 Times in the Log are relative to ``Log.time_origin_ns`` = start_time_s (an epoch time, as ROS
 stamps are), rounded to whole nanoseconds so that writing and reading the log keeps them
@@ -102,7 +124,34 @@ Top level:
 [log]: how ``omnijax simulate`` writes the file
     encoding ("ros2" | "json", "ros2"); pose_type ("pose_stamped" | "odometry" | "tf",
     "pose_stamped"); joint_topic (str, "/joint_states"); pose_topic (str, the writer's
-    default for pose_type); frame_id (str, "world"); child_frame_id (str, "base_link").
+    default for pose_type); frame_id (str, "world"); child_frame_id (str, "base_link");
+    write_pose (bool, true: false writes no tracked pose).
+[imu] (a log has an IMU only where the spec has this table, even empty):
+    rate_hz (Hz, 200.0; a whole number of sim_dt_s); topic ("/imu/data"); frame_id
+    ("imu_link"); clock ("joint" | "pose", "joint": the IMU's stamps carry clock.offset_s like
+    the joints', or none like the pose's); lever_arm_m ([x, y] m, [0, 0]: the IMU from the
+    centre of mass, body frame; its axes are the body's); yaw_rate_bias_rad_s (0.0);
+    accel_bias_m_s2 ([x, y] m/s², [0, 0], body frame); gyro_noise_rad_s (2e-3) and
+    accel_noise_m_s2 (0.02): σ per sample on each axis; orientation (bool, true: false marks
+    it not measured); orientation_noise_rad (2e-3); orientation_offset_rad (0.0: the IMU's
+    world frame turned from the pose's); gravity_m_s2 (9.80665).
+[wheel_odometry] (a nav_msgs/Odometry, pose and twist, where the spec has this table):
+    topic ("/wheel_odom"); frame_id ("odom"); wheel_radius_factor (1.0, one or N values: the
+    controller's radii over the true ones); geometry_factor (1.0: its wheel positions over
+    the true ones).
+[fused_pose] (a nav_msgs/Odometry where the spec has this table):
+    topic ("/odometry/filtered"); frame_id ("odom"); imu_weight (in [0, 1]; default 1 with an
+    [imu] table, else 0; above 0 needs one); correction_period_s (s, 0.0: none);
+    correction_gain (in (0, 1], 0.2); correction_position_m (0.02) and correction_angle_rad
+    (0.01): the absolute fix's noise σ.
+Every stream has a topic of its own (a clash is an error naming the key).
+
+The truth of a log with any of these (or without the tracked pose) also has ``imu``,
+``wheel_odometry`` and ``fused_pose`` (their settings; the controller's radii and positions;
+the odom frame's world pose; the correction times), ``streams`` (each topic: its type, what it
+is derived from, its clock offset to the pose clock) and ``sensor_parameters``, a flat table
+in the fit's conventions: imu_yaw_rate_bias (rad/s), imu_accel_bias ([x, y] m/s²),
+imu_lever_arm ([x, y] m), imu_time_offset (s, IMU clock minus joint clock).
 
 An unknown key or a bad value raises :class:`omnijax.errors.SpecError` naming the key.
 """
@@ -122,7 +171,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax.errors import SpecError
-from omnijax.logs.types import JointStates, Log, PoseTrack
+from omnijax.logs.types import ImuTrack, JointStates, Log, PoseTrack, TwistTrack
 from omnijax.robot_table import parse_table, robot_from_table, wheel_count
 
 __all__ = ["load_spec", "parse_spec", "build_robot", "make_log", "make_logs", "signal_digest"]
@@ -170,6 +219,19 @@ def _choice(*options):
 def _string(key, value):
     if not isinstance(value, str):
         raise SpecError(f"{key}: expected a string, got {value!r}")
+    return value
+
+
+def _boolean(key, value):
+    if not isinstance(value, bool):
+        raise SpecError(f"{key}: expected true or false, got {value!r}")
+    return value
+
+
+def _topic(key, value):
+    value = _string(key, value)
+    if not value:
+        raise SpecError(f"{key}: expected a topic name, got an empty string")
     return value
 
 
@@ -287,6 +349,37 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]] | None] = {
         "pose_topic": (None, _string),
         "frame_id": ("world", _string),
         "child_frame_id": ("base_link", _string),
+        "write_pose": (None, _boolean),  # absent: true
+    },
+    "imu": {
+        "rate_hz": (200.0, _POSITIVE),
+        "topic": ("/imu/data", _topic),
+        "frame_id": ("imu_link", _string),
+        "clock": ("joint", _choice("joint", "pose")),
+        "lever_arm_m": ([0.0, 0.0], _numbers(_number(), length=2)),
+        "yaw_rate_bias_rad_s": (0.0, _number()),
+        "accel_bias_m_s2": ([0.0, 0.0], _numbers(_number(), length=2)),
+        "gyro_noise_rad_s": (2e-3, _NONNEG),
+        "accel_noise_m_s2": (0.02, _NONNEG),
+        "orientation": (True, _boolean),
+        "orientation_noise_rad": (2e-3, _NONNEG),
+        "orientation_offset_rad": (0.0, _number()),
+        "gravity_m_s2": (9.80665, _POSITIVE),
+    },
+    "wheel_odometry": {
+        "topic": ("/wheel_odom", _topic),
+        "frame_id": ("odom", _string),
+        "wheel_radius_factor": (1.0, _one_or_many(_POSITIVE)),
+        "geometry_factor": (1.0, _POSITIVE),
+    },
+    "fused_pose": {
+        "topic": ("/odometry/filtered", _topic),
+        "frame_id": ("odom", _string),
+        "imu_weight": (None, _number(0.0, 1.0)),  # absent: 1 with an [imu] table, else 0
+        "correction_period_s": (0.0, _NONNEG),
+        "correction_gain": (0.2, _number(0.0, 1.0, low_open=True)),
+        "correction_position_m": (0.02, _NONNEG),
+        "correction_angle_rad": (0.01, _NONNEG),
     },
 }
 
@@ -380,6 +473,8 @@ def parse_spec(spec: dict | None = None, *, notes: list | None = None) -> dict:
             continue
         if section in _OPTIONAL_SECTIONS and not given:
             continue  # absent means its defaults; a spec without it stays as it was
+        if section in SENSOR_SECTIONS and section not in spec:
+            continue  # absent: no such stream (an empty table is one with every default)
         for key in given:
             if key not in schema:
                 raise SpecError(f"{section}.{key}: unknown key (expected one of {', '.join(schema)})")
@@ -390,6 +485,8 @@ def parse_spec(spec: dict | None = None, *, notes: list | None = None) -> dict:
             elif default is not None:
                 values[key] = default
         out[section] = values
+    if "fused_pose" in out and "imu_weight" not in out["fused_pose"]:
+        out["fused_pose"]["imu_weight"] = 1.0 if "imu" in out else 0.0
     _check_consistency(out)
     return out
 
@@ -418,6 +515,8 @@ def _steps(rate_hz: float, dt: float, key: str) -> int:
 
 
 _OPTIONAL_SECTIONS = ("effort",)  # kept out of a parsed spec unless given (older specs and truths compare equal)
+# Streams a log has only where the spec has their table (even an empty one)
+SENSOR_SECTIONS = ("imu", "wheel_odometry", "fused_pose")
 
 
 def effort_actuator(spec: dict):
@@ -435,12 +534,38 @@ def effort_actuator(spec: dict):
         raise SpecError(f"effort.{key}: {rest}") from None
 
 
+def _check_sensors(spec: dict) -> None:
+    """The sensor tables against each other: the fused pose's IMU, one topic per stream, per-wheel counts."""
+    n = len(spec["robot"]["joint_names"])
+    factor = spec.get("wheel_odometry", {}).get("wheel_radius_factor", 1.0)
+    if isinstance(factor, list) and len(factor) not in (1, n):
+        raise SpecError(f"wheel_odometry.wheel_radius_factor: expected one value or {n} (one per wheel), "
+                        f"got {len(factor)}")
+    fused = spec.get("fused_pose")
+    if fused is not None and fused.get("imu_weight", 0.0) > 0 and "imu" not in spec:
+        raise SpecError("fused_pose.imu_weight: the fused pose blends the IMU's yaw rate, but the spec has no "
+                        "[imu] table (add one, or set imu_weight = 0)")
+    log = spec["log"]
+    topics = [("log.joint_topic", log["joint_topic"])]
+    if log.get("write_pose", True):
+        from omnijax.logs.writer import DEFAULT_TOPICS
+
+        topics.append(("log.pose_topic", log.get("pose_topic") or DEFAULT_TOPICS[log["pose_type"]]))
+    topics += [(f"{section}.topic", spec[section]["topic"]) for section in SENSOR_SECTIONS if section in spec]
+    for k, (key, topic) in enumerate(topics):
+        for other, seen in topics[:k]:
+            if topic == seen:
+                raise SpecError(f"{key}: expected a topic of its own, got {topic!r}, which {other} uses too")
+
+
 def _check_consistency(spec: dict) -> None:
     effort_actuator(spec)
+    _check_sensors(spec)
     dt = spec["sim_dt_s"]
     joint_steps = _steps(spec["rates"]["joint_hz"], dt, "rates.joint_hz")
     pose_steps = _steps(spec["rates"]["pose_hz"], dt, "rates.pose_hz")
-    if spec["duration_s"] < 2 * max(joint_steps, pose_steps) * dt:
+    imu_steps = _steps(spec["imu"]["rate_hz"], dt, "imu.rate_hz") if "imu" in spec else 1
+    if spec["duration_s"] < 2 * max(joint_steps, pose_steps, imu_steps) * dt:
         raise SpecError(f"duration_s: expected at least two samples of each stream, got {spec['duration_s']} s")
     drive = spec["drive"]
     if drive["min_frequency_hz"] > drive["max_frequency_hz"]:
@@ -563,7 +688,12 @@ def _drive_parameters(spec: dict, seed: int):
 
 @dataclasses.dataclass(frozen=True)
 class _Layout:
-    """The static sample layout: ticks of ``tick_steps`` steps; every pose/joint_every-th tick."""
+    """The static sample layout: ticks of ``tick_steps`` steps; every pose/joint/imu_every-th tick.
+
+    ``extended``: the rollout also returns the mid-step pose at the joint samples and the
+    mid-step state and acceleration at the IMU samples (the truth of the IMU, the wheel
+    odometry and the fused pose); False keeps the graph of a log without them as it was.
+    """
 
     n_ticks: int
     tick_steps: int
@@ -571,6 +701,9 @@ class _Layout:
     joint_every: int
     n_pose: int
     n_joint: int
+    imu_every: int = 0
+    n_imu: int = 0
+    extended: bool = False
 
 
 def _layout(spec: dict) -> _Layout:
@@ -578,12 +711,18 @@ def _layout(spec: dict) -> _Layout:
     joint_steps = _steps(spec["rates"]["joint_hz"], dt, "rates.joint_hz")
     pose_steps = _steps(spec["rates"]["pose_hz"], dt, "rates.pose_hz")
     tick_steps = math.gcd(joint_steps, pose_steps)
+    imu_steps = _steps(spec["imu"]["rate_hz"], dt, "imu.rate_hz") if "imu" in spec else 0
+    if imu_steps:
+        tick_steps = math.gcd(tick_steps, imu_steps)
     # samples at t < duration_s (a little slack for round-off in duration / period)
     n_ticks = int(math.ceil(spec["duration_s"] / (tick_steps * dt) - 1e-9))
     pose_every, joint_every = pose_steps // tick_steps, joint_steps // tick_steps
+    imu_every = imu_steps // tick_steps
     return _Layout(
         n_ticks, tick_steps, pose_every, joint_every,
         -(-n_ticks // pose_every), -(-n_ticks // joint_every),
+        imu_every, -(-n_ticks // imu_every) if imu_every else 0,
+        any(section in spec for section in SENSOR_SECTIONS),
     )
 
 
@@ -604,7 +743,7 @@ def _rollout(robot, params, dt, layout: _Layout):
     afterwards (one rollout then serves every seed that shares the drive). The wheel angles
     start at 0 here; the random initial angles are added with them.
     """
-    from omnijax.dynamics import wheel_torques
+    from omnijax.dynamics import body_acceleration, wheel_torques
     from omnijax.frames import world_to_body
     from omnijax.kinematics import wheel_jacobian
     from omnijax.rollout import step
@@ -645,18 +784,29 @@ def _rollout(robot, params, dt, layout: _Layout):
             (pose1, rate1, angle1, _), _ = jax.lax.scan(
                 fine_step, (pose1, rate1, angle1, t0), jnp.arange(1, layout.tick_steps)
             )
-        return (pose1, rate1, angle1), (pose, angle_m, speed_m, torques)
+        out = (pose, angle_m, speed_m, torques)
+        if layout.extended:
+            # the mid-step state and its acceleration under the held torque: what an IMU sampled there reads
+            out = out + (pose_m, rate_m, body_acceleration(robot, pose_m, rate_m, torques))
+        return (pose1, rate1, angle1), out
 
     pose0 = centre
     rate0 = jnp.zeros(3, centre.dtype)
     angle0 = jnp.zeros(jacobian.shape[0], centre.dtype)
-    _, (poses, angles, speeds, torques) = jax.lax.scan(tick, (pose0, rate0, angle0), jnp.arange(layout.n_ticks))
-    return (
+    _, outs = jax.lax.scan(tick, (pose0, rate0, angle0), jnp.arange(layout.n_ticks))
+    poses, angles, speeds, torques = outs[:4]
+    samples = (
         poses[:: layout.pose_every],
         angles[:: layout.joint_every],
         speeds[:: layout.joint_every],
         torques[:: layout.joint_every],
     )
+    if layout.extended:
+        pose_m, rate_m, accel_m = outs[4:]
+        samples += (pose_m[:: layout.joint_every],)  # the true pose at each joint sample
+        if layout.imu_every:
+            samples += (pose_m[:: layout.imu_every], rate_m[:: layout.imu_every], accel_m[:: layout.imu_every])
+    return samples
 
 
 @functools.lru_cache(maxsize=16)
@@ -720,7 +870,167 @@ def _keep(times: np.ndarray, fraction: float, windows, rng) -> np.ndarray:
     return keep
 
 
-def _sensors(spec: dict, seed: int, layout: _Layout, poses, angles, speeds, torques) -> Log:
+def _specific_force(pose, rate, accel, lever_arm, gravity) -> np.ndarray:
+    """(T, 3) m/s²: the specific force at the IMU, in body axes, of the body's mid-step states.
+
+    a_imu = a_cm + α × r + ω × (ω × r) with r the lever arm (body frame, fixed): in body axes
+    R(φ)ᵀ q̈_xy + α (−r_y, r_x) − ω² (r_x, r_y); gravity along −z only (planar), so +g on z.
+
+    Arguments:
+        pose, rate, accel: (T, 3) world-frame q, q̇, q̈ of the centre of mass.
+        lever_arm: (2,) m, the IMU's position from the centre of mass in the body frame.
+        gravity: m/s².
+    """
+    phi, omega, alpha = pose[:, 2], rate[:, 2], accel[:, 2]
+    c, s = np.cos(phi), np.sin(phi)
+    ax = c * accel[:, 0] + s * accel[:, 1]
+    ay = -s * accel[:, 0] + c * accel[:, 1]
+    rx, ry = lever_arm
+    return np.stack([ax - alpha * ry - omega**2 * rx, ay + alpha * rx - omega**2 * ry,
+                     np.full_like(ax, gravity)], axis=1)
+
+
+def _yaw_quaternion(yaw) -> np.ndarray:
+    """(T, 4) [x, y, z, w] of rotations by yaw (T,) rad about z."""
+    return np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(0.5 * yaw), np.cos(0.5 * yaw)], axis=1)
+
+
+def _imu_samples(spec: dict, seed: int, layout: _Layout, states) -> tuple[np.ndarray, ImuTrack]:
+    """The IMU: (true sample times (I,) s, its track on its clock). ``states``: the mid-step
+    (pose, rate, acceleration) at the IMU samples, each (I, 3), world frame."""
+    imu, dt = spec["imu"], spec["sim_dt_s"]
+    pose, rate, accel = states
+    n = pose.shape[0]
+    t = np.arange(n) * (layout.imu_every * layout.tick_steps * dt) + 0.5 * dt
+    rng = np.random.default_rng([seed, 6])
+    # standard normals in a fixed order, whatever the noise levels
+    z_gyro, z_accel, z_yaw = rng.standard_normal((n, 3)), rng.standard_normal((n, 3)), rng.standard_normal(n)
+    gyro = np.zeros((n, 3))
+    gyro[:, 2] = rate[:, 2] + imu["yaw_rate_bias_rad_s"]
+    gyro += z_gyro * imu["gyro_noise_rad_s"]
+    force = _specific_force(pose, rate, accel, imu["lever_arm_m"], imu["gravity_m_s2"])
+    force[:, :2] += np.asarray(imu["accel_bias_m_s2"])
+    force += z_accel * imu["accel_noise_m_s2"]
+    orientation = None
+    if imu["orientation"]:
+        orientation = _yaw_quaternion(pose[:, 2] + imu["orientation_offset_rad"] + z_yaw * imu["orientation_noise_rad"])
+    offset = spec["clock"]["offset_s"] if imu["clock"] == "joint" else 0.0
+    return t, ImuTrack(_round_ns(t + offset), gyro, force, orientation, imu["topic"], imu["frame_id"])
+
+
+def controller_robot(spec: dict, robot):
+    """The robot a simulated wheel odometry integrates with: the true one, its radii and wheel
+    positions scaled by ``wheel_odometry.wheel_radius_factor`` and ``geometry_factor``."""
+    table = spec.get("wheel_odometry", {})
+    n = robot.n_wheels
+    factor = np.broadcast_to(np.asarray(table.get("wheel_radius_factor", 1.0), float).reshape(-1), (n,))
+    return dataclasses.replace(robot, wheel_radius=robot.wheel_radius * jnp.asarray(factor, robot.wheel_radius.dtype),
+                               wheel_position=robot.wheel_position * table.get("geometry_factor", 1.0))
+
+
+def _relative(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(T, 3) the poses (T, 3) in the frame of ``origin`` (3,) (origin⁻¹ ∘ pose), headings unwrapped as given."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    dx, dy = poses[:, 0] - origin[0], poses[:, 1] - origin[1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, poses[:, 2] - origin[2]], axis=1)
+
+
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(T, 3) a (3,) ∘ b (T, 3)."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.stack([a[0] + c * b[:, 0] - s * b[:, 1], a[1] + s * b[:, 0] + c * b[:, 1], a[2] + b[:, 2]], axis=1)
+
+
+@jax.jit
+def _wheel_odometry(robot, angle):
+    """(increments (T − 1, 3), poses (T, 3) from the zero pose) of wheel angles (T, N): one compiled program."""
+    from omnijax.kinematics import integrate_twist, odometry_increments
+
+    increments = odometry_increments(robot, angle)
+    return increments, integrate_twist(jnp.zeros(3, angle.dtype), increments)
+
+
+@jax.jit
+def _integrate(increments):
+    """Poses (T + 1, 3) from the zero pose and body-frame increments (T, 3)."""
+    from omnijax.kinematics import integrate_twist
+
+    return integrate_twist(jnp.zeros(3, increments.dtype), increments)
+
+
+def _odometry_streams(spec: dict, seed: int, layout: _Layout, robot, angle, t_joint, true_pose, imu) -> tuple:
+    """The wheel odometry and the fused pose, each a (PoseTrack, TwistTrack) pair, and their truth.
+
+    Arguments:
+        angle: (T, N) rad, the wheel angles as the encoders give them (noise, quantisation)
+            at every joint sample; t_joint: (T,) s, their true times; true_pose: (T, 3) the
+            true pose there.
+        imu: (true times, ImuTrack) or None.
+    """
+    dt_joint = layout.joint_every * layout.tick_steps * spec["sim_dt_s"]
+    stamps = _round_ns(t_joint + spec["clock"]["offset_s"])  # published by the robot: the joint clock
+    child = spec["log"]["child_frame_id"]
+    with jax.enable_x64(True):
+        ctrl = controller_robot(spec, robot)
+        increments, wheel_pose = (np.asarray(a, np.float64) for a in _wheel_odometry(ctrl, jnp.asarray(angle)))
+    twist = np.vstack([np.zeros((1, 3)), increments / dt_joint])  # the controller has no speed before its 2nd reading
+    origin = true_pose[0]  # the odom frame: where the robot was at the first encoder reading
+    extras, truth = [], {}
+    if "wheel_odometry" in spec:
+        table = spec["wheel_odometry"]
+        extras += [PoseTrack(stamps, wheel_pose, table["topic"], table["frame_id"], child),
+                   TwistTrack(stamps, twist, table["topic"], child)]
+        truth["wheel_odometry"] = {
+            **table, "child_frame_id": child, "derived_from": "the wheel encoders (the logged, noisy angles)",
+            "wheel_radius": _floats(ctrl.wheel_radius), "wheel_position": _floats(ctrl.wheel_position),
+            "odom_origin_in_world": _floats(origin),
+            "odom_origin_meaning": "the true pose [x m, y m, φ rad] at the first joint sample: odometry pose p "
+            "is the world pose origin ∘ p",
+        }
+    if "fused_pose" in spec:
+        table = spec["fused_pose"]
+        weight = table["imu_weight"]
+        dphi = increments[:, 2].copy()
+        if weight > 0:
+            # the filter takes every IMU message: its yaw rate (bias and noise kept) integrated at the IMU's rate
+            t_imu, track = imu
+            gyro = track.angular_velocity[:, 2]
+            turned = np.concatenate([[0.0], np.cumsum(0.5 * (gyro[1:] + gyro[:-1]) * np.diff(t_imu))])
+            dphi = weight * np.diff(np.interp(t_joint, t_imu, turned)) + (1.0 - weight) * dphi
+        fused_inc = np.column_stack([increments[:, :2], dphi])
+        with jax.enable_x64(True):
+            fused = np.array(_integrate(jnp.asarray(fused_inc)), np.float64)
+        period = table["correction_period_s"]
+        corrections = []
+        if period > 0:
+            k = np.flatnonzero(np.diff(np.floor(t_joint / period)) > 0) + 1
+            rng = np.random.default_rng([seed, 7])
+            noise = rng.standard_normal((len(k), 3)) * np.array(
+                [table["correction_position_m"], table["correction_position_m"], table["correction_angle_rad"]])
+            fix = _relative(origin, true_pose[k]) + noise
+            for j, row in zip(k, fix):
+                # blend toward the absolute fix, then carry the rest of the path along with it
+                error = row - fused[j]
+                error[2] = (error[2] + np.pi) % (2.0 * np.pi) - np.pi
+                corrected = fused[j] + table["correction_gain"] * error
+                fused[j:] = _compose(corrected, _relative(fused[j], fused[j:]))
+                corrections.append(float(t_joint[j]))
+        fused_twist = np.vstack([np.zeros((1, 3)), fused_inc / dt_joint])
+        extras += [PoseTrack(stamps, fused, table["topic"], table["frame_id"], child),
+                   TwistTrack(stamps, fused_twist, table["topic"], child)]
+        truth["fused_pose"] = {
+            **table, "child_frame_id": child, "odom_origin_in_world": _floats(origin),
+            "derived_from": "the wheel odometry's body velocity (controller geometry), the heading rate "
+            f"{weight:g} × the IMU's yaw rate + {1 - weight:g} × the wheels'"
+            + (f", pulled toward a noisy true pose every {period:g} s (gain {table['correction_gain']:g})"
+               if period > 0 else ", no absolute correction"),
+            "correction_times_s": corrections,
+        }
+    return tuple(extras), truth
+
+
+def _sensors(spec: dict, seed: int, layout: _Layout, poses, angles, speeds, torques, robot=None,
+             extended=None) -> tuple[Log, dict]:
     noise, dt = spec["noise"], spec["sim_dt_s"]
     n = angles.shape[1]
     rng = np.random.default_rng([seed, 3])
@@ -770,8 +1080,18 @@ def _sensors(spec: dict, seed: int, layout: _Layout, poses, angles, speeds, torq
         frame_id=log_spec["frame_id"],
         child_frame_id=log_spec["child_frame_id"],
     )
+    if not log_spec.get("write_pose", True):
+        track = None
     origin = int(round(spec["start_time_s"] * 1e9))
-    return Log(joints=joints, pose=track, source="", notes=(), time_origin_ns=origin)
+    imu, extras, truth = None, (), {}
+    if layout.extended:
+        joint_pose, *imu_states = extended
+        imu = _imu_samples(spec, seed, layout, imu_states) if "imu" in spec else None
+        if "wheel_odometry" in spec or "fused_pose" in spec:
+            extras, truth = _odometry_streams(spec, seed, layout, robot, angle, t_joint, joint_pose, imu)
+    log = Log(joints=joints, pose=track, source="", notes=(), time_origin_ns=origin,
+              imu=None if imu is None else imu[1], extras=extras)
+    return log, truth
 
 
 # --------------------------------------------------------------------------- digests and truth
@@ -789,16 +1109,18 @@ def signal_digest(log: Log) -> dict:
     """A summary of a log's recorded signals, to check a file read back against its truth.
 
     Arguments:
-        log: a :class:`~omnijax.logs.Log` with joints and pose.
+        log: a :class:`~omnijax.logs.Log` with joints (and a pose, an IMU where it has them).
 
     Returns:
         {"joints": {"names", "count", "first_stamp_ns", "last_stamp_ns", "position_mean",
         "velocity_mean", "effort_mean"}, "pose": {"count", "first_stamp_ns",
-        "last_stamp_ns", "mean"}}: stamps as absolute integer ns (independent of the time
+        "last_stamp_ns", "mean"} (None without a pose)}, and where the log has an IMU
+        "imu": {"count", "first_stamp_ns", "last_stamp_ns", "angular_velocity_mean",
+        "linear_acceleration_mean"}: stamps as absolute integer ns (independent of the time
         origin a reader picks), means per column.
     """
     joints, pose = log.joints, log.pose
-    return {
+    digest = {
         "joints": {
             "names": list(joints.names),
             "count": int(joints.time.shape[0]),
@@ -808,13 +1130,23 @@ def signal_digest(log: Log) -> dict:
             "velocity_mean": _stats(joints.velocity),
             "effort_mean": _stats(joints.effort),
         },
-        "pose": {
+        "pose": None if pose is None else {
             "count": int(pose.time.shape[0]),
             "first_stamp_ns": _stamp_ns(log, pose.time[0]),
             "last_stamp_ns": _stamp_ns(log, pose.time[-1]),
             "mean": _stats(pose.pose),
         },
     }
+    if log.imu is not None:
+        imu = log.imu
+        digest["imu"] = {
+            "count": int(imu.time.shape[0]),
+            "first_stamp_ns": _stamp_ns(log, imu.time[0]),
+            "last_stamp_ns": _stamp_ns(log, imu.time[-1]),
+            "angular_velocity_mean": _stats(imu.angular_velocity),
+            "linear_acceleration_mean": _stats(imu.linear_acceleration),
+        }
+    return digest
 
 
 def _floats(value) -> Any:
@@ -822,7 +1154,51 @@ def _floats(value) -> Any:
     return float(array) if array.ndim == 0 else array.tolist()
 
 
-def _truth(spec: dict, seed: int, robot, log: Log, motion: dict) -> dict:
+def _sensor_truth(spec: dict, log: Log, streams: dict) -> dict:
+    """The truth of the IMU, the wheel odometry and the fused pose, and what each topic is: only
+    for a spec with any of them (or without the tracked pose), so older truths stay as they were."""
+    if not any(section in spec for section in SENSOR_SECTIONS) and spec["log"].get("write_pose", True):
+        return {}
+    from omnijax.logs.writer import DEFAULT_TOPICS
+
+    settings = spec["log"]
+    offset = spec["clock"]["offset_s"]
+    listing = [{"topic": settings["joint_topic"], "type": "sensor_msgs/msg/JointState",
+                "source": "wheel encoders and effort", "clock_offset_s": offset}]
+    if settings.get("write_pose", True):
+        listing.append({"topic": settings.get("pose_topic") or DEFAULT_TOPICS[settings["pose_type"]],
+                        "type": {"pose_stamped": "geometry_msgs/msg/PoseStamped", "odometry": "nav_msgs/msg/Odometry",
+                                 "tf": "tf2_msgs/msg/TFMessage"}[settings["pose_type"]],
+                        "source": "absolute pose: the simulation's tracked pose (motion capture, or lidar-like at "
+                                  "a low rate and a high noise)", "clock_offset_s": 0.0})
+    out: dict[str, Any] = {}
+    parameters: dict[str, Any] = {}
+    if "imu" in spec:
+        imu = spec["imu"]
+        imu_offset = offset if imu["clock"] == "joint" else 0.0
+        out["imu"] = {**imu, "clock_offset_s": imu_offset, "sample_phase_s": 0.5 * spec["sim_dt_s"],
+                      "clock_offset_meaning": "IMU stamps minus pose stamps for the same instant"}
+        parameters.update({"imu_yaw_rate_bias": imu["yaw_rate_bias_rad_s"], "imu_accel_bias": imu["accel_bias_m_s2"],
+                           "imu_lever_arm": imu["lever_arm_m"], "imu_time_offset": imu_offset - offset})
+        listing.append({"topic": imu["topic"], "type": "sensor_msgs/msg/Imu", "source": "IMU",
+                        "clock_offset_s": imu_offset})
+    for section, what in (("wheel_odometry", "derived from the wheels: the controller's wheel odometry"),
+                          ("fused_pose", "derived from the wheels: wheel odometry fused with the IMU yaw rate "
+                                         "(EKF-like)")):
+        if section in spec:
+            out[section] = streams[section]
+            listing.append({"topic": spec[section]["topic"], "type": "nav_msgs/msg/Odometry", "source": what,
+                            "clock_offset_s": offset})
+    out["streams"] = listing
+    out["sensor_parameters"] = parameters
+    out["sensor_parameters_meaning"] = (
+        "imu_yaw_rate_bias rad/s (measured minus true yaw rate); imu_accel_bias [x, y] m/s² (body frame, measured "
+        "minus true specific force); imu_lever_arm [x, y] m (the IMU from the centre of mass, body frame); "
+        "imu_time_offset s (IMU clock minus joint clock, the sign of time_offset)")
+    return out
+
+
+def _truth(spec: dict, seed: int, robot, log: Log, motion: dict, streams: dict | None = None) -> dict:
     from omnijax import __version__
 
     return {
@@ -859,6 +1235,7 @@ def _truth(spec: dict, seed: int, robot, log: Log, motion: dict) -> dict:
         "time_origin_ns": int(log.time_origin_ns),
         "motion": motion,
         "signals": signal_digest(log),
+        **_sensor_truth(spec, log, streams or {}),
         "spec": spec,
     }
 
@@ -906,7 +1283,7 @@ def make_logs(spec: dict | None, seeds) -> list[tuple[Log, dict]]:
         inputs = [_drive_inputs(spec, d) for d in unique]
         stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs), jnp.float64), *inputs)
         outputs = _compiled(layout)(robot, stacked, jnp.float64(spec["sim_dt_s"]))
-        poses, angles, speeds, torques = (np.asarray(o, np.float64) for o in outputs)
+        poses, angles, speeds, torques, *extended = (np.asarray(o, np.float64) for o in outputs)
     dt = spec["sim_dt_s"]
     t_joint = np.arange(layout.n_joint) * (layout.joint_every * layout.tick_steps * dt) + 0.5 * dt
     dt_pose = layout.pose_every * layout.tick_steps * dt
@@ -915,9 +1292,10 @@ def make_logs(spec: dict | None, seeds) -> list[tuple[Log, dict]]:
         i = unique.index(d)
         angle0 = np.random.default_rng([s, 5]).uniform(0.0, 2.0 * np.pi, robot.n_wheels)
         applied = torques[i] + _internal_torques(spec, s, projector, t_joint)
-        log = _sensors(spec, s, layout, poses[i], angles[i] + angle0, speeds[i], applied)
+        log, streams = _sensors(spec, s, layout, poses[i], angles[i] + angle0, speeds[i], applied, robot,
+                                [e[i] for e in extended])
         motion = _motion_summary(robot, poses[i], speeds[i], applied, dt_pose)
-        results.append((log, _truth(spec, s, robot, log, motion)))
+        results.append((log, _truth(spec, s, robot, log, motion, streams)))
     return results
 
 

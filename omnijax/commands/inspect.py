@@ -1,8 +1,10 @@
 """``omnijax inspect LOG.mcap [LOG2.mcap ...]``: a log's channels, and whether and how a fit could use it.
 
 Lists every channel (topic, schema, encodings, message count, rate, duration, largest gap,
-gaps over the limit), then what a fit would use (the joint channel and its joint names,
-the pose source) by reading the log as :func:`omnijax.logs.read_log` would. Counts come
+gaps over the limit), what each stream of a kind the reader knows could give a fit (wheel
+states, an absolute pose, an IMU, a body twist), then what a fit would use (the joint channel
+and its joint names, the pose source, the IMU and twist channels) by reading the log as
+:func:`omnijax.logs.read_log` would. Counts come
 from the summary section's statistics when the file has them (a scan gives the message
 times for rates and gaps either way); the first line says where they came from and what
 the summary section lacks (no summary section, one without statistics or without chunk
@@ -34,6 +36,18 @@ from omnijax.logs.reader import LogMapping, read_scan
 # Logs above this size take a second or more to scan: say so on stderr first.
 PROGRESS_BYTES = 30_000_000
 
+# What a stream of each kind can tell a fit, in words (the channel listing's "use").
+USES = {
+    "joint_state": "wheel angles, speeds and efforts: the wheel side of every fit",
+    "pose_stamped": "an absolute pose: wheel radii and clock offset against the wheels; M, J, η with the efforts",
+    "tf": "an absolute pose (one child frame): as a PoseStamped",
+    "odometry": "a pose and a body twist; the wheels' own odometry, or an EKF fed by it, cannot calibrate the "
+                "wheel radii (it is made from them)",
+    "imu": "yaw rate (with a bias) and body acceleration (with biases, at a lever arm), the orientation's yaw "
+           "where logged: a motion reference without motion capture",
+    "twist_stamped": "a body twist (v_x, v_y, ω): a velocity reference, unless it is derived from the wheels",
+}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``inspect`` flags."""
@@ -43,6 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--joint-names", help="comma-separated wheel joint names, in wheel order")
     parser.add_argument("--pose-topic", help="the pose channel (PoseStamped, Odometry or TFMessage)")
     parser.add_argument("--child-frame", help="the body frame in a TFMessage / Odometry channel")
+    parser.add_argument("--imu-topic", help="the sensor_msgs/Imu channel (default: the only one)")
+    parser.add_argument("--twist-topic", help="the twist channel (Odometry or TwistStamped; default: the only one)")
     parser.add_argument("--stamp", choices=("header", "log_time"), default="header",
                         help="time base: header stamps (default) or log times")
     parser.add_argument("--allow-damage", action="store_true",
@@ -98,6 +114,7 @@ def _channel_rows(scan, max_gap_s, summary):
             "schema_encoding": ch.schema_encoding,
             "message_encoding": ch.message_encoding,
             "kind": msgdefs.kind_of(ch.schema_name),
+            "use": USES.get(msgdefs.kind_of(ch.schema_name)),
             "messages": n,
             "first_log_time_s": float(t[0]) / 1e9 if n else None,
             "duration_s": duration,
@@ -109,6 +126,12 @@ def _channel_rows(scan, max_gap_s, summary):
             row["summary_messages"] = summary[0].get(ch.topic)
         rows.append(row)
     return rows
+
+
+def _rate(t) -> float | None:
+    """Samples per second over a stream's span (None for one sample)."""
+    span = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    return (len(t) - 1) / span if span > 0 else None
 
 
 def _fmt(value, spec):
@@ -136,7 +159,8 @@ def _inspect(path: Path, args: argparse.Namespace, indent) -> int:
         joint_topic=args.joint_topic,
         joint_names=tuple(n.strip() for n in args.joint_names.split(",")) if args.joint_names else None,
         pose_topic=args.pose_topic, child_frame=args.child_frame, stamp=args.stamp,
-        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None)
+        max_gap_s=args.max_gap if args.max_gap and args.max_gap > 0 else None,
+        imu_topic=getattr(args, "imu_topic", None), twist_topic=getattr(args, "twist_topic", None))
     files = [path] if path.is_file() else [*path.glob("*.mcap"), *path.glob("*.mcap.zstd")] if path.is_dir() else []
     size = sum(f.stat().st_size for f in files)
     if size > PROGRESS_BYTES:
@@ -161,6 +185,18 @@ def _inspect(path: Path, args: argparse.Namespace, indent) -> int:
             p = log.pose
             fit["pose"] = {"topic": p.topic, "frame_id": p.frame_id, "child_frame_id": p.child_frame_id,
                            "samples": int(p.time.size), "start_s": float(p.time[0]), "end_s": float(p.time[-1])}
+        if log.imu is not None:
+            i = log.imu
+            fit["imu"] = {"topic": i.topic, "frame_id": i.frame_id, "samples": int(i.time.size),
+                          "start_s": float(i.time[0]), "end_s": float(i.time[-1]), "rate_hz": _rate(i.time),
+                          "has_angular_velocity": bool(np.isfinite(i.angular_velocity).all(axis=1).any()),
+                          "has_linear_acceleration": bool(np.isfinite(i.linear_acceleration).all(axis=1).any()),
+                          "has_orientation": i.orientation is not None}
+        if log.twist is not None:
+            w = log.twist
+            fit["twist"] = {"topic": w.topic, "frame_id": w.frame_id, "samples": int(w.time.size),
+                            "start_s": float(w.time[0]), "end_s": float(w.time[-1]), "rate_hz": _rate(w.time),
+                            "same_channel_as_pose": log.pose is not None and log.pose.topic == w.topic}
         fit["time_origin_ns"] = log.time_origin_ns
     damage = [] if args.allow_damage else list(scan.notes)
     # scan.info is printed as notes of its own (and reaches log.notes too: not a warning twice)
@@ -188,6 +224,11 @@ def _inspect(path: Path, args: argparse.Namespace, indent) -> int:
             print(f"{r['topic']:<24} {r['schema'] or '(none)':<30} {r['message_encoding']:<5} {r['messages']:>8} "
                   f"{_fmt(r['rate_hz'], '9.2f')} {_fmt(r['duration_s'], '9.3f')} {_fmt(r['max_gap_s'], '9.4f')} "
                   f"{r['gaps_over_limit']}")
+        usable = [r for r in rows if r["use"]]
+        if usable:
+            print("what each stream can give a fit:")
+            for r in usable:
+                print(f"  {r['topic']}: {r['use']}")
         if fit is not None:
             if "joints" in fit:
                 j = fit["joints"]
@@ -197,6 +238,19 @@ def _inspect(path: Path, args: argparse.Namespace, indent) -> int:
                 p = fit["pose"]
                 print(f"fit would use pose:   {p['topic']} {p['frame_id']} -> {p['child_frame_id']} "
                       f"({p['samples']} samples, {p['start_s']:.3f} to {p['end_s']:.3f} s)")
+            if "imu" in fit:
+                i = fit["imu"]
+                has = [what for what, key in (("yaw rate", "has_angular_velocity"),
+                                              ("acceleration", "has_linear_acceleration"),
+                                              ("orientation", "has_orientation")) if i[key]]
+                print(f"IMU for a fit:        {i['topic']} {i['frame_id']} ({i['samples']} samples at "
+                      f"{_fmt(i['rate_hz'], '.1f')} Hz, {i['start_s']:.3f} to {i['end_s']:.3f} s; "
+                      f"{', '.join(has) or 'nothing measured'})")
+            if "twist" in fit:
+                w = fit["twist"]
+                same = ", the pose's channel" if w["same_channel_as_pose"] else ""
+                print(f"twist for a fit:      {w['topic']} in {w['frame_id']} ({w['samples']} samples at "
+                      f"{_fmt(w['rate_hz'], '.1f')} Hz, {w['start_s']:.3f} to {w['end_s']:.3f} s{same})")
     for note in warnings:
         print(f"omnijax inspect: warning: {note}", file=sys.stderr)
     if error is not None:

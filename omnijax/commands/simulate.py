@@ -22,8 +22,9 @@ from omnijax.errors import InputError, SpecError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``omnijax simulate``."""
     parser.epilog = (
-        "Spec keys: [robot], [drive], [controller], [rates], [noise], [clock], [dropouts], [log]; "
-        "each is documented in data/README.md and in the omnijax.synthetic module docstring."
+        "Spec keys: [robot], [drive], [controller], [rates], [noise], [effort], [clock], [dropouts], [log], "
+        "and the optional streams [imu], [wheel_odometry], [fused_pose]; each is documented in data/README.md "
+        "and in the omnijax.synthetic module docstring."
     )
     parser.add_argument("--spec", type=Path, help="simulation spec (TOML); default: all defaults")
     parser.add_argument("--out", type=Path, required=True, help="the MCAP log to write")
@@ -42,6 +43,7 @@ def truth_path(out: Path) -> Path:
 def run(args: argparse.Namespace) -> int:
     """Simulate, write the log and the truth; returns the exit status."""
     from omnijax import synthetic
+    from omnijax.logs.types import PoseTrack
     from omnijax.logs.writer import DEFAULT_TOPICS, write_log
 
     started = time.perf_counter()
@@ -64,20 +66,33 @@ def run(args: argparse.Namespace) -> int:
     write_log(
         out, log, encoding=settings["encoding"], pose_type=settings["pose_type"],
         joint_topic=settings["joint_topic"], pose_topic=settings.get("pose_topic"),
+        imu_topic=spec["imu"]["topic"] if "imu" in spec else None,
     )
     truth["file"] = {
         "name": out.name,
         "encoding": settings["encoding"],
         "pose_type": settings["pose_type"],
         "joint_topic": settings["joint_topic"],
-        "pose_topic": settings.get("pose_topic") or DEFAULT_TOPICS[settings["pose_type"]],
+        "pose_topic": (settings.get("pose_topic") or DEFAULT_TOPICS[settings["pose_type"]]) if log.pose is not None
+        else None,
     }
+    if log.imu is not None:
+        truth["file"]["imu_topic"] = spec["imu"]["topic"]
+    if log.extras:
+        truth["file"]["odometry_topics"] = list(dict.fromkeys(track.topic for track in log.extras))
     destination = args.truth if args.truth is not None else truth_path(out)
     destination.write_text(json.dumps(truth, indent=2) + "\n")
     size = out.stat().st_size
+    counts = [f"{log.joints.time.size} joint states"]
+    if log.pose is not None:
+        counts.append(f"{log.pose.time.size} poses")
+    if log.imu is not None:
+        counts.append(f"{log.imu.time.size} IMU samples")
+    counts += [f"{track.time.size} odometry messages on {track.topic}" for track in log.extras
+               if isinstance(track, PoseTrack)]
     print(
-        f"wrote {out} ({size / 1e6:.2f} MB, {log.joints.time.size} joint states, {log.pose.time.size} poses) "
-        f"and {destination} in {time.perf_counter() - started:.1f} s",
+        f"wrote {out} ({size / 1e6:.2f} MB, {', '.join(counts)}) and {destination} in "
+        f"{time.perf_counter() - started:.1f} s",
         file=sys.stderr,
     )
     return 0

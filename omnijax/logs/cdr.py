@@ -23,6 +23,7 @@ import numpy as np
 
 ENCAPSULATION_CDR_LE = b"\x00\x01\x00\x00"
 COVARIANCE_LEN = 36
+IMU_COVARIANCE_LEN = 9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +133,24 @@ def odometry_layout(frame_id: str, child_frame_id: str) -> Layout:
     b.f64("pose_covariance", COVARIANCE_LEN)
     b.f64("twist", 6)
     b.f64("twist_covariance", COVARIANCE_LEN)
+    return b.build()
+
+
+def imu_layout(frame_id: str) -> Layout:
+    """Layout of a sensor_msgs/Imu (every field a slot: element 0 of a covariance marks "not measured")."""
+    b = _Builder()
+    b.header(frame_id)
+    for name, count in (("orientation", 4), ("angular_velocity", 3), ("linear_acceleration", 3)):
+        b.f64(name, count)
+        b.f64(name + "_covariance", IMU_COVARIANCE_LEN)
+    return b.build()
+
+
+def twist_stamped_layout(frame_id: str) -> Layout:
+    """Layout of a geometry_msgs/TwistStamped: the twist slot is [linear x, y, z, angular x, y, z]."""
+    b = _Builder()
+    b.header(frame_id)
+    b.f64("twist", 6)
     return b.build()
 
 

@@ -1,7 +1,8 @@
 """Decode a channel's messages into column blocks: columnar where the layout is fixed, else per message.
 
 A *block* is a run of messages that share their strings (joint names, frames), held as
-numpy columns. For ``cdr`` channels each chunk's messages are grouped by length; a group
+numpy columns: :class:`JointBlock`, :class:`PoseBlock` (an Odometry's with its twist),
+:class:`ImuBlock`, :class:`TwistBlock`. For ``cdr`` channels each chunk's messages are grouped by length; a group
 whose structural bytes match the :class:`~omnijax.logs.cdr.Layout` built from its first
 message (decoded by mcap-ros2-support) is read column-wise, the rest one by one through
 mcap-ros2-support. ``json`` channels are parsed message by message. Nothing is sorted or
@@ -47,7 +48,9 @@ class JointBlock:
 
 @dataclasses.dataclass
 class PoseBlock:
-    """Poses of one frame pair: stamp_ns, log_ns (n,) int64; xyz (n, 3) m; quat (n, 4) [x, y, z, w]."""
+    """Poses of one frame pair: stamp_ns, log_ns (n,) int64; xyz (n, 3) m; quat (n, 4) [x, y, z, w];
+    twist (n, 6) [linear x, y, z, angular x, y, z] for an Odometry (NaN rows where a JSON
+    message has none), else None."""
 
     frame_id: str
     child_frame_id: str
@@ -55,6 +58,36 @@ class PoseBlock:
     log_ns: np.ndarray
     xyz: np.ndarray
     quat: np.ndarray
+    columnar: bool = False
+    twist: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class ImuBlock:
+    """Imu messages of one frame: stamp_ns, log_ns (n,) int64; orientation (n, 4) [x, y, z, w];
+    angular_velocity, linear_acceleration (n, 3); ``*_cov0`` (n,) element 0 of each covariance
+    (-1: not measured)."""
+
+    frame_id: str
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    orientation: np.ndarray
+    orientation_cov0: np.ndarray
+    angular_velocity: np.ndarray
+    angular_velocity_cov0: np.ndarray
+    linear_acceleration: np.ndarray
+    linear_acceleration_cov0: np.ndarray
+    columnar: bool = False
+
+
+@dataclasses.dataclass
+class TwistBlock:
+    """TwistStamped messages of one frame: stamp_ns, log_ns (n,) int64; twist (n, 6) [linear, angular]."""
+
+    frame_id: str
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    twist: np.ndarray
     columnar: bool = False
 
 
@@ -135,6 +168,11 @@ def _floats(values):
     return [float(v) for v in values]
 
 
+def _twist6(twist):
+    """[linear x, y, z, angular x, y, z] of a geometry_msgs/Twist."""
+    return _xyz(_get(twist, "linear")) + _xyz(_get(twist, "angular"))
+
+
 # ---------------------------------------------------------------------------------------
 # per-message decoding: lists of rows, grouped into blocks by their strings
 
@@ -146,24 +184,43 @@ def _joint_row(msg):
 
 
 def _pose_rows(msg, kind):
-    """[(frame_id, child, stamp_ns, xyz, quat)] of one message."""
+    """[(frame_id, child, stamp_ns, xyz, quat, twist)] of one message (twist: 6 floats for an Odometry, else None)."""
     if kind == "tf":
         out = []
         for tr in _get(msg, "transforms"):
             header = _get(tr, "header")
             t = _get(tr, "transform")
             out.append((str(_get(header, "frame_id")), str(_get(tr, "child_frame_id")), _stamp_ns(header),
-                        _xyz(_get(t, "translation")), _quat(_get(t, "rotation"))))
+                        _xyz(_get(t, "translation")), _quat(_get(t, "rotation")), None))
         return out
     header = _get(msg, "header")
+    twist = None
     if kind == "odometry":
         pose = _get(_get(msg, "pose"), "pose")
         child = str(_get(msg, "child_frame_id"))
+        if isinstance(msg, dict) and "twist" not in msg:
+            twist = [float("nan")] * 6  # a JSON message without its twist: not logged
+        else:
+            twist = _twist6(_get(_get(msg, "twist"), "twist"))
     else:
         pose = _get(msg, "pose")
         child = ""
     return [(str(_get(header, "frame_id")), child, _stamp_ns(header), _xyz(_get(pose, "position")),
-             _quat(_get(pose, "orientation")))]
+             _quat(_get(pose, "orientation")), twist)]
+
+
+def _imu_row(msg):
+    """(frame_id, stamp_ns, orientation, its cov[0], angular velocity, cov[0], acceleration, cov[0])."""
+    header = _get(msg, "header")
+    return (str(_get(header, "frame_id")), _stamp_ns(header),
+            _quat(_get(msg, "orientation")), float(_get(msg, "orientation_covariance")[0]),
+            _xyz(_get(msg, "angular_velocity")), float(_get(msg, "angular_velocity_covariance")[0]),
+            _xyz(_get(msg, "linear_acceleration")), float(_get(msg, "linear_acceleration_covariance")[0]))
+
+
+def _twist_row(msg):
+    header = _get(msg, "header")
+    return str(_get(header, "frame_id")), _stamp_ns(header), _twist6(_get(msg, "twist"))
 
 
 def _joint_blocks_from_rows(rows) -> list[JointBlock]:
@@ -186,12 +243,36 @@ def _joint_blocks_from_rows(rows) -> list[JointBlock]:
 
 def _pose_blocks_from_rows(rows) -> list[PoseBlock]:
     groups: dict = {}
-    for frame, child, stamp, log_ns, xyz, quat in rows:
-        groups.setdefault((frame, child), []).append((stamp, log_ns, xyz, quat))
+    for frame, child, stamp, log_ns, xyz, quat, twist in rows:
+        groups.setdefault((frame, child), []).append((stamp, log_ns, xyz, quat, twist))
     return [PoseBlock(frame, child, np.array([i[0] for i in items], np.int64), np.array([i[1] for i in items], np.int64),
                       np.array([i[2] for i in items], np.float64).reshape(-1, 3),
-                      np.array([i[3] for i in items], np.float64).reshape(-1, 4))
+                      np.array([i[3] for i in items], np.float64).reshape(-1, 4),
+                      twist=None if items[0][4] is None else np.array([i[4] for i in items], np.float64).reshape(-1, 6))
             for (frame, child), items in groups.items()]
+
+
+def _imu_blocks_from_rows(rows) -> list[ImuBlock]:
+    groups: dict = {}
+    for frame, *rest in rows:
+        groups.setdefault(frame, []).append(rest)
+    blocks = []
+    for frame, items in groups.items():
+        stamp, log_ns, quat, qc, av, ac, la, lc = (list(x) for x in zip(*items))
+        blocks.append(ImuBlock(frame, np.array(stamp, np.int64), np.array(log_ns, np.int64),
+                               np.array(quat, np.float64).reshape(-1, 4), np.array(qc, np.float64),
+                               np.array(av, np.float64).reshape(-1, 3), np.array(ac, np.float64),
+                               np.array(la, np.float64).reshape(-1, 3), np.array(lc, np.float64)))
+    return blocks
+
+
+def _twist_blocks_from_rows(rows) -> list[TwistBlock]:
+    groups: dict = {}
+    for frame, stamp, log_ns, twist in rows:
+        groups.setdefault(frame, []).append((stamp, log_ns, twist))
+    return [TwistBlock(frame, np.array([i[0] for i in items], np.int64), np.array([i[1] for i in items], np.int64),
+                       np.array([i[2] for i in items], np.float64).reshape(-1, 6))
+            for frame, items in groups.items()]
 
 
 # ---------------------------------------------------------------------------------------
@@ -238,9 +319,32 @@ def _columnar_pose(first_msg, rows, kind):
     good = rows[ok]
     out = []
     for (frame, child), pre in zip(frames, prefixes):
+        twist = cdr.field(layout, good, "twist") if kind == "odometry" else None
         out.append((frame, child, _stamps(layout, good, pre + "stamp"), cdr.field(layout, good, pre + "position"),
-                    cdr.field(layout, good, pre + "orientation")))
+                    cdr.field(layout, good, pre + "orientation"), twist))
     return ok, out
+
+
+def _columnar_imu(first_msg, rows):
+    layout = cdr.imu_layout(str(first_msg.header.frame_id))
+    if layout.size != rows.shape[1]:
+        return None, None
+    ok = cdr.matches(layout, rows)
+    good = rows[ok]
+    fields = [cdr.field(layout, good, name) for name in ("orientation", "angular_velocity", "linear_acceleration")]
+    cov0 = [cdr.field(layout, good, name + "_covariance")[:, 0]
+            for name in ("orientation", "angular_velocity", "linear_acceleration")]
+    return ok, (str(first_msg.header.frame_id), _stamps(layout, good), fields[0], cov0[0], fields[1], cov0[1],
+                fields[2], cov0[2])
+
+
+def _columnar_twist(first_msg, rows):
+    layout = cdr.twist_stamped_layout(str(first_msg.header.frame_id))
+    if layout.size != rows.shape[1]:
+        return None, None
+    ok = cdr.matches(layout, rows)
+    good = rows[ok]
+    return ok, (str(first_msg.header.frame_id), _stamps(layout, good), cdr.field(layout, good, "twist"))
 
 
 def _json_batch(piece, kind: str):
@@ -266,29 +370,43 @@ def _json_batch(piece, kind: str):
                 cols.append(a if a.shape[1] else None)
             return JointBlock(tuple(str(x) for x in names), stamp_ns, piece.log_times.copy(), *cols, columnar=True)
         frame = first["header"]["frame_id"]
-        child = first.get("child_frame_id", "") if kind == "odometry" else ""
         if not all(m["header"]["frame_id"] == frame for m in msgs):
             return None
+        if kind == "imu":
+            cols = []
+            for name, keys in (("orientation", "xyzw"), ("angular_velocity", "xyz"), ("linear_acceleration", "xyz")):
+                cols.append(np.array([[m[name][k] for k in keys] for m in msgs], np.float64))
+                cols.append(np.array([m[name + "_covariance"][0] for m in msgs], np.float64))
+            return ImuBlock(str(frame), stamp_ns, piece.log_times.copy(), *cols, columnar=True)
+        if kind == "twist_stamped":
+            return TwistBlock(str(frame), stamp_ns, piece.log_times.copy(),
+                              np.array([_twist6(m["twist"]) for m in msgs], np.float64), columnar=True)
+        child = first.get("child_frame_id", "") if kind == "odometry" else ""
+        twist = None
         if kind == "odometry":
             if not all(m["child_frame_id"] == child for m in msgs):
                 return None
             poses = [m["pose"]["pose"] for m in msgs]
+            twist = np.array([_twist6(m["twist"]["twist"]) if "twist" in m else [np.nan] * 6 for m in msgs],
+                             np.float64)
         else:
             poses = [m["pose"] for m in msgs]
         xyz = np.array([(p["position"]["x"], p["position"]["y"], p["position"]["z"]) for p in poses], np.float64)
         quat = np.array([(q["x"], q["y"], q["z"], q["w"]) for q in (p["orientation"] for p in poses)], np.float64)
-        return PoseBlock(str(frame), str(child), stamp_ns, piece.log_times.copy(), xyz, quat, columnar=True)
+        return PoseBlock(str(frame), str(child), stamp_ns, piece.log_times.copy(), xyz, quat, columnar=True,
+                         twist=twist)
     except (ValueError, KeyError, TypeError, AttributeError, IndexError):
         return None
 
 
 def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = True):
-    """Blocks of one channel: list[JointBlock] for kind 'joint_state', else list[PoseBlock].
+    """Blocks of one channel: list[JointBlock] for kind 'joint_state', list[ImuBlock] for 'imu',
+    list[TwistBlock] for 'twist_stamped', else list[PoseBlock] (an Odometry's with its twist).
 
     Arguments:
         path: the log's path, for messages.
         channel: the scanned channel.
-        kind: 'joint_state', 'pose_stamped', 'odometry' or 'tf'.
+        kind: 'joint_state', 'pose_stamped', 'odometry', 'tf', 'imu' or 'twist_stamped'.
         columnar: False decodes every message through mcap-ros2-support (the reference), and
             every JSON message on its own.
 
@@ -305,13 +423,20 @@ def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = 
                 if kind == "joint_state":
                     names, stamp, p, v, e = _joint_row(msg)
                     rows.append((names, stamp, t, p, v, e))
+                elif kind == "imu":
+                    frame, stamp, *values = _imu_row(msg)
+                    rows.append((frame, stamp, t, *values))
+                elif kind == "twist_stamped":
+                    frame, stamp, twist = _twist_row(msg)
+                    rows.append((frame, stamp, t, twist))
                 else:
-                    for frame, child, stamp, xyz, quat in _pose_rows(msg, kind):
-                        rows.append((frame, child, stamp, t, xyz, quat))
-            except (KeyError, AttributeError, TypeError, ValueError) as error:
+                    for frame, child, stamp, xyz, quat, twist in _pose_rows(msg, kind):
+                        rows.append((frame, child, stamp, t, xyz, quat, twist))
+            except (KeyError, AttributeError, TypeError, ValueError, IndexError) as error:
                 raise LogError(f"{decoder._where(t)}: message lacks the fields of {msgdefs.ros2_schema_name(kind)} "
                                f"({type(error).__name__}: {error})") from None
 
+    columnar_of = {"joint_state": _columnar_joint, "imu": _columnar_imu, "twist_stamped": _columnar_twist}
     for piece in channel.pieces:
         n = len(piece.starts)
         if n == 0:
@@ -331,8 +456,8 @@ def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = 
             msg = decoder(piece.buffer[s:s + int(length)], int(piece.log_times[first]))
             rows_bytes = cdr.gather_rows(piece.buffer, piece.starts[idx], int(length))
             try:
-                if kind == "joint_state":
-                    ok, got = _columnar_joint(msg, rows_bytes)
+                if kind in columnar_of:
+                    ok, got = columnar_of[kind](msg, rows_bytes)
                 else:
                     ok, got = _columnar_pose(msg, rows_bytes, kind)
             except (AttributeError, TypeError):  # a schema that names its fields otherwise
@@ -345,12 +470,20 @@ def decode_channel(path: str, channel: ChannelData, kind: str, columnar: bool = 
                 if kind == "joint_state":
                     names, stamp, p, v, e = got
                     blocks.append(JointBlock(names, stamp, log_ns, p, v, e, columnar=True))
+                elif kind == "imu":
+                    frame, stamp, *values = got
+                    blocks.append(ImuBlock(frame, stamp, log_ns, *values, columnar=True))
+                elif kind == "twist_stamped":
+                    frame, stamp, twist = got
+                    blocks.append(TwistBlock(frame, stamp, log_ns, twist, columnar=True))
                 else:
-                    for frame, child, stamp, xyz, quat in got:
-                        blocks.append(PoseBlock(frame, child, stamp, log_ns, xyz, quat, columnar=True))
+                    for frame, child, stamp, xyz, quat, twist in got:
+                        blocks.append(PoseBlock(frame, child, stamp, log_ns, xyz, quat, columnar=True, twist=twist))
             if not ok.all():
                 slow(piece, idx[~ok])
     if rows:
-        blocks += _joint_blocks_from_rows(rows) if kind == "joint_state" else _pose_blocks_from_rows(rows)
+        from_rows = {"joint_state": _joint_blocks_from_rows, "imu": _imu_blocks_from_rows,
+                     "twist_stamped": _twist_blocks_from_rows}.get(kind, _pose_blocks_from_rows)
+        blocks += from_rows(rows)
     notes = [decoder.note] if decoder.note else []
     return blocks, notes

@@ -22,6 +22,17 @@ schema names of the ROS types and fields that mirror ROS field for field (times 
     tf2_msgs/msg/TFMessage      {"transforms": [{"header", "child_frame_id",
                                  "transform": {"translation": {"x","y","z"},
                                  "rotation": {"x","y","z","w"}}}]}
+    sensor_msgs/msg/Imu         {"header", "orientation": {"x","y","z","w"},
+                                 "orientation_covariance": [9 floats],
+                                 "angular_velocity": {"x","y","z"},
+                                 "angular_velocity_covariance": [9 floats],
+                                 "linear_acceleration": {"x","y","z"},
+                                 "linear_acceleration_covariance": [9 floats]}
+                                 (a covariance starting with -1: that quantity is not measured)
+    geometry_msgs/msg/TwistStamped {"header", "twist": {"linear": {"x","y","z"},
+                                 "angular": {"x","y","z"}}}
+
+The reader also takes JSON Odometry messages without ``twist`` (the twist is then not logged).
 """
 
 from __future__ import annotations
@@ -69,6 +80,16 @@ MSG_TEXT: dict[str, str] = {
         "geometry_msgs/TwistWithCovariance twist\n"
     ),
     "tf2_msgs/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
+    "sensor_msgs/Imu": (
+        "std_msgs/Header header\n"
+        "geometry_msgs/Quaternion orientation\n"
+        "float64[9] orientation_covariance\n"
+        "geometry_msgs/Vector3 angular_velocity\n"
+        "float64[9] angular_velocity_covariance\n"
+        "geometry_msgs/Vector3 linear_acceleration\n"
+        "float64[9] linear_acceleration_covariance\n"
+    ),
+    "geometry_msgs/TwistStamped": "std_msgs/Header header\nTwist twist\n",
 }
 
 # Dependencies of each top-level type, in the depth-first order rosbag2 writes them.
@@ -87,6 +108,12 @@ _DEPENDENCIES: dict[str, tuple[str, ...]] = {
         "geometry_msgs/TransformStamped", "std_msgs/Header", "builtin_interfaces/Time",
         "geometry_msgs/Transform", "geometry_msgs/Vector3", "geometry_msgs/Quaternion",
     ),
+    "sensor_msgs/Imu": (
+        "std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Quaternion", "geometry_msgs/Vector3",
+    ),
+    "geometry_msgs/TwistStamped": (
+        "std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Twist", "geometry_msgs/Vector3",
+    ),
 }
 
 # kind -> canonical "pkg/Type"
@@ -95,6 +122,8 @@ KIND_TYPE = {
     "pose_stamped": "geometry_msgs/PoseStamped",
     "odometry": "nav_msgs/Odometry",
     "tf": "tf2_msgs/TFMessage",
+    "imu": "sensor_msgs/Imu",
+    "twist_stamped": "geometry_msgs/TwistStamped",
 }
 TYPE_KIND = {v: k for k, v in KIND_TYPE.items()}
 
@@ -108,7 +137,8 @@ def canonical_type(schema_name: str) -> str:
 
 
 def kind_of(schema_name: str) -> str | None:
-    """The message kind this reader knows ('joint_state', 'pose_stamped', 'odometry', 'tf'), or None."""
+    """The message kind this reader knows ('joint_state', 'pose_stamped', 'odometry', 'tf', 'imu',
+    'twist_stamped'), or None."""
     return TYPE_KIND.get(canonical_type(schema_name))
 
 
@@ -142,6 +172,8 @@ _QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM})
 _POSE = _obj({"position": _XYZ, "orientation": _QUAT})
 _COV = {"type": "array", "items": _NUM, "minItems": 36, "maxItems": 36}
 _FLOATS = {"type": "array", "items": _NUM}
+_COV9 = {"type": "array", "items": _NUM, "minItems": 9, "maxItems": 9}
+_TWIST = _obj({"linear": _XYZ, "angular": _XYZ})
 
 JSON_SCHEMAS: dict[str, dict] = {
     "joint_state": _obj({
@@ -152,12 +184,18 @@ JSON_SCHEMAS: dict[str, dict] = {
     "odometry": _obj({
         "header": _HEADER, "child_frame_id": {"type": "string"},
         "pose": _obj({"pose": _POSE, "covariance": _COV}),
-        "twist": _obj({"twist": _obj({"linear": _XYZ, "angular": _XYZ}), "covariance": _COV}),
+        "twist": _obj({"twist": _TWIST, "covariance": _COV}),
     }),
     "tf": _obj({"transforms": {"type": "array", "items": _obj({
         "header": _HEADER, "child_frame_id": {"type": "string"},
         "transform": _obj({"translation": _XYZ, "rotation": _QUAT}),
     })}}),
+    "imu": _obj({
+        "header": _HEADER, "orientation": _QUAT, "orientation_covariance": _COV9,
+        "angular_velocity": _XYZ, "angular_velocity_covariance": _COV9,
+        "linear_acceleration": _XYZ, "linear_acceleration_covariance": _COV9,
+    }),
+    "twist_stamped": _obj({"header": _HEADER, "twist": _TWIST}),
 }
 
 

@@ -1,7 +1,9 @@
 """Read an MCAP log (ROS 2 or JSON, one file or a rosbag2 bag) into :class:`~omnijax.logs.types.Log` arrays.
 
 :func:`read_log` picks the wheel JointState channel and the pose source (from a
-:class:`LogMapping`, or by itself when there is only one of each), decodes them
+:class:`LogMapping`, or by itself when there is only one of each), and the optional IMU
+(``sensor_msgs/msg/Imu``) and body twist (an Odometry's twist or a ``TwistStamped``) the same
+way, except that several candidates for these are a note (none read), not an error; decodes them
 (columnar where the layout is fixed, see :mod:`omnijax.logs.decode`), puts each stream on
 its own clock (header stamps, or log times), and checks what a fit must not get silently
 wrong: non-finite values, stamps that go backwards or repeat, gaps, joint names, a stream
@@ -22,7 +24,7 @@ from omnijax.logs import msgdefs
 from omnijax.logs.decode import decode_channel
 from omnijax.logs.mcapfile import Scan, scan_path
 from omnijax.logs.outliers import spikes
-from omnijax.logs.types import JointStates, Log, PoseTrack
+from omnijax.logs.types import ImuTrack, JointStates, Log, PoseTrack, TwistTrack
 
 _NS = 1_000_000_000
 # Stamps below this are sim time / time since boot (keep time 0 at stamp 0); above it they
@@ -36,6 +38,9 @@ QUATERNION_NORM_TOL = 1e-2
 QUATERNION_NOTE_TOL = 1e-6
 OUTLIER_MODES = ("drop", "keep", "refuse")
 POSE_KINDS = ("pose_stamped", "odometry", "tf")
+TWIST_KINDS = ("odometry", "twist_stamped")
+# ROS marks a quantity an IMU does not measure with element 0 of its covariance set to -1.
+NOT_MEASURED = -1.0
 STATIC_TF_TOPICS = ("/tf_static", "tf_static")
 
 
@@ -69,6 +74,13 @@ class LogMapping:
             (:func:`omnijax.logs.outliers.spikes`: a wheel speed of 1e30, a pose that jumps
             for one frame): "drop" (default: the message is left out, with a note), "keep",
             or "refuse" (LogError).
+        imu_topic: the sensor_msgs/Imu channel (None: the only one, if there is one; with
+            several, none is read, with a note). A named channel that cannot be read is a
+            LogError; one picked by itself is left out with a note instead.
+        twist_topic: the body twist channel: nav_msgs/Odometry (its twist, in its child
+            frame; ``child_frame`` picks one of several) or geometry_msgs/TwistStamped (None:
+            the only twist source whose twist is not zero in every message; several: none,
+            with a note). It may be the pose's Odometry channel. Errors as for imu_topic.
     """
 
     joint_topic: str | None = None
@@ -82,9 +94,11 @@ class LogMapping:
     columnar: bool = True
     strict: bool = False
     outliers: str = "drop"
+    imu_topic: str | None = None
+    twist_topic: str | None = None
 
     def __post_init__(self):
-        for key in ("joint_topic", "pose_topic", "child_frame"):
+        for key in ("joint_topic", "pose_topic", "child_frame", "imu_topic", "twist_topic"):
             value = getattr(self, key)
             if value is not None and not isinstance(value, str):
                 raise SpecError(f"log mapping: {key} must be a string, got {value!r}")
@@ -152,7 +166,8 @@ def _describe(ch) -> str:
 
 @dataclasses.dataclass
 class Selection:
-    """What a read would use: the joint channel, the pose channel, its kind and child frame, and notes."""
+    """What a read would use: the joint channel, the pose channel, its kind and child frame, the
+    IMU and twist channels (``*_auto``: picked by the reader, not named), and notes."""
 
     joint: object = None
     pose: object = None
@@ -160,6 +175,23 @@ class Selection:
     child_frame: str | None = None
     notes: list = dataclasses.field(default_factory=list)
     pose_blocks: list | None = None
+    imu: object = None
+    imu_auto: bool = False
+    twist: object = None
+    twist_kind: str | None = None
+    twist_child: str | None = None
+    twist_blocks: list | None = None
+    twist_auto: bool = False
+    decoded: dict = dataclasses.field(default_factory=dict)
+
+    def blocks(self, scan: Scan, channel, kind: str, columnar: bool) -> list:
+        """The channel's decoded blocks, decoded once per read (an Odometry serves pose and twist)."""
+        key = id(channel)
+        if key not in self.decoded:
+            blocks, notes = decode_channel(scan.path, channel, kind, columnar=columnar)
+            self.notes.extend(notes)
+            self.decoded[key] = blocks
+        return self.decoded[key]
 
 
 def _by_topic(scan: Scan, topic: str, what: str, kinds) -> object:
@@ -212,8 +244,7 @@ def select(scan: Scan, mapping: LogMapping) -> Selection:
         if kind == "pose_stamped" or ch.count == 0:
             sources.append((ch, kind, None, None))
             continue
-        blocks, notes = decode_channel(scan.path, ch, kind, columnar=mapping.columnar)
-        sel.notes.extend(notes)
+        blocks = sel.blocks(scan, ch, kind, mapping.columnar)
         children = sorted({b.child_frame_id for b in blocks})
         for child in children:
             sources.append((ch, kind, child, [b for b in blocks if b.child_frame_id == child]))
@@ -245,7 +276,78 @@ def select(scan: Scan, mapping: LogMapping) -> Selection:
                              f"{sel.pose.topic} (the only one on it)")
     elif auto:
         sel.notes.append(f"{scan.path}: no pose channel (PoseStamped, Odometry or TFMessage): no pose")
+    _select_imu(scan, mapping, sel)
+    _select_twist(scan, mapping, sel)
     return sel
+
+
+def _select_imu(scan: Scan, mapping: LogMapping, sel: Selection) -> None:
+    if mapping.imu_topic is not None:
+        sel.imu = _by_topic(scan, mapping.imu_topic, "IMU", ("imu",))
+        return
+    found = [ch for ch in scan.channels.values() if msgdefs.kind_of(ch.schema_name) == "imu"]
+    if len(found) > 1:
+        sel.notes.append(f"{scan.path}: several sensor_msgs/msg/Imu channels: " + "; ".join(_describe(c) for c in found)
+                         + ": none read; name one as imu_topic in the log mapping")
+    elif found:
+        sel.imu, sel.imu_auto = found[0], True
+        sel.notes.append(f"{scan.path}: using IMU channel {found[0].topic} (the only sensor_msgs/msg/Imu channel)")
+
+
+def _no_twist(blocks) -> bool:
+    """Every message's twist is zero or absent: an Odometry that carries a pose only."""
+    return all(b.twist is None or not (np.isfinite(b.twist) & (b.twist != 0)).any() for b in blocks)
+
+
+def _select_twist(scan: Scan, mapping: LogMapping, sel: Selection) -> None:
+    named = mapping.twist_topic is not None
+    if named:
+        ch = _by_topic(scan, mapping.twist_topic, "twist", TWIST_KINDS)
+        candidates = [(ch, msgdefs.kind_of(ch.schema_name))]
+    else:
+        candidates = [(ch, msgdefs.kind_of(ch.schema_name)) for ch in scan.channels.values()
+                      if msgdefs.kind_of(ch.schema_name) in TWIST_KINDS]
+    sources = []  # (channel, kind, child frame, blocks)
+    for ch, kind in candidates:
+        if kind == "twist_stamped" or ch.count == 0:
+            sources.append((ch, kind, None, None))
+            continue
+        try:
+            blocks = sel.blocks(scan, ch, kind, mapping.columnar)
+        except LogError as error:
+            if named:
+                raise
+            # a channel nothing asked for: a broken one must not stop a read that does not need it
+            sel.notes.append(f"{error}: not read as a twist")
+            continue
+        for child in sorted({b.child_frame_id for b in blocks}):
+            mine = [b for b in blocks if b.child_frame_id == child]
+            if _no_twist(mine):
+                if not named:
+                    continue  # an Odometry that carries a pose only (the writer's, a tracker's): no twist, silently
+                sel.notes.append(f"{scan.path}: channel {ch.topic} ({ch.schema_name}, child frame {child}): its twist "
+                                 "is zero or absent in every message")
+            sources.append((ch, kind, child, mine))
+    if mapping.child_frame is not None:
+        matching = [s for s in sources if s[2] == mapping.child_frame]
+        if matching:
+            sources = matching
+
+    def name(s):
+        return f"{s[0].topic} ({s[0].schema_name}" + (f", child frame {s[2]})" if s[2] is not None else ")")
+
+    if len(sources) > 1:
+        if named:
+            raise LogError(f"{scan.path}: several child frames on {mapping.twist_topic}: "
+                           + "; ".join(name(s) for s in sources) + ": name the one to use as child_frame")
+        sel.notes.append(f"{scan.path}: several twist sources: " + "; ".join(name(s) for s in sources)
+                         + ": none read; name one as twist_topic in the log mapping")
+        return
+    if sources:
+        sel.twist, sel.twist_kind, sel.twist_child, sel.twist_blocks = sources[0]
+        sel.twist_auto = not named
+        if not named:
+            sel.notes.append(f"{scan.path}: using twist source {name(sources[0])} (the only one)")
 
 
 def _finish_time(stamp_ns, log_ns, mode, path, topic, notes):
@@ -453,6 +555,140 @@ def _pose(scan, sel, mapping, notes):
     return t_ns, pose, ch.topic, frames[0], child
 
 
+def _concat(blocks, name):
+    return np.concatenate([getattr(b, name) for b in blocks])
+
+
+def _check_finite(path, topic, stamp, what, values, rows=None):
+    """LogError at the first row (among ``rows``, default all) with a non-finite value."""
+    bad = ~np.isfinite(values).all(axis=1)
+    if rows is not None:
+        bad &= rows
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0])
+        raise LogError(f"{path}: channel {topic} at stamp {_t(stamp[r])}: non-finite {what} {values[r].tolist()}")
+
+
+def _imu(scan, sel, mapping, notes):
+    ch = sel.imu
+    path = scan.path
+    if ch.count == 0:
+        raise LogError(f"{path}: channel {ch.topic} has no intact messages" + _damage(scan))
+    blocks, dnotes = decode_channel(path, ch, "imu", columnar=mapping.columnar)
+    notes.extend(dnotes)
+    if not blocks:
+        raise LogError(f"{path}: channel {ch.topic} has no IMU messages")
+    frames = sorted({b.frame_id for b in blocks})
+    if len(frames) > 1:
+        raise LogError(f"{path}: channel {ch.topic} has IMU messages in several frames {frames}")
+    names = ("orientation", "angular_velocity", "linear_acceleration")
+    stamp, log_ns = _concat(blocks, "stamp_ns"), _concat(blocks, "log_ns")
+    values = [_concat(blocks, n) for n in names]
+    known = [_concat(blocks, n + "_cov0") != NOT_MEASURED for n in names]
+    order = np.argsort(log_ns, kind="stable")
+    stamp, log_ns = stamp[order], log_ns[order]
+    values = [v[order] for v in values]
+    known = [k[order] for k in known]
+    for name, v, k in zip(names, values, known):
+        _check_finite(path, ch.topic, stamp, name.replace("_", " "), v, k)
+        v[~k] = np.nan
+    quat, gyro, accel = values
+    norm = np.linalg.norm(quat, axis=1)
+    bad = np.flatnonzero(known[0] & (np.abs(norm - 1.0) > QUATERNION_NORM_TOL))
+    if bad.size:
+        r = int(bad[0])
+        raise LogError(f"{path}: channel {ch.topic} at stamp {_t(stamp[r])}: orientation {quat[r].tolist()} is not "
+                       f"a unit quaternion (norm {norm[r]:.6g}); an IMU without orientation sets "
+                       "orientation_covariance[0] = -1")
+    t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
+    t_ns, log_ns, (quat, gyro, accel) = _drop_duplicates(t_ns, log_ns, [quat, gyro, accel], path, ch.topic, notes)
+    _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
+    has_orientation = np.isfinite(quat).all(axis=1)
+    norm = np.linalg.norm(quat, axis=1)
+    off = np.where(has_orientation, np.abs(norm - 1.0), 0.0)
+    if off.max(initial=0.0) > QUATERNION_NOTE_TOL:
+        notes.append(f"{path}: channel {ch.topic}: {int((off > QUATERNION_NOTE_TOL).sum())} of {len(norm)} orientations "
+                     f"are not unit quaternions (norm off 1 by up to {off.max():.2g}): normalised")
+    quat = quat / norm[:, None]
+    axes = ["x", "y", "z"]
+    columns = [("angular velocity", "rad/s", gyro, axes, "level"),
+               ("linear acceleration", "m/s²", accel, axes, "level")]
+    if has_orientation.any():
+        qx, qy, qz, qw = quat.T
+        yaw = np.full(len(quat), np.nan)
+        yaw[has_orientation] = np.unwrap(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+                                         [has_orientation])
+        columns.append(("orientation", "rad", yaw[:, None], ["yaw"], "integrating"))
+    keep = _screen(t_ns, columns, path, ch.topic, mapping, notes)
+    if not keep.all():
+        t_ns, gyro, accel, quat, has_orientation = (a[keep] for a in (t_ns, gyro, accel, quat, has_orientation))
+    return t_ns, gyro, accel, (quat if has_orientation.any() else None), ch.topic, frames[0]
+
+
+def _twist(scan, sel, mapping, notes):
+    ch = sel.twist
+    path = scan.path
+    if ch.count == 0:
+        raise LogError(f"{path}: channel {ch.topic} has no intact messages" + _damage(scan))
+    blocks = sel.twist_blocks
+    if blocks is None:
+        blocks, dnotes = decode_channel(path, ch, sel.twist_kind, columnar=mapping.columnar)
+        notes.extend(dnotes)
+    if not blocks:
+        raise LogError(f"{path}: channel {ch.topic} has no twists")
+    if sel.twist_kind == "odometry":
+        frame = sel.twist_child
+    else:
+        frames = sorted({b.frame_id for b in blocks})
+        if len(frames) > 1:
+            raise LogError(f"{path}: channel {ch.topic} has twists in several frames {frames}")
+        frame = frames[0]
+    stamp, log_ns, twist = _concat(blocks, "stamp_ns"), _concat(blocks, "log_ns"), _concat(blocks, "twist")
+    order = np.argsort(log_ns, kind="stable")
+    stamp, log_ns, twist = stamp[order], log_ns[order], twist[order]
+    _check_finite(path, ch.topic, stamp, "twist", twist)
+    planar = twist[:, [0, 1, 5]]  # v_x, v_y, ω_z
+    t_ns = _finish_time(stamp, log_ns, mapping.stamp, path, ch.topic, notes)
+    t_ns, log_ns, (planar,) = _drop_duplicates(t_ns, log_ns, [planar], path, ch.topic, notes)
+    _check_times(t_ns, log_ns, path, ch.topic, mapping, scan.lost, notes)
+    keep = _screen(t_ns, [("twist", "", planar, ["v_x (m/s)", "v_y (m/s)", "ω (rad/s)"], "level")],
+                   path, ch.topic, mapping, notes)
+    if not keep.all():
+        t_ns, planar = t_ns[keep], planar[keep]
+    return t_ns, planar, ch.topic, frame
+
+
+def _coverage_error(path, a, b, min_coverage) -> str | None:
+    """The message when streams a and b, each (times ns, topic), overlap too little; else None."""
+    (ta, topic_a), (tb, topic_b) = a, b
+    span = max(ta[-1] - ta[0], tb[-1] - tb[0])
+    overlap = min(ta[-1], tb[-1]) - max(ta[0], tb[0])
+    if span <= 0 or overlap >= min_coverage * span:
+        return None
+    (short_topic, short), (long_topic, long_) = ((topic_a, ta), (topic_b, tb)) if ta[-1] - ta[0] < tb[-1] - tb[0] \
+        else ((topic_b, tb), (topic_a, ta))
+    return (f"{path}: channel {short_topic} covers {_t(short[0])} to {_t(short[-1])}, which overlaps "
+            f"only {max(overlap, 0) / span:.0%} of channel {long_topic}'s {_t(long_[0])} to "
+            f"{_t(long_[-1])} (min_coverage = {min_coverage})")
+
+
+def _optional(read, channel, auto: bool, what: str, key: str, reference, path, mapping, notes):
+    """Read an IMU or twist stream; one the reader picked by itself is left out, with a note,
+    where a named one raises (a fit that does not use it must not fail on it)."""
+    try:
+        got = read()
+        if reference is not None and mapping.min_coverage is not None:
+            message = _coverage_error(path, (got[0], channel.topic), reference, mapping.min_coverage)
+            if message is not None:
+                raise LogError(message)
+        return got
+    except LogError as error:
+        if not auto:
+            raise
+        notes.append(f"{error}: the {what} is not read (name it as {key} to make this an error)")
+        return None
+
+
 def _damage(scan) -> str:
     return (" (" + "; ".join(scan.notes) + ")") if scan.notes else ""
 
@@ -470,14 +706,17 @@ def read_log(path, mapping=None, **options) -> Log:
         a :class:`~omnijax.logs.types.Log`: ``joints`` (time (T,) s; position, velocity,
         effort (T, N) in rad, rad/s, N·m, columns in ``joint_names`` order, NaN where the
         log has no such field), ``pose`` (time (P,) s; pose (P, 3) [x m, y m, φ rad] with
-        φ = yaw of the quaternion, unwrapped), ``notes`` and ``time_origin_ns``.
+        φ = yaw of the quaternion, unwrapped), ``imu`` (time (I,) s; angular_velocity (I, 3)
+        rad/s, linear_acceleration (I, 3) m/s², orientation (I, 4) or None; NaN where the
+        IMU marks a quantity as not measured), ``twist`` (time (W,) s; twist (W, 3) [v_x m/s,
+        v_y m/s, ω rad/s] in the body frame), ``notes`` and ``time_origin_ns``.
 
     Raises:
         LogError: the file cannot give what was asked (one line: file, channel, time).
         SpecError: an unknown or bad mapping key.
     """
     mapping = _mapping(mapping, options)
-    named = {mapping.joint_topic, mapping.pose_topic} - {None}
+    named = {mapping.joint_topic, mapping.pose_topic, mapping.imu_topic, mapping.twist_topic} - {None}
 
     def keep(topic: str, schema_name: str) -> bool:
         # Only channels a fit could use are decoded; images and the like are skipped.
@@ -503,15 +742,18 @@ def read_scan(scan: Scan, mapping: LogMapping) -> Log:
     joints = _joints(scan, sel, mapping, notes) if sel.joint is not None else None
     pose = _pose(scan, sel, mapping, notes) if sel.pose is not None else None
     if joints is not None and pose is not None and mapping.min_coverage is not None:
-        tj, tp = joints[0], pose[0]
-        span = max(tj[-1] - tj[0], tp[-1] - tp[0])
-        overlap = min(tj[-1], tp[-1]) - max(tj[0], tp[0])
-        if span > 0 and overlap < mapping.min_coverage * span:
-            short, long_ = ((joints[5], tj), (pose[2], tp)) if tj[-1] - tj[0] < tp[-1] - tp[0] else \
-                ((pose[2], tp), (joints[5], tj))
-            raise LogError(f"{path}: channel {short[0]} covers {_t(short[1][0])} to {_t(short[1][-1])}, which overlaps "
-                           f"only {max(overlap, 0) / span:.0%} of channel {long_[0]}'s {_t(long_[1][0])} to "
-                           f"{_t(long_[1][-1])} (min_coverage = {mapping.min_coverage})")
+        message = _coverage_error(path, (joints[0], joints[5]), (pose[0], pose[2]), mapping.min_coverage)
+        if message is not None:
+            raise LogError(message)
+    # the IMU and the twist must overlap the wheels (or, without wheels, the pose)
+    reference = (joints[0], joints[5]) if joints is not None else (pose[0], pose[2]) if pose is not None else None
+    imu = twist = None
+    if sel.imu is not None:
+        imu = _optional(lambda: _imu(scan, sel, mapping, notes), sel.imu, sel.imu_auto, "IMU", "imu_topic",
+                        reference, path, mapping, notes)
+    if sel.twist is not None:
+        twist = _optional(lambda: _twist(scan, sel, mapping, notes), sel.twist, sel.twist_auto, "twist",
+                          "twist_topic", reference, path, mapping, notes)
     starts = [x[0][0] for x in (joints, pose) if x is not None]
     origin = 0
     if mapping.time_origin == "auto" and starts and min(starts) >= WALL_CLOCK_NS:
@@ -527,4 +769,11 @@ def read_scan(scan: Scan, mapping: LogMapping) -> Log:
     if pose is not None:
         t_ns, arr, topic, frame, child = pose
         p = PoseTrack(seconds(t_ns), arr, topic, frame, child)
-    return Log(j, p, source=str(Path(path)), notes=tuple(notes), time_origin_ns=origin)
+    i = tw = None
+    if imu is not None:
+        t_ns, gyro, accel, quat, topic, frame = imu
+        i = ImuTrack(seconds(t_ns), gyro, accel, quat, topic, frame)
+    if twist is not None:
+        t_ns, arr, topic, frame = twist
+        tw = TwistTrack(seconds(t_ns), arr, topic, frame)
+    return Log(j, p, source=str(Path(path)), notes=tuple(notes), time_origin_ns=origin, imu=i, twist=tw)
