@@ -38,29 +38,55 @@ def _wheel_motion(robot, seconds=20.0, seed=0):
 def test_odometry_of_the_same_wheels_is_derived_and_a_tracker_is_not(robot):
     t, angles, pose = _wheel_motion(robot)
     every_other = slice(0, None, 2)  # published at half the joint rate, at joint stamps
-    agreement = increment_agreement(t[every_other], pose[every_other], t, angles, robot)
+    agreement = increment_agreement(t[every_other], pose[every_other], t, angles)
     assert agreement["position"] < DERIVED_LIMIT / 10 and agreement["heading"] < DERIVED_LIMIT / 10
     assert is_derived(agreement)
     rng = np.random.default_rng(1)
     tracked = pose + rng.normal(size=pose.shape) * [MOCAP_POSITION_NOISE, MOCAP_POSITION_NOISE, MOCAP_HEADING_NOISE]
-    agreement = increment_agreement(t, tracked, t, angles, robot)
+    agreement = increment_agreement(t, tracked, t, angles)
     assert agreement["position"] > 5 * DERIVED_LIMIT and agreement["heading"] > 5 * DERIVED_LIMIT
     assert not is_derived(agreement)
 
 
-def test_odometry_with_other_radii_is_not_mistaken_for_a_tracker_either():
-    # A controller's odometry with radii 3 % off: the fitted radii follow it, and with them the
-    # increments agree again; against the spec's radii they are 3 % off, which is "not derived".
+def test_odometry_with_other_radii_or_a_filters_heading_is_still_derived():
+    # A controller's odometry with radii 3 % off, and a filter that integrates the wheels' body
+    # velocity in a heading of its own (a gyro's, here the truth plus a drift): both move by a
+    # linear map of the wheel-angle steps, which is what the regression finds.
     robot = omni(3, 0.05, 0.2, 10.0)
-    t, angles, pose = _wheel_motion(robot.replace(wheel_radius=np.full(3, 0.0515)))
-    assert is_derived(increment_agreement(t, pose, t, angles, robot.replace(wheel_radius=np.full(3, 0.0515))))
-    assert increment_agreement(t, pose, t, angles, robot)["position"] == pytest.approx(0.03, rel=0.05)
+    t, angles, pose = _wheel_motion(robot.replace(wheel_radius=np.array([0.0515, 0.05, 0.049])))
+    assert is_derived(increment_agreement(t, pose, t, angles))
+    from omnijax.kinematics import integrate_twist, twist_estimator
+
+    steps = np.diff(angles, axis=0) @ np.asarray(twist_estimator(robot)).T
+    heading = np.concatenate([[0.1], 0.1 + np.cumsum(steps[:, 2])]) + 0.002 * t  # the filter's own heading
+    fused = np.array(integrate_twist(np.array([0.3, -0.2, 0.1]), steps, headings=heading - 0.1))
+    fused[:, 2] = heading
+    agreement = increment_agreement(t, fused, t, angles)
+    assert agreement["position"] < DERIVED_LIMIT and is_derived(agreement)
 
 
 def test_too_little_motion_or_overlap_gives_no_verdict():
     robot = omni(3, 0.05, 0.2, 10.0)
     t, angles, pose = _wheel_motion(robot, seconds=0.05)
-    assert increment_agreement(t, pose, t, angles, robot) is None
+    assert increment_agreement(t, pose, t, angles) is None
     t, angles, pose = _wheel_motion(robot)
-    assert increment_agreement(t + 100.0, pose, t, angles, robot) is None  # no common span
+    assert increment_agreement(t + 100.0, pose, t, angles) is None  # no common span
     assert not is_derived(None)
+
+
+def test_simulated_wheel_odometry_and_fused_pose_are_derived_the_tracker_is_not(tmp_path):
+    # omnijax simulate's controller odometry (radii 3 % off) and its EKF-like fused pose (the
+    # gyro's heading, the wheels' velocity, no absolute fix), read back from the written file.
+    from omnijax import synthetic
+    from omnijax.logs import read_log, write_log
+
+    spec = {"duration_s": 8.0, "robot": {"wheel_radius": [0.05, 0.0504, 0.0497]}, "imu": {"rate_hz": 200.0},
+            "wheel_odometry": {"wheel_radius_factor": 1.03}, "fused_pose": {}}
+    log, _ = synthetic.make_log(spec, 5)
+    path = write_log(tmp_path / "sensors.mcap", log)
+    verdicts = {}
+    for topic in ("/pose", "/wheel_odom", "/odometry/filtered"):
+        read = read_log(path, {"pose_topic": topic})
+        verdicts[topic] = is_derived(increment_agreement(read.pose.time, read.pose.pose, read.joints.time,
+                                                         read.joints.position))
+    assert verdicts == {"/pose": False, "/wheel_odom": True, "/odometry/filtered": True}

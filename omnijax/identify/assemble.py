@@ -20,7 +20,7 @@ from omnijax.errors import FitError
 from omnijax.identify import adequacy
 from omnijax.identify.derived import DERIVED_LIMIT, derived_warning, increment_agreement, is_derived
 from omnijax.identify.freerun import free_run
-from omnijax.identify.kinematic import kinematic_window, log_span
+from omnijax.identify.kinematic import kinematic_window, log_span, wheel_angle_signal
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 
@@ -167,7 +167,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
                     "(the log barely excites it); not reported")
         if text not in warnings:
             warnings.append(text)
-    pose_record, pose_warning, blind = _pose_source(log, spec, robot, float(extras.get("time_offset", 0.0)), layout)
+    pose_record, pose_warning, blind = _pose_source(log, spec, float(extras.get("time_offset", 0.0)), layout)
     if pose_warning:
         warnings.append(pose_warning)
     unidentified = unidentified | (blind & free & joint_free)
@@ -301,13 +301,14 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
         adequacy=tuple(adequacy_records))
 
 
-def _pose_source(log, spec, robot, offset: float, layout):
+def _pose_source(log, spec, offset: float, layout):
     """(adequacy record or None, warning or None, mask of θ the pose cannot tell): a wheel-derived pose
     (``omnijax.identify.derived``) tells neither the radii nor the clock offset."""
     none = np.zeros(len(layout.scalar_names()), bool)
     if log.pose is None or log.joints is None:
         return None, None, none
-    agreement = increment_agreement(log.pose.time, log.pose.pose, log.joints.time, log.joints.position, robot, offset)
+    angles, _ = wheel_angle_signal(log.joints)  # the speeds integrated where no angles were logged
+    agreement = increment_agreement(log.pose.time, log.pose.pose, log.joints.time, angles, offset)
     detected = is_derived(agreement)
     record = None
     if agreement is not None:
