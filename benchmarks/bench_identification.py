@@ -26,7 +26,16 @@ The sets:
   (both free in the fit: they must be estimated at 0, not anchored), weakly excited: speeds
   and rates a quarter of the sample's, so many samples sit in the friction's smooth zone;
 - ``speed_noise``: the omni3 robot with a friction width ε = 0.01 rad/s and wheel-speed noise
-  0.05 rad/s, 5× ε (the errors-in-variables case of the friction's smooth sign).
+  0.05 rad/s, 5× ε (the errors-in-variables case of the friction's smooth sign);
+- ``sensor_imu``: the omni3 robot (one radius) with a 200 Hz gyro (bias 0.01 rad/s) and no
+  tracked pose: the radius from the IMU yaw stream, M, J, η, J_w from the torques;
+- ``sensor_lidar_imu``: a lidar-like pose (10 Hz, 2 cm, 0.01 rad) and the gyro;
+- ``effort_current``, ``effort_voltage``: the omni3 robot logging motor current (k_t 0.03
+  N·m/A through 19.2:1 at 85 %) or motor voltage (and R 1.2 Ω, k_e 0.03 V·s/rad), fitted with
+  the same [torque] constants.
+
+The Cramér–Rao bound models pose and wheel-torque noise only, so the sensor and effort sets get
+none.
 
 ``--alternatives`` also fits every set with ``friction_speed = "measured"`` (the smooth sign on
 the logged speeds instead of on differenced wheel angles). Results go to
@@ -95,6 +104,26 @@ def sets(duration: float) -> dict:
     noisy["robot"]["friction_width"] = 0.01
     noisy["noise"]["wheel_speed_rad_s"] = 0.05
     out["speed_noise"] = (noisy, "omni3", {"robot": {"friction_width": 0.01}})
+    # Sensor sets (issue 10): what robots without motion capture, or with motors, log.
+    imu = _sample_spec("omni3")
+    imu["duration_s"] = duration
+    imu["robot"]["wheel_radius"] = 0.0501  # one radius: a gyro tells the radii's scale, not their spread
+    imu["imu"] = {"rate_hz": 200.0, "yaw_rate_bias_rad_s": 0.01}
+    imu["log"] = {"write_pose": False}
+    out["sensor_imu"] = (imu, "omni3", {"parameters": {"wheel_radius": {"per_wheel": False},
+                                                       "time_offset": {"free": False}}})
+    lidar = _sample_spec("omni3")
+    lidar["duration_s"] = duration
+    lidar["rates"]["pose_hz"] = 10.0
+    lidar["noise"].update(pose_position_m=0.02, pose_angle_rad=0.01)
+    lidar["imu"] = {"rate_hz": 200.0, "yaw_rate_bias_rad_s": 0.01}
+    out["sensor_lidar_imu"] = (lidar, "omni3", {})
+    motor = {"torque_constant": 0.03, "gear_ratio": 19.2, "efficiency": 0.85}
+    for source, extra in (("current", {}), ("voltage", {"resistance": 1.2, "back_emf": 0.03})):
+        effort = _sample_spec("omni3")
+        effort["duration_s"] = duration
+        effort["effort"] = {"source": source, **motor, **extra}
+        out[f"effort_{source}"] = (effort, "omni3", {"torque": {"source": source, **motor, **extra}})
     return out
 
 
@@ -193,7 +222,9 @@ def run_set(name: str, sim: dict, spec, n_logs: int, first_seed: int, crb_logs: 
                 rows.setdefault(p.name, []).append((p.value, p.standard_error, true_value(truth, p.name), p.bound,
                                                     p.identifiable))
     t2 = time.perf_counter()
-    bounds = [cramer_rao(sim, seed, spec) for seed in seeds[:crb_logs]]
+    # The bound models pose and wheel-torque noise; a set with other sensors (or no pose) gets none.
+    plain = "imu" not in sim and sim.get("log", {}).get("write_pose", True) and "effort" not in sim
+    bounds = [cramer_rao(sim, seed, spec) for seed in seeds[:crb_logs]] if plain else []
     t_crb = time.perf_counter() - t2
     table = {}
     for pname, values in rows.items():

@@ -56,3 +56,33 @@ def test_gyro_and_torques_without_a_pose_give_the_radius_and_the_inertia():
         assert p.identifiable and abs(p.value - true) < Z_LIMIT * p.standard_error, p
     assert not any("r–M–J" in w for w in result.identifiability.warnings)
     assert any(s.name == "imu_yaw" for s in result.residuals)
+
+
+# float64 Cholesky of a 60x60 tridiagonal: agreement to rounding
+WHITEN_RTOL = 1e-10
+
+
+def test_whitening_is_the_cholesky_factor_of_the_ma1_covariance():
+    """GLS whitening = L⁻¹ r / σ for Σ = σ² tridiag(ρ c_k, 1), c_k 0 across an unused row (numpy, dense)."""
+    import jax.numpy as jnp
+
+    from omnijax.identify.imu import _whiten
+
+    rng = np.random.default_rng(3)
+    k, sigma, rho = 60, 2e-4, -0.45
+    weight = np.ones(k)
+    weight[[17, 40, 41]] = 0.0  # gaps: the windows either side share no sample
+    raw = rng.normal(size=k) * sigma
+    got = np.asarray(_whiten(jnp.asarray(raw)[:, None], {"sigma": sigma, "rho": rho}, {"weight": jnp.asarray(weight)}))
+    used = weight > 0
+    neighbours = used[1:] & used[:-1]
+    cov = np.eye(k) + np.diag(rho * neighbours, 1) + np.diag(rho * neighbours, -1)
+    want = np.linalg.solve(np.linalg.cholesky(cov), raw) / sigma
+    np.testing.assert_allclose(got[used, 0], want[used], rtol=WHITEN_RTOL)
+    # independent MA(1) draws whiten to unit variance (a sanity check of the sign convention)
+    theta = 0.6  # r_k = u_k − θ u_{k−1}: ρ = −θ / (1 + θ²)
+    u = rng.normal(size=20001)
+    draws = (u[1:] - theta * u[:-1]) / np.sqrt(1 + theta ** 2)
+    white = np.asarray(_whiten(jnp.asarray(draws)[:, None], {"sigma": 1.0, "rho": -theta / (1 + theta ** 2)},
+                               {"weight": jnp.ones(len(draws))}))[:, 0]
+    assert abs(white.std() - 1.0) < 0.03 and abs(np.corrcoef(white[1:], white[:-1])[0, 1]) < 0.03

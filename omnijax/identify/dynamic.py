@@ -249,7 +249,7 @@ def _residuals(data, point):
     return wrench - inertial
 
 
-def _whiten(raw, noise):
+def _whiten(raw, noise, data=None):
     return linalg.triangular_solve(linalg.cholesky(noise["covariance"]), raw)
 
 

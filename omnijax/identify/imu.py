@@ -6,7 +6,7 @@ with the wheels':
 
     r_k = ∫_{t_a}^{t_b} g_z dt − e · (θ(t_b) − θ(t_a)) − b_s (t_b − t_a),    e = (K⁺(r))_yaw,
 
-with ∫ g_z dt by the trapezoid over the IMU samples, θ the wheel angles at the window's ends
+with ∫ g_z dt by the trapezoid over the IMU samples with Gregory's end correction, θ the wheel angles at the window's ends
 (linear between joint samples; the IMU is taken to be stamped on the joints' clock, as the
 robot's own computer stamps both) and b_s the gyro's bias, one per stretch of
 :data:`BIAS_STRETCH_S` (profiled out: the weighted least-squares value at every evaluation, so
@@ -16,9 +16,16 @@ the radii's scale (the r–M–J ambiguity of a log without a pose) and, with to
 Which combinations of per-wheel radii the heading alone cannot tell, the fit's
 identifiability analysis reports.
 
-Noise: one σ per window, estimated from the residuals (gyro noise and encoder quantisation
-both enter); neighbouring windows share an end sample, so their residuals are correlated at
-lag 1 (counted in full by the sandwich covariance).
+Noise: neighbouring windows share their end sample, so the wheel angles' noise (encoder
+noise and quantisation, e·n at each end) enters two neighbours with opposite signs and
+telescopes over a run of windows, while the gyro's noise is nearly white. The residuals are
+therefore an MA(1) sequence: variance σ² per window, correlation ρ between neighbours
+(ρ → −½ where the encoders' noise dominates, as it does for a 4096-count encoder against a
+2 mrad/s gyro). Both are estimated from the residuals (their lag-0 and lag-1 moments), and
+the residuals are whitened by the exact Cholesky factor of that tridiagonal covariance
+(generalised least squares, a recursion along the windows that restarts at every gap). A
+sandwich on the raw windows instead would sum scores that nearly cancel, and its estimate
+of the radii's variance scattered by factors of 30 from log to log.
 """
 
 from __future__ import annotations
@@ -57,7 +64,13 @@ def _prepare(context: PrepareContext):
     lo, hi = edges, edges + m
     index = lo[:, None] + np.arange(m + 1)[None, :]
     h = np.diff(t[index], axis=1)
-    heading = np.sum(0.5 * (rate[index][:, 1:] + rate[index][:, :-1]) * h, axis=1)
+    g = rate[index]
+    heading = np.sum(0.5 * (g[:, 1:] + g[:, :-1]) * h, axis=1)
+    # Gregory's end correction, −h²/12 (g'(t_b) − g'(t_a)) with g' by the end differences: the
+    # trapezoid alone is short by (h²/12)·Δġ, which on a sine of frequency f is a fraction
+    # (2πf h)²/12 of the turn (1e-4 at 1 Hz, 200 Hz): a bias in the radii several times their
+    # standard error on a 30 s log, while the correction adds only ~h/12 of one sample's noise.
+    heading = heading - ((g[:, -1] - g[:, -2]) * h[:, -1] - (g[:, 1] - g[:, 0]) * h[:, 0]) / 12.0
     inside = (t[lo] >= wheel_time[0]) & (t[hi] <= wheel_time[-1])
     valid = inside & np.all(h <= 3.0 * dt, axis=1) & np.all(np.isfinite(rate[index]), axis=1)
     if valid.sum() < MIN_WINDOWS:
@@ -94,25 +107,53 @@ def _residuals(data, point):
     return (raw - bias[stretch] * span)[:, None]
 
 
-def _whiten(raw, noise):
-    return raw / noise["sigma"]
+RHO_LIMIT = 0.49  # |ρ| below ½ keeps the tridiagonal covariance positive definite (eigenvalues 1 + 2ρ cos)
+
+
+def _neighbours(weight):
+    """(K,) 1 where a row and the row before it are both used: their windows share an end sample."""
+    used = weight > 0
+    return jnp.concatenate([jnp.zeros(1, bool), used[1:] & used[:-1]])
+
+
+def _whiten(raw, noise, data):
+    # L D Lᵀ = tridiag(ρ c_k, 1) with c_k the neighbour flags: d_k = 1 − ρ² c_k / d_{k−1},
+    # y_k = r_k − (ρ c_k / d_{k−1}) y_{k−1}, whitened y_k / √(d_k) / σ
+    link = noise["rho"] * _neighbours(data["weight"]).astype(raw.dtype)
+
+    def step(carry, inputs):
+        d_prev, y_prev = carry
+        r, c = inputs
+        factor = c / d_prev  # c carries ρ: ρ c_k
+        d = 1.0 - factor * c
+        y = r - factor * y_prev
+        return (d, y), y / jnp.sqrt(d)
+
+    one = jnp.ones((), raw.dtype)
+    _, white = jax.lax.scan(step, (one, jnp.zeros((), raw.dtype)), (raw[:, 0], link))
+    return (white / noise["sigma"])[:, None]
 
 
 def _estimate_noise(raw, data, noise):
     weight = data["weight"]
     n_stretch = jnp.sum(jax.ops.segment_sum(weight, data["stretch"], num_segments=data["stretches"].shape[0]) > 0)
     dof = jnp.maximum(jnp.sum(weight) - n_stretch, 1.0)
-    sigma = jnp.maximum(jnp.sqrt(jnp.sum(weight * raw[:, 0] ** 2) / dof), 1e-12)
-    return dict(noise, sigma=jnp.where(noise["estimate"], sigma, noise["sigma"]))
+    r = raw[:, 0]
+    variance = jnp.maximum(jnp.sum(weight * r ** 2) / dof, 1e-24)
+    pairs = _neighbours(weight).astype(r.dtype)
+    lag1 = jnp.sum(pairs[1:] * r[1:] * r[:-1]) / jnp.maximum(jnp.sum(pairs), 1.0)
+    rho = jnp.clip(lag1 / variance, -RHO_LIMIT, RHO_LIMIT)
+    return dict(noise, sigma=jnp.where(noise["estimate"], jnp.sqrt(variance), noise["sigma"]),
+                rho=jnp.where(noise["estimate"], rho, noise["rho"]))
 
 
 def _initial_noise(context, data) -> dict:
-    return {"sigma": np.float64(DEFAULT_NOISE), "estimate": np.array(True)}
+    return {"sigma": np.float64(DEFAULT_NOISE), "rho": np.float64(0.0), "estimate": np.array(True)}
 
 
 def _lags(config, data):
-    # neighbouring windows share their end sample: lag 1 counted in full
-    return (config.hac_lag if config.hac_lag is not None else 1), 1
+    # the whitened windows are independent: no lag beyond the own row
+    return (config.hac_lag if config.hac_lag is not None else 0), 0
 
 
 IMU_YAW = register(Stream(

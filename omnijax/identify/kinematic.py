@@ -232,7 +232,7 @@ def _residuals(data, point):
     return jnp.stack([ex - cx, ey - cy, q[:, 2] - path[:, 2] - phi0], axis=-1)
 
 
-def _whiten(raw, noise):
+def _whiten(raw, noise, data=None):
     sigma = jnp.stack([noise["position"], noise["position"], noise["heading"]])
     return raw / sigma
 

@@ -67,7 +67,7 @@ def whitened(problem, name: str, x, *, transform: bool = True):
     """Whitened, row-weighted residuals (K, d) of stream ``name`` at θ; Huber-mapped if ``transform``."""
     entry = REGISTRY[name]
     data = problem.streams[name]
-    r = entry.whiten(raw_residuals(problem, name, x), problem.noise[name]) * data["weight"][:, None]
+    r = entry.whiten(raw_residuals(problem, name, x), problem.noise[name], data) * data["weight"][:, None]
     return robust(r, _huber(problem, name)) if transform else r
 
 
@@ -118,7 +118,7 @@ def _stream_terms(problem, x, blocks, *, name: str):
 
     def f(sub):
         raw = entry.residuals(data, point_at(problem, x.at[columns].set(sub)))
-        white = entry.whiten(raw, problem.noise[name]) * data["weight"][:, None]
+        white = entry.whiten(raw, problem.noise[name], data) * data["weight"][:, None]
         return white, (white, raw)
 
     jac, (white, raw) = jax.jacfwd(f, has_aux=True)(x[columns])  # (K, d, p_s)

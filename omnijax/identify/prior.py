@@ -48,7 +48,7 @@ PRIOR = register(Stream(
     order=100,
     prepare=_prepare,
     residuals=_residuals,
-    whiten=lambda raw, noise: raw,
+    whiten=lambda raw, noise, data=None: raw,
     estimate_noise=lambda raw, data, noise: noise,
     initial_noise=lambda context, data: {"estimate": np.array(False)},
     lags=lambda config, data: (0, 0),

@@ -9,8 +9,9 @@ one :class:`Stream` entry:
   (:func:`bucket`), so logs of different lengths share compiled code.
 - ``residuals(data, point)`` (traceable): raw residuals (K, d) in the stream's units at a
   parameter point (the robot, the extras such as the clock offset, every physical value).
-- ``whiten(raw, noise)``, ``estimate_noise(raw, data, noise)`` and ``initial_noise(context,
-  data)`` (host): its noise model, a pytree of arrays with an ``estimate`` flag per level
+- ``whiten(raw, noise, data)``, ``estimate_noise(raw, data, noise)`` and ``initial_noise(context,
+  data)`` (host): its noise model (``whiten`` may read the data, e.g. which rows are
+  neighbours for a correlated noise model), a pytree of arrays with an ``estimate`` flag per level
   (False where the spec fixed it).
 - ``channels``: the names and units its residual columns are reported under.
 - ``owns``: the parameters its own stage of the fit estimates first (the radii and the clock
