@@ -32,7 +32,9 @@ The sets:
 - ``sensor_lidar_imu``: a lidar-like pose (10 Hz, 2 cm, 0.01 rad) and the gyro;
 - ``effort_current``, ``effort_voltage``: the omni3 robot logging motor current (k_t 0.03
   N·m/A through 19.2:1 at 85 %) or motor voltage (and R 1.2 Ω, k_e 0.03 V·s/rad), fitted with
-  the same [torque] constants.
+  the same [torque] constants;
+- ``current_imu``, ``current_lidar_imu``, ``voltage_imu``, ``voltage_lidar_imu``: those
+  efforts with the two motion references above (every effort × reference pair).
 
 The Cramér–Rao bound models pose and wheel-torque noise only, so the sensor and effort sets get
 none.
@@ -104,26 +106,32 @@ def sets(duration: float) -> dict:
     noisy["robot"]["friction_width"] = 0.01
     noisy["noise"]["wheel_speed_rad_s"] = 0.05
     out["speed_noise"] = (noisy, "omni3", {"robot": {"friction_width": 0.01}})
-    # Sensor sets (issue 10): what robots without motion capture, or with motors, log.
-    imu = _sample_spec("omni3")
-    imu["duration_s"] = duration
-    imu["robot"]["wheel_radius"] = 0.0501  # one radius: a gyro tells the radii's scale, not their spread
-    imu["imu"] = {"rate_hz": 200.0, "yaw_rate_bias_rad_s": 0.01}
-    imu["log"] = {"write_pose": False}
-    out["sensor_imu"] = (imu, "omni3", {"parameters": {"wheel_radius": {"per_wheel": False},
-                                                       "time_offset": {"free": False}}})
-    lidar = _sample_spec("omni3")
-    lidar["duration_s"] = duration
-    lidar["rates"]["pose_hz"] = 10.0
-    lidar["noise"].update(pose_position_m=0.02, pose_angle_rad=0.01)
-    lidar["imu"] = {"rate_hz": 200.0, "yaw_rate_bias_rad_s": 0.01}
-    out["sensor_lidar_imu"] = (lidar, "omni3", {})
+    # Sensor sets (issue 10): what robots without motion capture, or with motors, log:
+    # effort (torque | current | voltage) x motion reference (mocap | IMU | lidar-like pose + IMU).
     motor = {"torque_constant": 0.03, "gear_ratio": 19.2, "efficiency": 0.85}
-    for source, extra in (("current", {}), ("voltage", {"resistance": 1.2, "back_emf": 0.03})):
-        effort = _sample_spec("omni3")
-        effort["duration_s"] = duration
-        effort["effort"] = {"source": source, **motor, **extra}
-        out[f"effort_{source}"] = (effort, "omni3", {"torque": {"source": source, **motor, **extra}})
+    efforts = {"torque": None, "current": motor, "voltage": dict(motor, resistance=1.2, back_emf=0.03)}
+    for effort_name, constants in efforts.items():
+        for motion in ("mocap", "imu", "lidar_imu"):
+            if effort_name == "torque" and motion == "mocap":
+                continue  # the default set
+            sim = _sample_spec("omni3")
+            sim["duration_s"] = duration
+            overrides = {}
+            if constants is not None:
+                sim["effort"] = {"source": effort_name, **constants}
+                overrides["torque"] = {"source": effort_name, **constants}
+            if motion == "imu":
+                sim["robot"]["wheel_radius"] = 0.0501  # one radius: a gyro tells the radii's scale, not their spread
+                sim["imu"] = {"rate_hz": 200.0, "yaw_rate_bias_rad_s": 0.01}
+                sim["log"] = {"write_pose": False}
+                overrides["parameters"] = {"wheel_radius": {"per_wheel": False}, "time_offset": {"free": False}}
+            elif motion == "lidar_imu":
+                sim["rates"]["pose_hz"] = 10.0
+                sim["noise"].update(pose_position_m=0.02, pose_angle_rad=0.01)
+                sim["imu"] = {"rate_hz": 200.0, "yaw_rate_bias_rad_s": 0.01}
+            name = f"effort_{effort_name}" if motion == "mocap" else (
+                f"sensor_{motion}" if effort_name == "torque" else f"{effort_name}_{motion}")
+            out[name] = (sim, "omni3", overrides)
     return out
 
 

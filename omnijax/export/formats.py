@@ -37,6 +37,7 @@ these files are what the named software can express of it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -332,6 +333,22 @@ def _axis_gains(robot: Robot, actuator: Actuator):
     return linear(coulomb.T, zero), linear(viscous.T, jacobian.T), linear(inertial.T, zero)
 
 
+def _perturbed_actuator(actuator: Actuator, free_names: Sequence[str], delta) -> Actuator:
+    """``actuator`` with ``delta`` (P,) added to the motor constants among ``free_names``."""
+    from omnijax.identify.parameters import TABLE
+
+    fields = {}
+    for k, name in enumerate(free_names):
+        match = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", name)
+        owner, index = match.group(1), match.group(2)
+        if owner not in TABLE or not TABLE[owner].actuator:
+            continue
+        field = TABLE[owner].actuator
+        value = fields.get(field, jnp.asarray(getattr(actuator, field), delta.dtype))
+        fields[field] = value + delta[k] if index is None else value.at[int(index)].add(delta[k])
+    return dataclasses.replace(actuator, **fields) if fields else actuator
+
+
 def _perturbed(robot: Robot, free_names: Sequence[str], delta):
     """``robot`` with ``delta`` (P,) added to its free fields (names as the fit's covariance has them)."""
     fields = {}
@@ -339,7 +356,7 @@ def _perturbed(robot: Robot, free_names: Sequence[str], delta):
         match = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", name)
         field, index = match.group(1), match.group(2)
         if field not in Robot.__dataclass_fields__:
-            continue  # the clock offset and other extras move no gain
+            continue  # the clock offset, the layout's lengths and the motor constants move no robot field
         value = fields.get(field, jnp.asarray(getattr(robot, field), delta.dtype))
         if index is None:
             value = value + delta[k]
@@ -376,7 +393,8 @@ def feedforward_gains(robot: Robot, actuator: Actuator | None = None, covariance
         errors = [None, None, None]
         if covariance is not None and len(free_names):
             def stacked(delta):
-                return jnp.stack(_axis_gains(_perturbed(robot, free_names, delta), actuator))
+                return jnp.stack(_axis_gains(_perturbed(robot, free_names, delta),
+                                             _perturbed_actuator(actuator, free_names, delta)))
 
             jacobian = np.asarray(jax.jacfwd(stacked)(jnp.zeros(len(free_names))), float)  # (3, 3, N, P)
             variance = np.einsum("...p,pq,...q->...", jacobian, np.asarray(covariance, float), jacobian)
@@ -420,7 +438,8 @@ def write_exports(folder: Path, formats: Sequence[str], result, *, joint_names: 
             errors = {key: getattr(_estimate(result, key), "standard_error", None) for key in ("mass", "inertia")}
             text = urdf_inertial(robot, names, standard_errors=errors, source=source)
         else:
-            gains = feedforward_gains(robot, actuator, covariance, free, names)
+            # the fit's own (its fitted motor constants, and errors complete where the torque scale is open)
+            gains = getattr(result, "feedforward", None) or feedforward_gains(robot, actuator, covariance, free, names)
             text = json.dumps(gains, indent=2, ensure_ascii=False) + "\n"
         path.write_text(text, encoding="utf-8")
         written.append(path)

@@ -209,7 +209,7 @@ def _split_blocks(problem, outputs, names, kinds, identified_full) -> tuple[list
     return records, warnings
 
 
-def _fixed_pull(problem, outputs, names, kinds, owners, x) -> tuple[list, list]:
+def _fixed_pull(problem, outputs, names, kinds, owners, x, params) -> tuple[list, list]:
     """The score test of each entry the spec fixes (``uncertainty.score_test``)."""
     pull = outputs.get("fixed_pull")
     if pull is None:
@@ -217,7 +217,8 @@ def _fixed_pull(problem, outputs, names, kinds, owners, x) -> tuple[list, list]:
     records, warnings = [], []
     score = np.asarray(pull["score"], float)
     gn, sandwich = np.asarray(pull["variance_gn"], float), np.asarray(pull["variance_scores"], float)
-    free = np.asarray(problem.free, bool)
+    # held, not fixed: a motor gain the torque's scale leaves open is the spec's free parameter
+    free = np.asarray(problem.free, bool) | np.array([p.free for p in params], bool)
     h = np.diag(np.asarray(outputs["information"], float))
     for i in np.flatnonzero(~free):
         # An entry no stream depends on (h_ii = 0), or one the free entries absorb whole (gn ~ 0 of h_ii).
@@ -342,7 +343,7 @@ def checks(problem, outputs, names, kinds, owners, identified, params, robot) ->
     records, warnings = [], []
     for part in (_whiteness(problem, outputs), _stated_noise(problem, outputs),
                  _split_blocks(problem, outputs, names, kinds, identified),
-                 _fixed_pull(problem, outputs, names, kinds, owners, np.asarray(outputs["x"], float)),
+                 _fixed_pull(problem, outputs, names, kinds, owners, np.asarray(outputs["x"], float), params),
                  _priors(outputs, names, identified), _plausibility(params, robot)):
         records += part[0]
         warnings += part[1]

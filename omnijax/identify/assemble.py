@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 
+import jax
 import numpy as np
 
 from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, series_stage
@@ -137,6 +138,13 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     warnings: list[str] = []
     unidentified_info: list[dict] = []
     unidentified = np.asarray(outputs["unidentified"], bool) & joint_free
+    solved = free & joint_free & ~unidentified  # what the solve's own covariance covers
+    torque_scale = _torque_scale(prepared, layout, free, joint_free, warnings)
+    if torque_scale is not None:
+        held = layout.mask(prepared.torque_scale)
+        free = free | held  # a held gain is the spec's free parameter, reported as not identifiable
+        unidentified = unidentified | torque_scale
+        joint_free = joint_free | held
     scale_flag = scale_mask(problem) & joint_free
     if scale_flag.any() and np.any(scale_flag & layout.mask(["wheel_radius"])):
         weights = np.array([SCALE_DIRECTION.get(o, 0.0) for o in owners]) * scale_flag
@@ -248,7 +256,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
             # (fit_many hands in outputs padded to its batch: the rows past this log's are not valid)
             times = np.asarray(problem.streams[name]["time"], float)
             series[f"residual_time/{channel.name}"] = times[valid[:len(times)]]
-    measured = series_inputs(log, spec, robot.n_wheels)
+    measured = series_inputs(log, spec, robot.n_wheels, extras)
     offset = float(extras.get("time_offset", 0.0))
     series.update(series_stage(robot, offset, *measured))
     adequacy_records = list(adequacy_records) + ([pose_record] if pose_record else [])
@@ -275,9 +283,13 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
 
     status = int(outputs["status"])
     titles = ", ".join(REGISTRY[name].title for name in config.streams if channels_of(REGISTRY[name], config))
-    method = (f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s) + kinematic "
-              f"odometry segments ({kinematic_window(spec, log) or 'whole'} s); streams: {titles}; "
-              f"Levenberg–Marquardt, {'Huber' if spec.method.loss == 'huber' else 'least squares'}")
+    present = {name for name in config.streams if channels_of(REGISTRY[name], config)}
+    settings = ([f"{spec.method.dynamic} dynamic residuals (window {spec.method.dynamic_window} s)"]
+                if "dynamic" in present else [])
+    settings += ([f"kinematic odometry segments ({kinematic_window(spec, log) or 'whole'} s)"]
+                 if "kinematic" in present else [])
+    method = (" + ".join(settings) + "; " if settings else "") + (
+        f"streams: {titles}; Levenberg–Marquardt, {'Huber' if spec.method.loss == 'huber' else 'least squares'}")
     notes = list(prepared.notes)
     span = log_span(log)
     if 0 < span < SHORT_LOG_S:
@@ -289,7 +301,9 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     timings["assemble"] = time.perf_counter() - t0
     if t_start is not None:
         timings["total"] = time.perf_counter() - t_start
+    feedforward = _feedforward(prepared, outputs, spec, log, robot, extras, solved, physical, kinds, names)
     return FitResult(
+        feedforward=feedforward,
         parameters=tuple(params), robot=robot, free_names=tuple(names[i] for i in idx),
         covariance=cov, correlation=corr, covariance_method=_label(problem, outputs), residuals=tuple(stats),
         identifiability=Identifiability(rank=rank, n_free=int((free & joint_free).sum()), condition_number=condition,
@@ -299,6 +313,47 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
         cost=float(outputs["cost"]),
         message=message, method=method, validation=validation, timings=timings, series=series,
         adequacy=tuple(adequacy_records))
+
+
+def _torque_scale(prepared: Prepared, layout, free, joint_free, warnings: list):
+    """(P,) bool of the entries the torque's scale leaves open (``problem.torque_scale_held``), or None."""
+    from omnijax.identify.problem import TORQUE_SCALE
+
+    if not prepared.torque_scale:
+        return None
+    flagged = (layout.mask(TORQUE_SCALE) & free & joint_free) | layout.mask(prepared.torque_scale)
+    names = [n for n, flag in zip(layout.scalar_names(), flagged) if flag]
+    gains = " and ".join(prepared.torque_scale)
+    warnings.append(f"the effort's torque scale is not in the log: with {gains} free and mass and inertia free, "
+                    f"the torque per effort and {', '.join(names)} can only be found together (scaling all of them "
+                    "alike fits as well); not reported. What the log does fix is reported: the feedforward gains "
+                    "kS, kV, kA in the effort's unit (report 'feedforward', --export sysid). For the physical "
+                    f"values give one of them: weigh the robot (mass, free = false), or state {gains}")
+    return flagged
+
+
+def _feedforward(prepared: Prepared, outputs: dict, spec, log, robot, extras, solved, physical, kinds, names):
+    """The SysId gains with their delta-method errors, where the effort is a voltage or a motor constant was fitted."""
+    from omnijax.export.formats import feedforward_gains
+    from omnijax.identify.dynamic import fitted_actuator
+    from omnijax.identify.parameters import ACTUATOR
+
+    freed = [name for name in ACTUATOR if spec.parameters[name].free]
+    if spec.torque.source not in ("voltage", "duty") and not freed:
+        return None
+    n = robot.n_wheels
+    actuator = jax.tree.map(np.asarray, fitted_actuator(spec.torque.actuator(n), extras))
+    idx = np.nonzero(solved)[0]
+    derivative = np.where(kinds == LOG, physical, 1.0)[idx]
+    covariance = np.asarray(outputs["covariance"], float)[np.ix_(idx, idx)] * np.outer(derivative, derivative)
+    joint_names = list(getattr(log.joints, "names", None) or []) or None
+    gains = feedforward_gains(robot, actuator, covariance, [names[i] for i in idx],
+                              joint_names if joint_names and len(joint_names) == n else None)
+    if prepared.torque_scale:
+        gains["notes"] = list(gains["notes"]) + [
+            f"computed at {', '.join(prepared.torque_scale)} held at the spec's value: the gains do not depend on it "
+            "(the torque's scale cancels), so their standard errors are complete"]
+    return gains
 
 
 def _pose_source(log, spec, offset: float, layout):
@@ -351,14 +406,21 @@ def _implausible_scale(params, spec) -> list[str]:
     return out
 
 
-def series_inputs(log, spec, n_wheels: int) -> tuple[dict, dict | None]:
-    """The measured streams the plot series compare with the model: (joints, pose) for ``series_stage``."""
-    from omnijax.identify.dynamic import wheel_speed_signal, wheel_torque_signal
+def series_inputs(log, spec, n_wheels: int, extras: dict | None = None) -> tuple[dict, dict | None]:
+    """The measured streams the plot series compare with the model: (joints, pose) for ``series_stage``
+    (the torques through the fitted motor constants where ``extras`` holds any)."""
+    from omnijax.actuators import wheel_torque
+    from omnijax.identify.dynamic import fitted_actuator, wheel_speed_signal, wheel_torque_signal
 
     joints = log.joints
     pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
-    return ({"time": joints.time, "speed": wheel_speed_signal(joints),
-             "torque": wheel_torque_signal(spec, joints, n_wheels)}, pose)
+    speed = wheel_speed_signal(joints)
+    if extras and any(TABLE.get(name) is not None and TABLE[name].actuator for name in extras):
+        actuator = jax.tree.map(np.asarray, fitted_actuator(spec.torque.actuator(n_wheels), extras))
+        torque = np.asarray(wheel_torque(actuator, np.asarray(joints.effort, float), speed), float)
+    else:
+        torque = wheel_torque_signal(spec, joints, n_wheels)
+    return ({"time": joints.time, "speed": speed, "torque": torque}, pose)
 
 
 def _as_numpy(robot):

@@ -42,7 +42,7 @@ import numpy as np
 from omnijax.dynamics import coriolis_of_second_moment, friction_torque, mass_matrix, smooth_sign, torque_wrench
 from omnijax.identify import linalg
 from omnijax.identify.kinematic import wheel_angle_signal
-from omnijax.identify.parameters import GEOMETRY
+from omnijax.identify.parameters import ACTUATOR, GEOMETRY, TABLE
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register
 from omnijax.kinematics import twist_estimator
 from omnijax.robot import geometry_numpy
@@ -194,14 +194,21 @@ def _prepare(context: PrepareContext):
         return None
     method = spec.method
     wheel_time = np.asarray(joints.time, float)
-    torque = wheel_torque_signal(spec, joints, robot.n_wheels)
+    n = robot.n_wheels
+    # A freed motor constant: the windows integrate the raw effort (and ψ itself, for the offset),
+    # and the torque is formed from those moments at every evaluation (it is affine in them).
+    motor_free = any(name in context.free_names for name in ACTUATOR)
+    torque = effort if motor_free else wheel_torque_signal(spec, joints, n)
     speed = wheel_speed_signal(joints)
     if method.loss == "huber":
         torque, replaced = replace_spikes(torque)
         if replaced:
-            context.notes.append(f"Huber loss: replaced {replaced} wheel torque samples "
-                                 f"({100.0 * replaced / torque.size:.2g} %) that stood out from their neighbours "
-                                 f"by more than {SPIKE_SIGMAS:g} robust standard deviations, by their neighbours' median")
+            context.notes.append(f"Huber loss: replaced {replaced} wheel {'effort' if motor_free else 'torque'} "
+                                 f"samples ({100.0 * replaced / torque.size:.2g} %) that stood out from their "
+                                 f"neighbours by more than {SPIKE_SIGMAS:g} robust standard deviations, by their "
+                                 "neighbours' median")
+    if motor_free:
+        torque = np.concatenate([torque, np.ones((len(torque), 1))], axis=1)
     angle, integrated = wheel_angle_signal(joints)
     if method.friction_speed == "angles" and not integrated:
         sign_speed = friction_speeds(wheel_time, angle, method.friction_baseline)
@@ -216,9 +223,14 @@ def _prepare(context: PrepareContext):
         return None
     for key, value in arrays.items():
         arrays[key] = np.where(valid.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0.0)
+    if motor_free:
+        moments = arrays.pop("torque")
+        arrays["effort"], arrays["psi"] = moments[:, :n], moments[:, n]
     size = bucket(len(valid))
     data = {key: pad_rows(value, size, "zeros") for key, value in arrays.items()}
     valid = valid.astype(float)
+    if motor_free:
+        data["actuator"] = spec.torque.actuator(n)  # its held constants; the free ones come from θ
     data.update(
         time=pad_rows(window_time, size, "linear"),
         valid=pad_rows(valid, size, "zeros"),
@@ -230,6 +242,26 @@ def _prepare(context: PrepareContext):
     return data
 
 
+def fitted_actuator(actuator, extras: dict):
+    """``actuator`` with the motor constants in ``extras`` (the fit's free ones, by parameter name) set."""
+    import dataclasses
+
+    fields = {TABLE[name].actuator: jnp.broadcast_to(value, jnp.shape(actuator.offset))
+              for name, value in extras.items() if name in ACTUATOR}
+    return dataclasses.replace(actuator, **fields)
+
+
+def _torque_moment(data, extras):
+    """∫ψτ (W, N) from the effort's moments: τ is affine in (u − u₀, ω), so ∫ψτ is τ of (∫ψu − u₀∫ψ, ∫ψω)."""
+    import dataclasses
+
+    from omnijax.actuators import wheel_torque
+
+    actuator = fitted_actuator(data["actuator"], extras)
+    shifted = data["effort"] - actuator.offset * data["psi"][:, None]
+    return wheel_torque(dataclasses.replace(actuator, offset=jnp.zeros_like(actuator.offset)), shifted, data["speed"])
+
+
 def _residuals(data, point):
     robot = point.robot
     if "friction_samples" in data:  # the friction width is free: recompute the smooth sign's moment
@@ -238,7 +270,8 @@ def _residuals(data, point):
     else:
         sign = data["friction"]
     friction = friction_torque(robot, sign, data["speed"])
-    wrench = torque_wrench(robot, data["torque"] - friction + robot.wheel_inertia * data["dspeed"])
+    torque = _torque_moment(data, point.extras) if "effort" in data else data["torque"]
+    wrench = torque_wrench(robot, torque - friction + robot.wheel_inertia * data["dspeed"])
     estimator = twist_estimator(robot)  # K⁺ (3, N)
     twist_rate = -linalg.rows_times(data["dspeed"], estimator)  # ∫ψ ν̇ = −∫ψ' ν
     # ∫ψ ν νᵀ = K⁺ (∫ψ ω ωᵀ) K⁺ᵀ; the Coriolis term needs its yaw row only.
@@ -287,9 +320,9 @@ DYNAMIC = register(Stream(
     title="dynamic wrench balance (wheel torques against the motion)",
     needs="wheel torques",
     channels=(Channel("impulse_force", "N·s", (0, 1)), Channel("impulse_moment", "N·m·s", (2,))),
-    owns=("mass", "inertia", "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width"),
+    owns=("mass", "inertia", "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width", *ACTUATOR),
     depends_on=("mass", "inertia", "wheel_radius", "rolling_friction", "wheel_inertia", "viscous_friction",
-                "friction_width", *GEOMETRY),
+                "friction_width", *GEOMETRY, *ACTUATOR),
     order=1,
     prepare=_prepare,
     residuals=_residuals,

@@ -32,7 +32,7 @@ import numpy as np
 
 from omnijax.robot import STANDARD_GRAVITY, Robot
 
-__all__ = ["LOG", "NONNEGATIVE", "SIGNED", "Parameter", "TABLE", "GEOMETRY", "Layout", "robot_of", "geometry_values",
+__all__ = ["LOG", "NONNEGATIVE", "SIGNED", "Parameter", "TABLE", "GEOMETRY", "ACTUATOR", "Layout", "robot_of", "geometry_values",
            "initial_value"]
 
 LOG = "log"
@@ -64,6 +64,8 @@ class Parameter:
             a ``NONNEGATIVE`` or ``SIGNED`` parameter; unused for ``LOG``).
         robot_field: whether it is a field of ``Robot`` (else an extra of the fit, or geometry).
         geometry: a length of the layout that scales the wheel positions (:data:`GEOMETRY`).
+        actuator: for a motor constant of ``[torque]`` (:data:`ACTUATOR`), the
+            :class:`omnijax.actuators.Actuator` field it is.
     """
 
     name: str
@@ -75,6 +77,7 @@ class Parameter:
     typical: Callable[[Robot], float]
     robot_field: bool = True
     geometry: bool = False
+    actuator: str | None = None  # the omnijax.actuators.Actuator field it sets (a motor constant)
 
 
 # The order of this table is the order of θ and of the report.
@@ -97,8 +100,21 @@ TABLE: dict[str, Parameter] = {p.name: p for p in (
     Parameter("half_length", "m", LOG, False, False, False, lambda robot: 1.0, robot_field=False, geometry=True),
     Parameter("half_width", "m", LOG, False, False, False, lambda robot: 1.0, robot_field=False, geometry=True),
     Parameter("time_offset", "s", SIGNED, True, False, False, lambda robot: 0.01, robot_field=False),
+    # The motor constants of [torque] (held unless freed; an entry only where freed). With a
+    # voltage effort only k_t/R enters the torque, so one of the two may be free; the back-EMF
+    # acts as a viscous friction (a·k_e G ω) and shares its direction where both are free. A
+    # 10 mV·s/rad back-EMF and a 10 m(A|V|N·m) offset are large for a small robot's motors.
+    Parameter("torque_constant", "N·m/A", LOG, False, False, True, lambda robot: 1.0, robot_field=False,
+              actuator="torque_constant"),
+    Parameter("resistance", "Ω", LOG, False, False, True, lambda robot: 1.0, robot_field=False,
+              actuator="resistance"),
+    Parameter("back_emf", "V·s/rad", NONNEGATIVE, False, False, True, lambda robot: 0.01, robot_field=False,
+              actuator="back_emf"),
+    Parameter("effort_offset", "effort unit", SIGNED, False, False, True, lambda robot: 0.01, robot_field=False,
+              actuator="offset"),
 )}
 GEOMETRY = tuple(name for name, p in TABLE.items() if p.geometry)
+ACTUATOR = tuple(name for name, p in TABLE.items() if p.actuator)
 
 
 def geometry_values(robot: Robot) -> dict[str, np.ndarray]:
@@ -220,7 +236,7 @@ def robot_of(base: Robot, layout: Layout, x):
     """(robot, extras) at internal θ (P,): ``base`` with the fitted fields replaced (traceable).
 
     ``extras`` holds the physical values of the parameters that are not ``Robot`` fields
-    ({"time_offset": ()}).
+    ({"time_offset": ()}, a motor constant () shared or (N,) per wheel).
     """
     physical = layout.to_physical(x)
     values = layout.unflatten(physical)
@@ -231,7 +247,7 @@ def robot_of(base: Robot, layout: Layout, x):
         if TABLE[name].geometry:
             geometry[name] = value
         elif not TABLE[name].robot_field:
-            extras[name] = value[0]
+            extras[name] = value[0] if size == 1 else value
         elif name in ("mass", "inertia", "friction_width"):
             fields[name] = value[0]
         elif name in ("wheel_radius", "wheel_inertia"):

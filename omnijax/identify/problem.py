@@ -128,12 +128,13 @@ def check_log_matches_spec(log, spec) -> None:
 def layout_of(spec) -> Layout:
     """The parameter layout of a spec: one entry per parameter of the table, per wheel or shared.
 
-    A layout length (``wheel_distance``, ``half_length``, ``half_width``) is an entry only where the
-    spec frees it: held, it is the [robot] geometry itself, and neither θ nor the report carries it.
+    A layout length (``wheel_distance``, ``half_length``, ``half_width``) or a motor constant of
+    ``[torque]`` is an entry only where the spec frees it: held, it is the [robot] geometry (the
+    [torque] table) itself, and neither θ nor the report carries it.
     """
     n = spec.robot.n_wheels
     return Layout(tuple((name, n if spec.parameters[name].per_wheel else 1) for name in TABLE
-                        if not TABLE[name].geometry or spec.parameters[name].free), n)
+                        if not (TABLE[name].geometry or TABLE[name].actuator) or spec.parameters[name].free), n)
 
 
 def offset_guess(log, robot, search: float) -> float:
@@ -205,6 +206,9 @@ def _initial_values(spec, layout: Layout, offset: float) -> np.ndarray:
     for name, size in layout.entries:
         if name == "time_offset":
             values[name] = offset
+        elif TABLE[name].actuator:  # a motor constant: [torque]'s value is the start
+            value = np.asarray(getattr(spec.torque.actuator(robot.n_wheels), TABLE[name].actuator), float)
+            values[name] = np.full(size, float(np.mean(value))) if size == 1 else np.broadcast_to(value, (size,))
         else:
             value = initial_value(robot, name)
             values[name] = np.full(size, float(np.mean(value))) if size == 1 else np.broadcast_to(value, (size,))
@@ -260,6 +264,32 @@ class Prepared:
     notes: list
     offset_guess: float
     initial: np.ndarray
+    torque_scale: tuple = ()  # motor gains held at their start: the torque's scale is free (torque_scale_held)
+
+
+# Scaling the torque per effort by s (k_t, or 1/R) scales what it drives by s too: the
+# inertial terms and the viscous friction (the rolling friction M g η/N scales through M).
+TORQUE_SCALE = ("mass", "inertia", "wheel_inertia", "viscous_friction")
+MOTOR_GAINS = ("torque_constant", "resistance")
+
+
+def torque_scale_held(spec) -> tuple:
+    """The freed motor gains a fit must hold at their start because nothing fixes the torque's scale.
+
+    A free k_t (or R) with mass and inertia free and no prior on any of them: the wrench balance
+    is unchanged when the torque per effort and every inertia scale together, so that scale is not
+    in the data. The gain is then held (the solve stays well posed), the scaled parameters are
+    reported as not identifiable, and what the data do fix — the feedforward gains kS, kV, kA in
+    the effort's unit — is reported instead.
+    """
+    gains = tuple(name for name in MOTOR_GAINS if spec.parameters[name].free)
+    if not gains:
+        return ()
+    p = spec.parameters
+    anchored = any(not p[name].free and (name in ("mass", "inertia") or float(np.max(initial_value(spec.robot, name))) > 0)
+                   for name in TORQUE_SCALE)
+    priors = any(p[name].prior_mean is not None for name in TORQUE_SCALE + gains)
+    return () if anchored or priors else gains
 
 
 def build_problem(log, spec, streams=None) -> Prepared:
@@ -301,7 +331,8 @@ def build_problem(log, spec, streams=None) -> Prepared:
     initial = _initial_values(spec, layout, guess)
     lower, upper = _bounds(spec, layout, initial)
     x0 = np.clip(layout.to_internal(initial), lower, upper)
-    free = layout.mask(free_names)
+    held = torque_scale_held(spec)
+    free = layout.mask([name for name in free_names if name not in held])
     as_arrays = jax.tree.map(lambda a: np.asarray(a), (data, noise))
     problem = FitProblem(robot=jax.tree.map(lambda a: np.asarray(a, float), spec.robot), streams=as_arrays[0],
                          noise=as_arrays[1], x0=x0, free=free, lower=lower, upper=upper,
@@ -309,7 +340,7 @@ def build_problem(log, spec, streams=None) -> Prepared:
                          huber=np.float64(spec.method.huber_threshold if spec.method.loss == "huber" else np.inf),
                          threshold=np.float64(spec.method.identifiable_threshold),
                          config=_config(spec, layout, tuple(data)))
-    return Prepared(problem=problem, notes=notes, offset_guess=guess, initial=initial)
+    return Prepared(problem=problem, notes=notes, offset_guess=guess, initial=initial, torque_scale=held)
 
 
 

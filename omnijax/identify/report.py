@@ -300,6 +300,26 @@ def format_warnings(result) -> list[str]:
     return lines
 
 
+def format_feedforward(result) -> str:
+    """A table of the SysId feedforward gains per body axis and wheel (kS, kV, kA ± s.e.), or ""."""
+    gains = getattr(result, "feedforward", None)
+    if not gains:
+        return ""
+    rows = [["axis", "wheel", "kS", "kV", "kA"]]
+    for axis, entry in gains["axes"].items():
+        for i, wheel in enumerate(gains["wheels"]):
+            cells = []
+            for key in ("kS", "kV", "kA"):
+                value = entry[key]["value"][i]
+                errors = entry[key]["standard_error"]
+                text, se = format_value(value, errors[i] if errors is not None and errors[i] else None)
+                cells.append(f"{text} ± {se}" if se else text)
+            rows.append([axis, wheel, *cells])
+    first = gains["axes"][next(iter(gains["axes"]))]
+    units = ", ".join(f"{key} {first[key]['unit']}" for key in ("kS", "kV", "kA"))
+    return f"feedforward gains ({gains['model'].split(':')[0]}; {units}; yaw in rad):\n" + _table(rows, {2, 3, 4})
+
+
 def format_summary(result, truth: Mapping[str, float] | None = None) -> str:
     """The full text report: convergence line, the estimates table, residuals, validation, free run."""
     ident = result.identifiability
@@ -312,6 +332,9 @@ def format_summary(result, truth: Mapping[str, float] | None = None) -> str:
         f"standard errors: {result.covariance_method}; information rank {ident.rank}/{ident.n_free}, "
         f"condition number {ident.condition_number:.3g}"
     )
+    feedforward = format_feedforward(result)
+    if feedforward:
+        parts += ["", feedforward]
     if result.residuals:
         parts += ["", "residuals per stream:", format_residuals(result)]
     val = result.validation

@@ -111,6 +111,10 @@ class FitResult:
     series: dict = dataclasses.field(repr=False, default_factory=dict)
     # The model-adequacy checks (``omnijax.identify.adequacy``): {check, subject, value, limit, passed}.
     adequacy: tuple = ()
+    # SysId feedforward gains (``omnijax.export.formats.feedforward_gains``) where the effort is a
+    # voltage or duty or a motor constant was fitted: what such a log fixes even where the
+    # torque's scale, and with it M, J and J_w, is not in the data. None otherwise.
+    feedforward: dict | None = None
 
     def estimate(self, name: str) -> float:
         """The estimate of the scalar parameter ``name`` (e.g. "mass", "wheel_radius[1]")."""

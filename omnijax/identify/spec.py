@@ -21,7 +21,7 @@ import numpy as np
 
 from omnijax.errors import InputError, SpecError
 from omnijax.identify.derived import POSE_SOURCES
-from omnijax.identify.parameters import GEOMETRY, TABLE, geometry_values, initial_value
+from omnijax.identify.parameters import ACTUATOR, GEOMETRY, TABLE, geometry_values, initial_value
 from omnijax.robot import Robot, geometry_numpy
 from omnijax.robot_table import robot_from_table
 
@@ -260,7 +260,7 @@ def _parameters(where, table: dict) -> dict:
             raise where.error(t, "per_wheel", "true or false", per_wheel)
         if per_wheel and name not in _CAN_BE_PER_WHEEL:
             raise where.error(t, "per_wheel", "false (a single value)", per_wheel)
-        signed = name == "time_offset"
+        signed = name in ("time_offset", "effort_offset")
         vals = {}
         for key in ("lower", "upper", "prior_mean"):
             if key in sub:
@@ -372,6 +372,27 @@ def _method(where, table: dict) -> MethodSpec:
 _TOP_KEYS = {"description", "truth", "robot", "parameters", "log", "torque", "noise", "method"}
 
 
+# which motor constants each effort's torque depends on (omnijax.actuators)
+_ACTUATOR_USES = {"effort": ("effort_offset",), "current": ("torque_constant", "effort_offset"),
+                  "voltage": ("torque_constant", "resistance", "back_emf", "effort_offset"),
+                  "duty": ("torque_constant", "resistance", "back_emf", "effort_offset")}
+
+
+def _check_actuator(where, torque: TorqueSpec, parameters: dict) -> None:
+    """Refuse a freed motor constant the effort does not use, and k_t with R (only k_t/R acts)."""
+    freed = [name for name in ACTUATOR if parameters[name].free]
+    for name in freed:
+        if name not in _ACTUATOR_USES[torque.source]:
+            raise where.error(f"parameters.{name}", "free",
+                              f"false: an effort of source {torque.source!r} has no {name} "
+                              f"(it uses {', '.join(_ACTUATOR_USES[torque.source])})", True)
+    if "torque_constant" in freed and "resistance" in freed:
+        raise where.error("parameters.resistance", "free",
+                          "false while torque_constant is free: a voltage's torque depends on the two only through "
+                          "k_t/R, so free one and give the other (the fitted one is then its value at the given one)",
+                          True)
+
+
 def _check_geometry(where, robot: Robot, parameters: dict) -> None:
     """A free layout length needs wheels it can scale, and one way of scaling them."""
     free = [name for name in GEOMETRY if parameters[name].free]
@@ -453,10 +474,12 @@ def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise where.error("", "description", "a string", description)
+    _check_actuator(where, torque, parameters)
     for name, p in parameters.items():
         if name == "time_offset" or p.lower is None and p.upper is None:
             continue
-        value = initial_value(robot, name)
+        value = (np.asarray(getattr(torque.actuator(robot.n_wheels), TABLE[name].actuator), float)
+                 if TABLE[name].actuator else initial_value(robot, name))
         if (p.lower is not None and np.any(value < p.lower)) or (p.upper is not None and np.any(value > p.upper)):
             raise where.error(f"parameters.{name}", "lower" if p.lower is not None and np.any(value < p.lower) else "upper",
                               f"bounds that hold the initial value {value.ravel().tolist()} from [robot]",
