@@ -24,6 +24,7 @@ from omnijax.identify.freerun import free_run
 from omnijax.identify.kinematic import kinematic_window, log_span, wheel_angle_signal
 from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
+from omnijax.identify.twist import derived_twist_warning
 
 __all__ = ["assemble", "LOW_ROTATION", "BOUND_TOLERANCE"]
 
@@ -178,6 +179,9 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     pose_record, pose_warning, blind = _pose_source(log, spec, float(extras.get("time_offset", 0.0)), layout)
     if pose_warning:
         warnings.append(pose_warning)
+    twist_warning = derived_twist_warning(log) if "twist" in REGISTRY else None
+    if twist_warning:
+        warnings.append(twist_warning)
     unidentified = unidentified | (blind & free & joint_free)
     identifiable = ~free | (joint_free & ~unidentified)
     final = free & joint_free & ~unidentified
