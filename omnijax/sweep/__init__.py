@@ -9,6 +9,9 @@
 
 Pieces: :mod:`omnijax.sweep.trajectories` (trajectory sets with exact derivatives),
 :mod:`omnijax.sweep.core` (the kernel, masks for mixed wheel counts, chunking, sharding),
+:mod:`omnijax.sweep.capability` (``capability``: the largest feasible speed and acceleration
+scales; ``envelopes``: what a layout reaches per direction of travel; under torque, current and
+voltage limits),
 :mod:`omnijax.sweep.spec` (TOML sweep specs, used by ``omnijax sweep``).
 """
 
@@ -26,7 +29,17 @@ from omnijax.sweep.core import (
     trajectory_features,
     wheel_coefficients,
 )
-from omnijax.sweep.spec import SweepSpec, build_robots, build_trajectories, load_spec
+from omnijax.sweep.capability import (
+    CAPABILITY_METRICS,
+    ENVELOPE_METRICS,
+    CapabilityResult,
+    DriveLimits,
+    Envelope,
+    drive_limits,
+    envelopes,
+    first_crossing,
+)
+from omnijax.sweep.spec import CapabilitySpec, SweepSpec, build_robots, build_trajectories, load_spec
 from omnijax.sweep.trajectories import (
     Trajectories,
     circles,
@@ -40,9 +53,18 @@ from omnijax.sweep.trajectories import (
 
 __all__ = [
     "METRICS",
+    "CAPABILITY_METRICS",
+    "ENVELOPE_METRICS",
     "Limits",
+    "DriveLimits",
     "SweepResult",
+    "CapabilityResult",
+    "Envelope",
     "SweepSpec",
+    "CapabilitySpec",
+    "drive_limits",
+    "envelopes",
+    "first_crossing",
     "build_robots",
     "build_trajectories",
     "load_spec",

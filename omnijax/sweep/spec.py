@@ -28,11 +28,36 @@ A spec (see ``benchmarks/sweeps/*.toml``)::
     max_torque = 1.5              # N·m
 
     [sweep]
-    metric = "peak_torque"        # one of omnijax.sweep.METRICS
+    metric = "peak_torque"        # one of omnijax.sweep.METRICS (or a capability metric)
     top = 10
     dtype = "float32"
     chunk_robots = 4096           # optional; default from memory_budget_mb
     memory_budget_mb = 256
+
+Capability sweeps (:mod:`omnijax.sweep.capability`) add three optional pieces::
+
+    [capability]                  # the largest feasible scales and the envelopes
+    metrics = ["speed_scale", "accel_scale", "envelope"]   # (default: all three)
+    directions = 72               # envelope: directions of travel
+    speeds = 9                    # envelope: points of the speed grid
+    design_metrics = true         # false: skip the design metrics (peak_torque, ...)
+
+    [actuator]                    # the wheels' motor, for current and voltage limits
+    torque_constant = 0.025       # N·m/A; gear_ratio (1), efficiency (1)
+    resistance = 1.2              # Ω  } with back_emf, needed for max_voltage
+    back_emf = 0.025              # V·s/rad
+    max_current = 8.0             # A
+    max_voltage = 12.0            # V
+
+    [robots]
+    mass_per_wheel = 0.4          # kg a wheel: mass = robots.mass + mass_per_wheel × N
+
+    [[trajectories.logs]]         # windows of duration s cut from a recorded pose track
+    path = "run.mcap"             # relative to the spec's folder
+    smoothing = 0.25              # s, the Savitzky–Golay window of the derivatives
+    count = 4                     # at most this many windows (default: all that fit)
+    start = 0.0                   # s after the pose track's first sample
+    pose_topic = "/tf"            # optional, as a fit spec's [log]; also child_frame
 
 The robot grid is the Cartesian product of every listed value, per layout, over the keys that
 layout takes; in the trajectory tables a (min, max) pair is drawn uniformly per trajectory.
@@ -54,13 +79,16 @@ from typing import Any
 
 import numpy as np
 
-from omnijax.errors import SpecError
+from omnijax.errors import InputError, SpecError
 from omnijax.robot import Robot
-from omnijax.robot_table import LAYOUT_KEYS, LAYOUTS, check_keys, parse_table, resolve_deprecated, robot_from_table
+from omnijax.robot_table import (LAYOUT_KEYS, LAYOUTS, check_keys, parse_table, resolve_deprecated, robot_from_table,
+                                 wheel_count)
 from omnijax.sweep import trajectories as traj
+from omnijax.sweep.capability import CAPABILITY_METRICS, ENVELOPE_METRICS, DriveLimits, drive_limits
 from omnijax.sweep.core import METRICS, Limits
 
-__all__ = ["SweepSpec", "load_spec", "grid", "build_robots", "build_trajectories", "SWEEP_LAYOUTS", "DEFAULTS"]
+__all__ = ["SweepSpec", "CapabilitySpec", "load_spec", "grid", "build_robots", "build_trajectories", "SWEEP_LAYOUTS",
+           "DEFAULTS", "CAPABILITY_KEYS", "ACTUATOR_KEYS", "LOG_KEYS"]
 
 # The layouts whose keys take one number per robot: a list in [robots] is a grid axis, so
 # "seed" and "custom" (lists of wheel angles) cannot be gridded.
@@ -75,7 +103,34 @@ TRAJECTORY_KEYS = {
     "figure_eights": ("count", "size", "period", "heading", "heading0", "spin_rate"),
 }
 SWEEP_KEYS = ("metric", "top", "dtype", "chunk_robots", "memory_budget_mb", "feasible_only")
+CAPABILITY_KEYS = ("metrics", "directions", "speeds", "design_metrics")
+CAPABILITY_CHOICES = ("speed_scale", "accel_scale", "envelope")
+ACTUATOR_KEYS = ("torque_constant", "gear_ratio", "efficiency", "resistance", "back_emf", "max_current", "max_voltage")
+LOG_KEYS = ("path", "count", "smoothing", "start", "pose_topic", "child_frame")
+PER_WHEEL_MASS = "mass_per_wheel"  # [robots]: kg a wheel, added N times to robots.mass
+SAVGOL_ORDER = 3  # log trajectories: cubic local fits, so the acceleration is not biased by a quadratic's
 MAX_ROBOTS = 10_000_000  # a grid larger than this is almost surely a typo in a range
+
+
+@dataclasses.dataclass(frozen=True)
+class CapabilitySpec:
+    """The [capability] and [actuator] tables, parsed.
+
+    Attributes:
+        metrics: a subset of ("speed_scale", "accel_scale", "envelope") (the first two come
+            from one call of :func:`~omnijax.sweep.capability.capability`).
+        directions, speeds: the envelope's grid.
+        design_metrics: also evaluate the design metrics of :data:`~omnijax.sweep.METRICS`.
+        limits: the :class:`~omnijax.sweep.capability.DriveLimits` of [limits] and [actuator].
+        actuator: the [actuator] table as given (None: none).
+    """
+
+    metrics: tuple[str, ...] = CAPABILITY_CHOICES
+    directions: int = 72
+    speeds: int = 9
+    design_metrics: bool = True
+    limits: DriveLimits = DriveLimits()
+    actuator: dict | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +145,7 @@ class SweepSpec:
             meet the limits first.
         dtype: "float32" or "float64"; chunk_robots: int or None; memory_budget: bytes.
         source: where the spec came from.
+        capability: the [capability] and [actuator] tables (None: no capability sweep).
     """
 
     robots: dict[str, list]
@@ -102,6 +158,7 @@ class SweepSpec:
     chunk_robots: int | None = None
     memory_budget: int = 256 * 2**20
     source: str = "<dict>"
+    capability: CapabilitySpec | None = None
 
 
 def _error(source: str, key: str, message: str) -> SpecError:
@@ -163,11 +220,14 @@ def _parse_robots(source, table, notes) -> dict[str, list]:
         # Any other name that is no layout gets the robot table's message, as in every spec.
         parse_table({"layout": name}, prefix=prefix, defaults=DEFAULTS)
     robots = {"layout": list(dict.fromkeys(layouts))}
-    check_keys(table, robots["layout"], prefix=prefix)
+    check_keys(table, robots["layout"], prefix=prefix, extra_keys=(PER_WHEEL_MASS,))
     for key, value in table.items():
         if key == "layout":
             continue
         values = _axis(source, f"robots.{key}", value, integer=key == "n_wheels")
+        if key == PER_WHEEL_MASS:
+            robots[key] = [_number(source, f"robots.{key}", v, nonnegative=True) for v in values]
+            continue
         # Each value alone in a robot table of every layout that takes it: the same checks
         # and messages as fit and simulation specs, without building the whole grid here.
         for layout in robots["layout"]:
@@ -181,7 +241,7 @@ def _parse_robots(source, table, notes) -> dict[str, list]:
 def _parse_trajectories(source, table) -> dict:
     if not isinstance(table, dict):
         raise _error(source, "[trajectories]", "expected a table")
-    known = {"duration", "rate", "seed"} | set(TRAJECTORY_KEYS)
+    known = {"duration", "rate", "seed", "logs"} | set(TRAJECTORY_KEYS)
     for key in table:
         if key not in known:
             raise _error(source, f"trajectories.{key}", f"unknown key (known: {', '.join(sorted(known))})")
@@ -224,10 +284,95 @@ def _parse_trajectories(source, table) -> dict:
             total += entry["count"]
             parsed.append(entry)
         out[kind] = parsed
-    if total == 0:
+    out["logs"] = _parse_logs(source, table.get("logs", []))
+    if total == 0 and not out["logs"]:
         raise _error(source, "[trajectories]", "expected at least one of [[trajectories.sines]], "
-                     "[[trajectories.circles]], [[trajectories.figure_eights]] with count >= 1")
+                     "[[trajectories.circles]], [[trajectories.figure_eights]] with count >= 1, or "
+                     "[[trajectories.logs]]")
     return out
+
+
+def _parse_logs(source, entries) -> list[dict]:
+    """[[trajectories.logs]]: checked entries (the path resolved against the spec's folder)."""
+    entries = [entries] if isinstance(entries, dict) else entries
+    if not isinstance(entries, list):
+        raise _error(source, "trajectories.logs", "expected a table or an array of tables")
+    folder = Path(source).parent if source != "<dict>" else Path(".")
+    parsed = []
+    for index, entry in enumerate(entries):
+        where = f"trajectories.logs[{index}]"
+        if not isinstance(entry, dict):
+            raise _error(source, where, "expected a table")
+        for key in entry:
+            if key not in LOG_KEYS:
+                raise _error(source, f"{where}.{key}", f"unknown key (known: {', '.join(LOG_KEYS)})")
+        if not isinstance(entry.get("path"), str):
+            raise _error(source, f"{where}.path", f"expected the log's path (a string), got {entry.get('path')!r}")
+        path = Path(entry["path"])
+        path = path if path.is_absolute() else folder / path
+        if not path.exists():
+            raise _error(source, f"{where}.path", f"no such file or bag directory: {path}")
+        item = {"path": str(path),
+                "smoothing": _number(source, f"{where}.smoothing", entry.get("smoothing", 0.25), positive=True),
+                "start": _number(source, f"{where}.start", entry.get("start", 0.0), nonnegative=True),
+                "count": None if "count" not in entry else
+                _number(source, f"{where}.count", entry["count"], integer=True, positive=True)}
+        for key in ("pose_topic", "child_frame"):
+            if key in entry:
+                if not isinstance(entry[key], str):
+                    raise _error(source, f"{where}.{key}", f"expected a string, got {entry[key]!r}")
+                item[key] = entry[key]
+        parsed.append(item)
+    return parsed
+
+
+def _parse_capability(source, table, actuator_table, limits: Limits) -> CapabilitySpec | None:
+    """[capability] and [actuator]: the capability settings and the drive's limit lines."""
+    if table is None:
+        if actuator_table is not None:
+            raise _error(source, "[actuator]", "only used by a capability sweep: add a [capability] table")
+        return None
+    if not isinstance(table, dict):
+        raise _error(source, "[capability]", "expected a table")
+    for key in table:
+        if key not in CAPABILITY_KEYS:
+            raise _error(source, f"capability.{key}", f"unknown key (known: {', '.join(CAPABILITY_KEYS)})")
+    metrics = table.get("metrics", list(CAPABILITY_CHOICES))
+    metrics = [metrics] if isinstance(metrics, str) else metrics
+    if not isinstance(metrics, list) or not metrics or any(m not in CAPABILITY_CHOICES for m in metrics):
+        raise _error(source, "capability.metrics", f"expected a list of {', '.join(map(repr, CAPABILITY_CHOICES))}, "
+                     f"got {table.get('metrics')!r}")
+    design = table.get("design_metrics", True)
+    if not isinstance(design, bool):
+        raise _error(source, "capability.design_metrics", f"expected true or false, got {design!r}")
+    directions = _number(source, "capability.directions", table.get("directions", 72), integer=True, positive=True)
+    speeds = _number(source, "capability.speeds", table.get("speeds", 9), integer=True, positive=True)
+    if speeds < 2:
+        raise _error(source, "capability.speeds", f"expected an integer >= 2, got {speeds}")
+    actuator, lines = None, {}
+    if actuator_table is not None:
+        if not isinstance(actuator_table, dict):
+            raise _error(source, "[actuator]", "expected a table")
+        for key, value in actuator_table.items():
+            if key not in ACTUATOR_KEYS:
+                raise _error(source, f"actuator.{key}", f"unknown key (known: {', '.join(ACTUATOR_KEYS)})")
+            _number(source, f"actuator.{key}", value, positive=True)
+        actuator = dict(actuator_table)
+        lines = {k: actuator.pop(k) for k in ("max_current", "max_voltage") if k in actuator}
+        if not lines:
+            raise _error(source, "[actuator]", "expected max_current or max_voltage (the limits it sets)")
+    try:
+        motor = None
+        if actuator is not None:
+            from omnijax.actuators import make_actuator
+
+            kind = "voltage" if "max_voltage" in lines else "current"
+            motor = make_actuator(kind, 1, **actuator)
+        drive = drive_limits(limits, motor, **lines)
+    except InputError as error:
+        raise SpecError(f"sweep spec {source}: actuator: {error}") from None
+    return CapabilitySpec(tuple(dict.fromkeys(metrics)), directions, speeds, design, drive,
+                          None if actuator_table is None else dict(actuator_table))
 
 
 def load_spec(spec: str | Path | dict, *, notes: list | None = None) -> SweepSpec:
@@ -251,9 +396,10 @@ def load_spec(spec: str | Path | dict, *, notes: list | None = None) -> SweepSpe
             raise SpecError(f"sweep spec {source}: no such file") from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
             raise SpecError(f"sweep spec {source}: not valid TOML ({error})") from None
+    tables = ("robots", "trajectories", "limits", "sweep", "capability", "actuator")
     for key in data:
-        if key not in ("robots", "trajectories", "limits", "sweep"):
-            raise _error(source, f"[{key}]", "unknown table (known: robots, trajectories, limits, sweep)")
+        if key not in tables:
+            raise _error(source, f"[{key}]", f"unknown table (known: {', '.join(tables)})")
     robots = _parse_robots(source, data.get("robots", {}), notes)
     trajectories = _parse_trajectories(source, data.get("trajectories", {"sines": [{"count": 16}]}))
     limits_table = data.get("limits", {})
@@ -265,9 +411,12 @@ def load_spec(spec: str | Path | dict, *, notes: list | None = None) -> SweepSpe
     for key in sweep:
         if key not in SWEEP_KEYS:
             raise _error(source, f"sweep.{key}", f"unknown key (known: {', '.join(SWEEP_KEYS)})")
-    metric = sweep.get("metric", "peak_torque")
-    if metric not in METRICS:
-        raise _error(source, "sweep.metric", f"expected one of {', '.join(METRICS)}, got {metric!r}")
+    capability = _parse_capability(source, data.get("capability"), data.get("actuator"), limits)
+    known = ranking_metrics(capability)
+    # Default: peak_torque where the design metrics run, else speed_scale, else the envelope's.
+    metric = sweep.get("metric", "peak_torque" if "peak_torque" in known else known[0])
+    if metric not in known:
+        raise _error(source, "sweep.metric", f"expected one of {', '.join(known)}, got {metric!r}")
     dtype = sweep.get("dtype", "float32")
     if dtype not in ("float32", "float64"):
         raise _error(source, "sweep.dtype", f"expected 'float32' or 'float64', got {dtype!r}")
@@ -286,21 +435,41 @@ def load_spec(spec: str | Path | dict, *, notes: list | None = None) -> SweepSpe
         chunk_robots=None if chunk is None else _number(source, "sweep.chunk_robots", chunk, integer=True, positive=True),
         memory_budget=int(_number(source, "sweep.memory_budget_mb", sweep.get("memory_budget_mb", 256), positive=True) * 2**20),
         source=source,
+        capability=capability,
     )
-    size = sum(math.prod(len(robots[key]) for key in LAYOUT_KEYS[layout] if key in robots)
+    size = sum(math.prod(len(robots[key]) for key in (*LAYOUT_KEYS[layout], PER_WHEEL_MASS) if key in robots)
                for layout in robots["layout"])
     if size > MAX_ROBOTS:
         raise _error(source, "[robots]", f"the grid has {size} layouts, more than {MAX_ROBOTS}")
     return out
 
 
+def ranking_metrics(capability: CapabilitySpec | None) -> list[str]:
+    """The metrics a spec with these capability settings can rank by."""
+    names = list(METRICS) if capability is None or capability.design_metrics else []
+    if capability is not None:
+        if {"speed_scale", "accel_scale"} & set(capability.metrics):
+            names += list(CAPABILITY_METRICS)
+        if "envelope" in capability.metrics:
+            names += list(ENVELOPE_METRICS)
+    return names
+
+
 def grid(spec: SweepSpec) -> list[dict]:
-    """Every layout of the spec's grid: robot tables of the keys each layout takes (``layout`` first)."""
+    """Every layout of the spec's grid: robot tables of the keys each layout takes (``layout`` first).
+
+    With ``mass_per_wheel`` a layout also holds it, and its ``mass`` is robots.mass (default
+    :data:`DEFAULTS`) + mass_per_wheel × its wheel count.
+    """
     layouts = []
     for layout in spec.robots["layout"]:
-        keys = [k for k in LAYOUT_KEYS[layout] if k in spec.robots]
+        keys = [k for k in (*LAYOUT_KEYS[layout], PER_WHEEL_MASS) if k in spec.robots]
         for values in itertools.product(*(spec.robots[k] for k in keys)):
-            layouts.append({"layout": layout, **dict(zip(keys, values))})
+            table = {"layout": layout, **dict(zip(keys, values))}
+            if PER_WHEEL_MASS in table:
+                n = wheel_count({**DEFAULTS, **table})
+                table["mass"] = float(table.get("mass", DEFAULTS["mass"])) + table[PER_WHEEL_MASS] * n
+            layouts.append(table)
     return layouts
 
 
@@ -312,7 +481,9 @@ def build_robots(spec: SweepSpec) -> tuple[list[dict], list[Robot]]:
     """
     layouts = grid(spec)
     prefix = f"sweep spec {spec.source}: robots."
-    return layouts, [robot_from_table(layout, prefix=prefix, defaults=DEFAULTS) for layout in layouts]
+    robots = [robot_from_table({k: v for k, v in layout.items() if k != PER_WHEEL_MASS}, prefix=prefix,
+                               defaults=DEFAULTS) for layout in layouts]
+    return layouts, robots
 
 
 def build_trajectories(spec: SweepSpec, dtype=None) -> tuple[list[str], traj.Trajectories]:
@@ -329,4 +500,38 @@ def build_trajectories(spec: SweepSpec, dtype=None) -> tuple[list[str], traj.Tra
             except (ValueError, TypeError) as error:
                 raise SpecError(f"sweep spec {spec.source}: trajectories.{kind}[{index}]: {error}") from None
             labels += [kind] * entry["count"]
+    for index, entry in enumerate(table.get("logs", [])):
+        windows = _log_windows(spec, index, entry, duration, dt, dtype)
+        sets.append(windows)
+        labels += [f"log:{Path(entry['path']).name}"] * windows.count
     return labels, traj.concatenate(sets)
+
+
+def _log_windows(spec: SweepSpec, index: int, entry: dict, duration: float, dt: float, dtype) -> traj.Trajectories:
+    """Windows of ``duration`` from a log's pose track: resampled on the sweep's clock (cubic
+    Hermite), smoothed and differentiated by a Savitzky–Golay filter of ``smoothing`` seconds."""
+    import jax.numpy as jnp
+
+    from omnijax import signals
+    from omnijax.logs import read_log
+
+    where = f"sweep spec {spec.source}: trajectories.logs[{index}]"
+    mapping = {k: entry[k] for k in ("pose_topic", "child_frame") if k in entry}
+    log = read_log(entry["path"], mapping or None)
+    time, pose = np.asarray(log.pose.time, float), np.asarray(log.pose.pose, float)
+    samples = int(round(duration / dt)) + 1
+    window = 2 * max(int(round(entry["smoothing"] / dt / 2)), 2) + 1  # odd, at least 5 samples
+    span = time[-1] - time[0] - entry["start"]
+    fit = int((span + 1e-9 * dt) // (duration + dt))  # windows side by side, one step apart
+    if entry["count"] is not None:
+        fit = min(fit, entry["count"])
+    if fit < 1 or samples < window:
+        raise SpecError(f"{where}: the pose track ({span:.3g} s after start) is shorter than one window of "
+                        f"duration {duration} s (or the window is shorter than smoothing = {entry['smoothing']} s)")
+    clock = time[0] + entry["start"] + np.arange(fit * samples) * dt
+    uniform = np.asarray(signals.resample(time - time[0], pose, clock - time[0], method="cubic"))
+    parts = [np.asarray(signals.savgol(uniform, window, SAVGOL_ORDER, deriv=d, delta=dt)) for d in (0, 1, 2)]
+    # Each window is smoothed with the whole track around it (no edge effects inside the log).
+    cut = [part.reshape(fit, samples, 3) for part in parts]
+    dtype = jnp.asarray(0.0).dtype if dtype is None else jnp.dtype(dtype)
+    return traj.Trajectories(*(jnp.asarray(c, dtype) for c in cut), jnp.asarray(dt, dtype))
