@@ -28,7 +28,7 @@ from omnijax._ops import columns_times, components, inverse_3x3, per_robot, rows
 from omnijax._ops import tanh as _ops_tanh
 from omnijax.frames import rotate, rotate_components, world_to_body
 from omnijax.kinematics import wheel_jacobian
-from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry, wrench_matrix
+from omnijax.robot import Robot, effective_geometry, wrench_matrix
 
 __all__ = [
     "smooth_sign",
@@ -117,7 +117,7 @@ def rolling_resistance(robot: Robot, n_wheels: int) -> jax.Array:
 
     The normal force M g / N of a wheel (weight shared equally by the N wheels) times the lever η_i.
     """
-    return robot.mass * STANDARD_GRAVITY * robot.rolling_friction / n_wheels
+    return robot.mass * robot.gravity * robot.rolling_friction / n_wheels
 
 
 def friction_torque(robot: Robot, sign, wheel_speeds) -> jax.Array:

@@ -52,6 +52,8 @@ class Robot:
         wheel_inertia: (N,) kg·m², J_w,i, each wheel's spin inertia about its axle.
         viscous_friction: () or (N,) N·m·s/rad, b_i: a resisting torque b_i ω_i.
         friction_width: () rad/s, ε of the smooth sign tanh(ω/ε) used for rolling friction.
+        gravity: () m/s², g: each wheel's normal force is M g / N (default the standard 9.80665;
+            another value for a robot on another body, or on a slope's normal component).
     """
 
     wheel_position: Any
@@ -64,6 +66,7 @@ class Robot:
     wheel_inertia: Any
     viscous_friction: Any = 0.0
     friction_width: Any = DEFAULT_FRICTION_WIDTH
+    gravity: Any = STANDARD_GRAVITY
 
     def __post_init__(self):
         # Only a direct construction (or dataclasses.replace) gets here: pytree unflattening
@@ -157,6 +160,7 @@ def validate(robot: Robot) -> None:
     _check_shape("wheel_inertia", robot.wheel_inertia, per_wheel, f"{batch + (n,)}")
     _check_shape("inertia", robot.inertia, scalar, f"{batch}")
     _check_shape("friction_width", robot.friction_width, scalar + [()], f"{batch}")
+    _check_shape("gravity", robot.gravity, scalar + [()], f"{batch}")
     either = scalar + per_wheel + [()]
     _check_shape("rolling_friction", robot.rolling_friction, either, f"{batch} or {batch + (n,)}")
     _check_shape("viscous_friction", robot.viscous_friction, either, f"{batch} or {batch + (n,)}")
@@ -169,6 +173,9 @@ def validate(robot: Robot) -> None:
         values = np.asarray(getattr(robot, name), dtype=float)
         if not np.all(np.isfinite(values)) or np.any(values < 0):
             raise ValueError(f"Robot.{name}: expected finite values >= 0, got {values.ravel()[:8]}")
+    gravity = np.asarray(robot.gravity, dtype=float)
+    if not np.all(np.isfinite(gravity)) or np.any(gravity <= 0):
+        raise ValueError(f"Robot.gravity: expected an acceleration > 0 m/s², got {gravity.ravel()[:8]}")
     width = np.asarray(robot.friction_width, dtype=float)
     if not np.all(np.isfinite(width)) or np.any(width <= 0):
         raise ValueError(f"Robot.friction_width: expected a speed > 0 rad/s, got {width.ravel()[:8]}")
@@ -282,6 +289,7 @@ def _finish(
         wheel_inertia=_array(wheel_inertia, dtype, (n,)),
         viscous_friction=_array(viscous, dtype, viscous.shape if viscous.ndim == 0 else (n,)),
         friction_width=_array(friction_width, dtype, ()),
+        gravity=_array(STANDARD_GRAVITY, dtype, ()),
     )
 
 

@@ -23,7 +23,8 @@ Every layout also takes ``wheel_radius`` (m), ``mass`` (kg), ``inertia`` (kg·m�
 ½ M R² with R the farthest wheel, eq 2.2), ``roller_angle`` (rad, |δ| < π/2; default the
 layout's: 0, mecanum ±π/4; one value for mecanum sets |δ| of its X pattern (−δ, +δ, +δ, −δ)),
 ``rolling_friction`` (m, default 0), ``wheel_inertia`` (kg·m², default 0),
-``viscous_friction`` (N·m·s/rad, default 0), ``friction_width`` (rad/s, default 0.05) and
+``viscous_friction`` (N·m·s/rad, default 0), ``friction_width`` (rad/s, default 0.05),
+``gravity`` (m/s², default 9.80665: the normal force per wheel is M g / N) and
 ``wheel_direction`` (+1 or −1 per wheel, default +1: −1 for a wheel whose joint is mounted the
 other way round, so that its positive speed rolls it backwards; its rolling direction α_i is
 turned by π). Per-wheel values (``wheel_radius``, ``roller_angle``, ``rolling_friction``,
@@ -75,7 +76,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omnijax.errors import SpecError
-from omnijax.robot import DEFAULT_FRICTION_WIDTH, Robot, from_seed, mecanum, omni
+from omnijax.robot import DEFAULT_FRICTION_WIDTH, STANDARD_GRAVITY, Robot, from_seed, mecanum, omni
 
 __all__ = [
     "ROBOT_KEYS", "LAYOUTS", "LAYOUT_KEYS", "REQUIRED", "DEPRECATED",
@@ -84,7 +85,7 @@ __all__ = [
 
 LAYOUTS = ("omni", "mecanum", "custom", "seed")
 _COMMON_KEYS = ("wheel_radius", "mass", "inertia", "roller_angle", "rolling_friction", "wheel_inertia",
-                "viscous_friction", "friction_width", "wheel_direction")
+                "viscous_friction", "friction_width", "wheel_direction", "gravity")
 # Each layout's keys in the order a checked table lists them (and a sweep grids them).
 LAYOUT_KEYS: dict[str, tuple[str, ...]] = {
     "omni": ("n_wheels", "wheel_distance", "angle_offset") + _COMMON_KEYS,
@@ -103,7 +104,7 @@ _POSITIVE = ("a number > 0", lambda v: v > 0)
 _NONNEGATIVE = ("a number >= 0", lambda v: v >= 0)
 _ROLLER = ("an angle in rad with |δ| < π/2", lambda v: abs(v) < math.pi / 2)
 _SCALARS = {"wheel_distance": _POSITIVE, "angle_offset": _ANY, "half_length": _POSITIVE, "half_width": _POSITIVE,
-            "mass": _POSITIVE, "inertia": _POSITIVE, "friction_width": _POSITIVE}
+            "mass": _POSITIVE, "inertia": _POSITIVE, "friction_width": _POSITIVE, "gravity": _POSITIVE}
 _DIRECTION = ("+1 or -1", lambda v: v in (1, -1))
 _PER_WHEEL = {"wheel_radius": _POSITIVE, "roller_angle": _ROLLER, "rolling_friction": _NONNEGATIVE,
               "wheel_inertia": _NONNEGATIVE, "viscous_friction": _NONNEGATIVE, "wheel_direction": _DIRECTION}
@@ -350,13 +351,9 @@ def _from_builder(table: dict, n: int, dtype) -> Robot:
         friction_width=table.get("friction_width", DEFAULT_FRICTION_WIDTH),
         dtype=dtype,
     )
-    if layout == "omni":
-        robot = omni(n, table["wheel_radius"], table["wheel_distance"], table["mass"],
-                     angle_offset=table.get("angle_offset", 0.0), **common)
-    elif layout == "mecanum":
-        robot = mecanum(table["half_length"], table["half_width"], table["wheel_radius"], table["mass"], **common)
-    else:
-        robot = from_seed(table["alpha"], table["wheel_distance"], table["wheel_radius"], table["mass"], **common)
+    robot = _builder(layout, table, n, common)
+    if "gravity" in table:
+        robot = robot.replace(gravity=jnp.asarray(table["gravity"], robot.mass.dtype))
     if "roller_angle" not in table:
         return robot
     roller = np.asarray(table["roller_angle"], dtype=float)
@@ -364,6 +361,17 @@ def _from_builder(table: dict, n: int, dtype) -> Robot:
         # One value keeps the X pattern (the rollers' signs make the wheels push diagonally).
         roller = np.sign(np.asarray(robot.roller_angle, dtype=float)) * abs(float(roller))
     return robot.replace(roller_angle=jnp.broadcast_to(jnp.asarray(roller, robot.wheel_angle.dtype), (n,)))
+
+
+def _builder(layout: str, table: dict, n: int, common: dict) -> Robot:
+    if layout == "omni":
+        robot = omni(n, table["wheel_radius"], table["wheel_distance"], table["mass"],
+                     angle_offset=table.get("angle_offset", 0.0), **common)
+    elif layout == "mecanum":
+        robot = mecanum(table["half_length"], table["half_width"], table["wheel_radius"], table["mass"], **common)
+    else:
+        robot = from_seed(table["alpha"], table["wheel_distance"], table["wheel_radius"], table["mass"], **common)
+    return robot
 
 
 def _custom(table: dict, n: int, dtype) -> Robot:
@@ -390,4 +398,5 @@ def _custom(table: dict, n: int, dtype) -> Robot:
         wheel_inertia=per_wheel(table.get("wheel_inertia", 0.0)),
         viscous_friction=shared_or_per_wheel(table.get("viscous_friction", 0.0)),
         friction_width=jnp.asarray(table.get("friction_width", DEFAULT_FRICTION_WIDTH), dtype),
+        gravity=jnp.asarray(table.get("gravity", STANDARD_GRAVITY), dtype),
     )

@@ -89,7 +89,8 @@ Top level:
     all: wheel_radius (m, 0.05, one or N values), mass (kg, 12.0), inertia (kg·m²; default
     ½ M R² of the farthest wheel), roller_angle (rad, one or N values; default the layout's),
     rolling_friction (m, 0.0, one or N values), wheel_inertia (kg·m², 0.0, one or N values),
-    viscous_friction (N·m·s/rad, 0.0, one or N values), friction_width (rad/s, 0.05);
+    viscous_friction (N·m·s/rad, 0.0, one or N values), friction_width (rad/s, 0.05), gravity
+    (m/s², 9.80665: the wheels' normal force M g / N);
     simulation only: joint_names (list of N str, wheel_0 ...). The old names ``builder``
     (for layout) and ``wheels`` (for n_wheels) are deprecated.
 [drive]:
@@ -173,6 +174,7 @@ import numpy as np
 from omnijax.errors import SpecError
 from omnijax.logs.types import ImuTrack, JointStates, Log, PoseTrack, TwistTrack
 from omnijax.robot_table import parse_table, robot_from_table, wheel_count
+from omnijax.robot import STANDARD_GRAVITY
 
 __all__ = ["load_spec", "parse_spec", "build_robot", "make_log", "make_logs", "signal_digest"]
 
@@ -1221,6 +1223,8 @@ def _truth(spec: dict, seed: int, robot, log: Log, motion: dict, streams: dict |
             "wheel_position": _floats(robot.wheel_position),
             "wheel_angle": _floats(robot.wheel_angle),
             "roller_angle": _floats(robot.roller_angle),
+            # the standard value is left out, so logs of earlier versions keep their truth files
+            **({"gravity": _floats(robot.gravity)} if float(robot.gravity) != STANDARD_GRAVITY else {}),
         },
         "noise": dict(spec["noise"]),
         # what the effort field holds, where it is not the wheel torque (the fit's [torque] table)

@@ -121,7 +121,7 @@ def test_jit_equals_eager_and_vmap_equals_loop():
 
 
 PARAMETERS = ["wheel_position", "wheel_angle", "wheel_radius", "roller_angle", "mass", "inertia",
-              "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width"]
+              "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width", "gravity"]
 
 
 @pytest.fixture(scope="module")

@@ -102,7 +102,7 @@ def test_validation_stays_out_of_the_way_of_transformations():
     robot = oj.omni(3, 0.05, 0.2, 10.0)
     twist = jnp.array([0.1, 0.2, 0.3])
     # in_axes prefixes put ints and None into the Robot's fields
-    in_axes = oj.Robot(*([None] * 10))
+    in_axes = oj.Robot(*([None] * 11))
     assert jax.vmap(oj.wheel_speeds, in_axes=(in_axes, 0))(robot, twist[None]).shape == (1, 3)
     grad = jax.grad(lambda r: jnp.sum(oj.wheel_speeds(r, twist)))(robot)
     assert isinstance(grad, oj.Robot) and float(grad.mass) == 0.0  # a cotangent, not a robot

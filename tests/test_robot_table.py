@@ -39,7 +39,7 @@ def test_the_key_sets():
     assert ROBOT_KEYS == {
         "layout", "n_wheels", "wheel_distance", "angle_offset", "half_length", "half_width", "wheel_position",
         "wheel_angle", "alpha", "roller_angle", "wheel_radius", "mass", "inertia", "rolling_friction",
-        "wheel_inertia", "viscous_friction", "friction_width", "wheel_direction",
+        "wheel_inertia", "viscous_friction", "friction_width", "wheel_direction", "gravity",
     }
     assert REQUIRED <= ROBOT_KEYS and all(set(keys) <= ROBOT_KEYS for keys in LAYOUT_KEYS.values())
 
@@ -116,11 +116,11 @@ def test_parse_table_fills_the_callers_defaults_for_its_layout_only():
 @pytest.mark.parametrize(
     "change, message",
     [
-        ({"masss": 3.0}, "robot.masss: unknown key (expected one of angle_offset, friction_width, inertia, layout, "
-                         "mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_direction, "
+        ({"masss": 3.0}, "robot.masss: unknown key (expected one of angle_offset, friction_width, gravity, inertia, "
+                         "layout, mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_direction, "
                          "wheel_distance, wheel_inertia, wheel_radius)"),
         ({"alpha": [0.0, 2.0, 4.0]}, "robot.alpha: unknown key for layout 'omni' (expected one of angle_offset, "
-                                     "friction_width, inertia, layout, mass, n_wheels, roller_angle, "
+                                     "friction_width, gravity, inertia, layout, mass, n_wheels, roller_angle, "
                                      "rolling_friction, viscous_friction, wheel_direction, wheel_distance, "
                                      "wheel_inertia, wheel_radius)"),
         ({"layout": "tank"}, "robot.layout: expected one of 'omni', 'mecanum', 'custom', 'seed', got 'tank'"),
@@ -210,11 +210,11 @@ SAME_MISTAKES = [
     ({"mass": -1.0}, {"mass": -1.0}, "mass: expected a number > 0, got -1.0"),
     ({"wheel_radius": [0.05, 0.05]}, {"wheel_radius": [[0.05, 0.05]]},
      "wheel_radius: expected one value or 3 (one per wheel), got 2"),
-    ({"masss": 3.0}, {"masss": 3.0}, "masss: unknown key (expected one of angle_offset, friction_width, inertia, "
-     "layout, mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_direction, wheel_distance, "
+    ({"masss": 3.0}, {"masss": 3.0}, "masss: unknown key (expected one of angle_offset, friction_width, gravity, "
+     "inertia, layout, mass, n_wheels, roller_angle, rolling_friction, viscous_friction, wheel_direction, wheel_distance, "
      "wheel_inertia, wheel_radius)"),
     ({"half_width": 0.15}, {"half_width": 0.15}, "half_width: unknown key for layout 'omni' (expected one of "
-     "angle_offset, friction_width, inertia, layout, mass, n_wheels, roller_angle, rolling_friction, "
+     "angle_offset, friction_width, gravity, inertia, layout, mass, n_wheels, roller_angle, rolling_friction, "
      "viscous_friction, wheel_direction, wheel_distance, wheel_inertia, wheel_radius)"),
     ({"n_wheels": 2}, {"n_wheels": [2, 3]}, "n_wheels: expected an integer >= 3, got 2"),
     ({"layout": "tank"}, {"layout": "tank"}, "layout: expected one of 'omni', 'mecanum', 'custom', 'seed', got 'tank'"),
@@ -235,7 +235,9 @@ def test_the_three_spec_kinds_give_the_same_error_text(robot, robots, message):
     assert str(simulation_error.value) == f"robot.{message}".replace("inertia, layout,", "inertia, joint_names, layout,")
     with pytest.raises(SpecError) as sweep_error:
         load_sweep_spec({"robots": {**base, **robots}})
-    assert str(sweep_error.value) == f"sweep spec <dict>: robots.{message}"
+    # The sweep also takes mass_per_wheel (a mass tied to the wheel count).
+    assert str(sweep_error.value) == f"sweep spec <dict>: robots.{message}".replace("mass, n_wheels,",
+                                                                                     "mass, mass_per_wheel, n_wheels,")
 
 
 def test_wheel_direction_reverses_a_wheels_speed_and_torque_only():
@@ -255,3 +257,18 @@ def test_wheel_direction_reverses_a_wheels_speed_and_torque_only():
                                sign * np.asarray(wheel_torques_body(plain, twist, rate)), rtol=1e-6, atol=1e-9)
     with pytest.raises(SpecError, match=r"robot\.wheel_direction\[2\]: expected \+1 or -1, got 0"):
         robot_from_table(dict(table, wheel_direction=[1, 1, 0, 1]), prefix="robot.")
+
+
+def test_gravity_sets_the_wheels_normal_force():
+    from omnijax.dynamics import rolling_resistance
+    from omnijax.robot import STANDARD_GRAVITY
+
+    table = {"layout": "omni", "n_wheels": 3, "wheel_distance": 0.2, "wheel_radius": 0.05, "mass": 12.0,
+             "rolling_friction": 1e-3}
+    earth = robot_from_table(table, prefix="robot.", dtype=jnp.float64)
+    moon = robot_from_table({**table, "gravity": 1.62}, prefix="robot.", dtype=jnp.float64)
+    assert float(earth.gravity) == STANDARD_GRAVITY
+    np.testing.assert_allclose(rolling_resistance(moon, 3), 12.0 * 1.62 * 1e-3 / 3, rtol=1e-15)
+    np.testing.assert_allclose(rolling_resistance(earth, 3), 12.0 * STANDARD_GRAVITY * 1e-3 / 3, rtol=1e-15)
+    with pytest.raises(SpecError, match=r"robot.gravity: expected a number > 0, got -9.8"):
+        robot_from_table({**table, "gravity": -9.8}, prefix="robot.")

@@ -53,7 +53,7 @@ from omnijax.actuators import Actuator, effort_for_torque, make_actuator
 from omnijax.dynamics import force_distribution, rolling_resistance
 from omnijax.errors import InputError
 from omnijax.kinematics import wheel_jacobian
-from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry
+from omnijax.robot import Robot, effective_geometry
 
 from omnijax.export import FILE_NAMES
 
@@ -275,7 +275,7 @@ def urdf_inertial(robot: Robot, joint_names: Sequence[str], *, standard_errors: 
     def per_wheel(value):
         return np.broadcast_to(np.asarray(value, float), (n,))
 
-    coulomb = mass * STANDARD_GRAVITY * per_wheel(robot.rolling_friction) / n  # rolling resistance, eq 2.12
+    coulomb = mass * float(robot.gravity) * per_wheel(robot.rolling_friction) / n  # rolling resistance, eq 2.12
     damping = per_wheel(robot.viscous_friction)
     spin = per_wheel(robot.wheel_inertia)
 

@@ -30,7 +30,7 @@ from typing import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.robot import STANDARD_GRAVITY, Robot
+from omnijax.robot import Robot
 
 __all__ = ["LOG", "NONNEGATIVE", "SIGNED", "Parameter", "TABLE", "GEOMETRY", "ACTUATOR", "Layout", "robot_of", "geometry_values",
            "initial_value"]
@@ -46,7 +46,7 @@ def _mean_radius(robot: Robot) -> float:
 
 def _wheel_load_torque(robot: Robot) -> float:
     """N·m, the normal force of one wheel times its radius: the unit of every wheel friction."""
-    return float(robot.mass) * STANDARD_GRAVITY / robot.n_wheels * _mean_radius(robot)
+    return float(robot.mass) * float(robot.gravity) / robot.n_wheels * _mean_radius(robot)
 
 
 @dataclasses.dataclass(frozen=True)

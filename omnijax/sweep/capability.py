@@ -463,7 +463,7 @@ def _host_robots(robots, mask, dtype):
         value = np.asarray(getattr(robot, field.name), dtype=dtype)
         if field.name in ("rolling_friction", "viscous_friction"):
             value = np.broadcast_to(value[:, None] if value.shape == (n_robots,) else value, (n_robots, n_wheels))
-        elif field.name == "friction_width":
+        elif field.name in ("friction_width", "gravity"):
             value = np.broadcast_to(value, (n_robots,))
         host[field.name] = np.ascontiguousarray(value)
     return host, mask

@@ -58,7 +58,7 @@ from omnijax.dynamics import fast_tanh
 from omnijax.errors import InputError
 from omnijax.frames import world_to_body
 from omnijax.kinematics import inverse_3x3
-from omnijax.robot import STANDARD_GRAVITY, Robot, effective_geometry
+from omnijax.robot import Robot, effective_geometry
 from omnijax.sweep.trajectories import Trajectories
 
 __all__ = [
@@ -165,7 +165,7 @@ def pad_robots(robots: Sequence[Robot], n_wheels: int | None = None, dtype=None)
     dtype = np.dtype(jnp.asarray(0.0).dtype if dtype is None else dtype)
     columns = {name: [] for name in (
         "wheel_position", "wheel_angle", "wheel_radius", "roller_angle", "mass", "inertia",
-        "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width")}
+        "rolling_friction", "wheel_inertia", "viscous_friction", "friction_width", "gravity")}
     mask = np.zeros((len(robots), n_max), dtype=bool)
     for index, (robot, n) in enumerate(zip(robots, counts)):
         pad = n_max - n
@@ -178,7 +178,7 @@ def pad_robots(robots: Sequence[Robot], n_wheels: int | None = None, dtype=None)
         columns["wheel_inertia"].append(wheel(robot.wheel_inertia, 0.0))
         columns["rolling_friction"].append(wheel(robot.rolling_friction, 0.0))
         columns["viscous_friction"].append(wheel(robot.viscous_friction, 0.0))
-        for name in ("mass", "inertia", "friction_width"):
+        for name in ("mass", "inertia", "friction_width", "gravity"):
             columns[name].append(np.asarray(getattr(robot, name), float).reshape(()))
     stacked = Robot(**{name: np.stack(values).astype(dtype) for name, values in columns.items()})
     return stacked, mask
@@ -215,7 +215,7 @@ def wheel_coefficients(robot: Robot, mask=None) -> dict[str, jax.Array]:
     linear = effective_radius[:, None] * forces * inertia + wheel_inertia[:, None] * speed
     torque = jnp.concatenate([linear, -wheel_inertia[:, None] * speed[:, :2]], axis=1)
     n_active = jnp.sum(active)
-    rolling = robot.mass * STANDARD_GRAVITY * robot.rolling_friction / n_active * active
+    rolling = robot.mass * robot.gravity * robot.rolling_friction / n_active * active
     viscous = jnp.broadcast_to(robot.viscous_friction, active.shape) * active
     return {
         "speed": speed,
@@ -555,7 +555,7 @@ def evaluate(
             if value.shape == (n_robots,):  # one value per robot (a stacked scalar field)
                 value = value[:, None]
             value = np.broadcast_to(value, (n_robots, n_wheels))
-        elif field.name == "friction_width":
+        elif field.name in ("friction_width", "gravity"):
             value = np.broadcast_to(value, (n_robots,))
         host[field.name] = np.ascontiguousarray(value)
     if not isinstance(trajectories, Trajectories):
