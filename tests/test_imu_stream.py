@@ -86,3 +86,23 @@ def test_whitening_is_the_cholesky_factor_of_the_ma1_covariance():
     white = np.asarray(_whiten(jnp.asarray(draws)[:, None], {"sigma": 1.0, "rho": -theta / (1 + theta ** 2)},
                                {"weight": jnp.ones(len(draws))}))[:, 0]
     assert abs(white.std() - 1.0) < 0.03 and abs(np.corrcoef(white[1:], white[:-1])[0, 1]) < 0.03
+
+
+LEVER = [0.05, -0.03]  # m: the IMU ahead and right of the centre of mass
+
+
+def test_the_accelerometer_gives_the_radius_and_the_imus_lever_arm():
+    """Specific force at the lever arm against the wheels' motion (with a bias per axis, profiled)."""
+    spec = {"duration_s": 12.0, "robot": ROBOT, "imu": {"rate_hz": 200.0, "yaw_rate_bias_rad_s": BIAS,
+                                                        "lever_arm_m": LEVER, "accel_bias_m_s2": [0.1, -0.05]},
+            "log": {"write_pose": False}}
+    log, truth = synthetic.make_log(spec, 2)
+    fit_spec = load_spec({"robot": GUESS, "parameters": {
+        "time_offset": {"free": False}, "wheel_radius": {"per_wheel": False},
+        "imu_lever_x": {"free": True}, "imu_lever_y": {"free": True}}})
+    result = fit(log, fit_spec)
+    assert "imu_accel" in {s.name for s in result.residuals}
+    for name, true in (("wheel_radius", ROBOT["wheel_radius"]), ("imu_lever_x", LEVER[0]), ("imu_lever_y", LEVER[1])):
+        p = result.parameter(name)
+        assert p.identifiable and abs(p.value - true) < Z_LIMIT * p.standard_error, p
+    assert result.parameter("imu_lever_x").standard_error < 1e-3  # millimetres from 12 s of driving

@@ -34,12 +34,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omnijax.identify.dynamic import wheel_speed_signal
 from omnijax.identify.kinematic import wheel_angle_signal
 from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register
 from omnijax.kinematics import twist_estimator
 
-__all__ = ["IMU_YAW", "WINDOW_S", "BIAS_STRETCH_S"]
+__all__ = ["IMU_YAW", "IMU_ACCEL", "WINDOW_S", "BIAS_STRETCH_S", "whiten_ma1"]
 
 WINDOW_S = 0.1  # s per window: long enough to average the gyro's noise, short against the motion's changes
 BIAS_STRETCH_S = 60.0  # s over which the gyro's bias counts as constant (MEMS drift: minutes)
@@ -116,35 +117,51 @@ def _neighbours(weight):
     return jnp.concatenate([jnp.zeros(1, bool), used[1:] & used[:-1]])
 
 
-def _whiten(raw, noise, data):
-    # L D Lᵀ = tridiag(ρ c_k, 1) with c_k the neighbour flags: d_k = 1 − ρ² c_k / d_{k−1},
-    # y_k = r_k − (ρ c_k / d_{k−1}) y_{k−1}, whitened y_k / √(d_k) / σ
-    link = noise["rho"] * _neighbours(data["weight"]).astype(raw.dtype)
+def whiten_ma1(raw, sigma, rho, weight):
+    """Residuals (K, C) whitened by the Cholesky factor of their MA(1) covariance, per column.
+
+    Σ_c = σ_c² tridiag(ρ_c n_k, 1) with n_k = 1 where rows k−1 and k are both used
+    (:func:`_neighbours`): L D Lᵀ has d_k = 1 − (ρ n_k)² / d_{k−1}, and the whitened row is
+    (r_k − (ρ n_k / d_{k−1}) y_{k−1}) / √d_k / σ, a recursion that restarts at every gap.
+
+    Arguments:
+        raw: (K, C) residuals; sigma, rho: (C,) or () each column's σ and ρ (|ρ| < ½);
+        weight: (K,) the rows used (> 0).
+    """
+    link = _neighbours(weight).astype(raw.dtype)[:, None] * jnp.broadcast_to(rho, raw.shape[1:])
 
     def step(carry, inputs):
         d_prev, y_prev = carry
         r, c = inputs
-        factor = c / d_prev  # c carries ρ: ρ c_k
+        factor = c / d_prev  # c carries ρ: ρ n_k
         d = 1.0 - factor * c
         y = r - factor * y_prev
         return (d, y), y / jnp.sqrt(d)
 
-    one = jnp.ones((), raw.dtype)
-    _, white = jax.lax.scan(step, (one, jnp.zeros((), raw.dtype)), (raw[:, 0], link))
-    return (white / noise["sigma"])[:, None]
+    start = (jnp.ones(raw.shape[1:], raw.dtype), jnp.zeros(raw.shape[1:], raw.dtype))
+    _, white = jax.lax.scan(step, start, (raw, link))
+    return white / sigma
+
+
+def _whiten(raw, noise, data):
+    return whiten_ma1(raw, noise["sigma"], noise["rho"], data["weight"])
+
+
+def _ma1_noise(raw, weight, dof):
+    """(σ (C,), ρ (C,)) of MA(1) residuals (K, C): the lag-0 and lag-1 moments over used rows."""
+    variance = jnp.maximum(jnp.sum(weight[:, None] * raw ** 2, axis=0) / dof, 1e-24)
+    pairs = _neighbours(weight).astype(raw.dtype)
+    lag1 = jnp.sum(pairs[1:, None] * raw[1:] * raw[:-1], axis=0) / jnp.maximum(jnp.sum(pairs), 1.0)
+    return jnp.sqrt(variance), jnp.clip(lag1 / variance, -RHO_LIMIT, RHO_LIMIT)
 
 
 def _estimate_noise(raw, data, noise):
     weight = data["weight"]
     n_stretch = jnp.sum(jax.ops.segment_sum(weight, data["stretch"], num_segments=data["stretches"].shape[0]) > 0)
     dof = jnp.maximum(jnp.sum(weight) - n_stretch, 1.0)
-    r = raw[:, 0]
-    variance = jnp.maximum(jnp.sum(weight * r ** 2) / dof, 1e-24)
-    pairs = _neighbours(weight).astype(r.dtype)
-    lag1 = jnp.sum(pairs[1:] * r[1:] * r[:-1]) / jnp.maximum(jnp.sum(pairs), 1.0)
-    rho = jnp.clip(lag1 / variance, -RHO_LIMIT, RHO_LIMIT)
-    return dict(noise, sigma=jnp.where(noise["estimate"], jnp.sqrt(variance), noise["sigma"]),
-                rho=jnp.where(noise["estimate"], rho, noise["rho"]))
+    sigma, rho = _ma1_noise(raw, weight, dof)
+    return dict(noise, sigma=jnp.where(noise["estimate"], sigma[0], noise["sigma"]),
+                rho=jnp.where(noise["estimate"], rho[0], noise["rho"]))
 
 
 def _initial_noise(context, data) -> dict:
@@ -173,5 +190,135 @@ IMU_YAW = register(Stream(
     channel_noise=lambda noise: ((noise["sigma"], noise["estimate"]),),
     absolute_scale=True,
     padding={"time": "linear", "span": "edge", "stretch": "edge"},
+    independent_lag=lambda config: 2,
+))
+
+
+# ------------------------------------------------------------------------------------------
+# The accelerometer: the specific force at the IMU against the wheels' motion
+# ------------------------------------------------------------------------------------------
+#
+# A level IMU at the lever arm ℓ (body frame, from the centre of mass) reads in its x, y axes
+# (the body's) the specific force
+#
+#     f = a + α ẑ×ℓ − ω² ℓ + b,    a = ν̇ + ω ẑ×ν (the centre of mass's acceleration, body axes),
+#
+# with ν = K⁺(r) ω_w the body velocity from the wheel speeds, ω its yaw rate and b the
+# accelerometer's bias (profiled per stretch, as the gyro's). Over each window [t_a, t_b]
+# (those of the yaw stream) the mean of f by the trapezoid with Gregory's end correction is
+# compared with the model's mean: ν̇ and α average to (ν(t_b) − ν(t_a))/T, and ω ẑ×ν and ω²
+# are quadratic in the wheel speeds, so their means are K⁺ S K⁺ᵀ terms of the window's second
+# moment S = mean ω_w ω_wᵀ over its joint samples. The wheel speeds at the window's ends are
+# shared with its neighbours, so the residuals are MA(1) like the yaw stream's, and whitened
+# the same way (per axis). Accelerations in m/s² fix lengths absolutely: with no pose the
+# accelerometer, like the gyro, gives the radii; the lever arm (``imu_lever_x``,
+# ``imu_lever_y``) can be freed (the yaw acceleration and the turn rate tell it).
+
+
+def _window_mean(t, values, index):
+    """(W, C) the mean over each window's samples ``index`` (W, m+1) by the end-corrected trapezoid."""
+    g = values[index]
+    h = np.diff(t[index], axis=1)[..., None]
+    total = np.sum(0.5 * (g[:, 1:] + g[:, :-1]) * h, axis=1)
+    total = total - ((g[:, -1] - g[:, -2]) * h[:, -1] - (g[:, 1] - g[:, 0]) * h[:, 0]) / 12.0
+    return total / np.sum(h, axis=1)
+
+
+def _prepare_accel(context: PrepareContext):
+    log = context.log
+    imu, joints = getattr(log, "imu", None), log.joints
+    if imu is None or joints is None or len(imu.time) < 4 or len(joints.time) < 4:
+        return None
+    t = np.asarray(imu.time, float)
+    force = np.asarray(imu.linear_acceleration, float)[:, :2]
+    if not np.isfinite(force).any():
+        return None
+    wheel_time = np.asarray(joints.time, float)
+    speed = wheel_speed_signal(joints)
+    dt = float(np.median(np.diff(t)))
+    m = max(1, int(round(WINDOW_S / dt)))
+    edges = np.arange(0, len(t) - m, m)
+    if len(edges) < MIN_WINDOWS:
+        return None
+    lo, hi = edges, edges + m
+    index = lo[:, None] + np.arange(m + 1)[None, :]
+    h = np.diff(t[index], axis=1)
+    inside = (t[lo] >= wheel_time[0]) & (t[hi] <= wheel_time[-1])
+    valid = inside & np.all(h <= 3.0 * dt, axis=1) & np.all(np.isfinite(force[index]), axis=(1, 2))
+    if valid.sum() < MIN_WINDOWS:
+        return None
+    mean_force = _window_mean(t, np.where(np.isfinite(force), force, 0.0), index)
+    at = lambda when: np.stack([np.interp(when, wheel_time, speed[:, i]) for i in range(speed.shape[1])], axis=1)
+    span = t[hi] - t[lo]
+    change = (at(t[hi]) - at(t[lo])) / span[:, None]  # (W, N): mean wheel acceleration
+    # the second moment of the wheel speeds over each window, on a grid of its own m + 1 instants
+    grid = t[index]
+    samples = np.stack([np.interp(grid, wheel_time, speed[:, i]) for i in range(speed.shape[1])], axis=-1)
+    weights = np.zeros_like(grid)
+    weights[:, :-1] += h / 2
+    weights[:, 1:] += h / 2
+    second = np.einsum("wj,wjn,wjm->wnm", weights, samples, samples) / span[:, None, None]
+    stretch = np.floor((t[lo] - t[lo][0]) / BIAS_STRETCH_S).astype(np.int32)
+    k = bucket(len(edges))
+    valid = valid.astype(float)
+    zero = lambda a: np.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)) > 0, a, 0.0)
+    return {
+        "time": pad_rows(0.5 * (t[lo] + t[hi]), k, "linear"),
+        "force": pad_rows(zero(mean_force), k, "zeros"),
+        "change": pad_rows(zero(change), k, "zeros"),
+        "second": pad_rows(zero(second), k, "zeros"),
+        "stretch": pad_rows(stretch, k, "edge"),
+        "stretches": np.zeros(bucket(int(stretch[-1]) + 1)),
+        "valid": pad_rows(valid, k, "zeros"),
+        "weight": pad_rows(valid, k, "zeros"),
+        "chunk": np.arange(k, dtype=np.int32),
+        "chunks": np.zeros(k),
+    }
+
+
+def _accel_residuals(data, point):
+    estimator = twist_estimator(point.robot)  # K⁺ (3, N)
+    rate = data["change"] @ estimator.T  # (W, 3): mean ν̇_x, ν̇_y, α
+    # means of ω v_x, ω v_y, ω² from S: e S kᵀ with e the yaw row
+    yaw_second = jnp.einsum("n,wnm->wm", estimator[2], data["second"])  # (W, N)
+    products = yaw_second @ estimator.T  # (W, 3): mean ω v_x, ω v_y, ω²
+    lever_x = point.extras.get("imu_lever_x", 0.0)
+    lever_y = point.extras.get("imu_lever_y", 0.0)
+    model_x = rate[:, 0] - products[:, 1] - rate[:, 2] * lever_y - products[:, 2] * lever_x
+    model_y = rate[:, 1] + products[:, 0] + rate[:, 2] * lever_x - products[:, 2] * lever_y
+    raw = data["force"] - jnp.stack([model_x, model_y], axis=-1)
+    weight, stretch = data["weight"], data["stretch"]
+    n = data["stretches"].shape[0]
+    # the bias of each stretch (per axis), the weighted mean of the residuals there, removed
+    top = jax.ops.segment_sum(weight[:, None] * raw, stretch, num_segments=n)
+    bottom = jax.ops.segment_sum(weight, stretch, num_segments=n)
+    return raw - (top / jnp.maximum(bottom, 1e-300)[:, None])[stretch]
+
+
+def _accel_estimate_noise(raw, data, noise):
+    weight = data["weight"]
+    n_stretch = jnp.sum(jax.ops.segment_sum(weight, data["stretch"], num_segments=data["stretches"].shape[0]) > 0)
+    sigma, rho = _ma1_noise(raw, weight, jnp.maximum(jnp.sum(weight) - n_stretch, 1.0))
+    return dict(noise, sigma=jnp.where(noise["estimate"], sigma, noise["sigma"]),
+                rho=jnp.where(noise["estimate"], rho, noise["rho"]))
+
+
+IMU_ACCEL = register(Stream(
+    name="imu_accel",
+    title="IMU acceleration (the accelerometer's specific force against the wheels' motion)",
+    needs="IMU acceleration",
+    channels=(Channel("imu_accel", "m/s²", (0, 1)),),
+    owns=(),
+    depends_on=("wheel_radius", *GEOMETRY, "imu_lever_x", "imu_lever_y"),
+    order=2,
+    prepare=_prepare_accel,
+    residuals=_accel_residuals,
+    whiten=_whiten,
+    estimate_noise=_accel_estimate_noise,
+    initial_noise=lambda context, data: {"sigma": np.full(2, 0.05), "rho": np.zeros(2), "estimate": np.array(True)},
+    lags=_lags,
+    channel_noise=lambda noise: ((jnp.sqrt(jnp.mean(noise["sigma"] ** 2)), noise["estimate"]),),
+    absolute_scale=True,
+    padding={"time": "linear", "stretch": "edge"},
     independent_lag=lambda config: 2,
 ))

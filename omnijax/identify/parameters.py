@@ -78,6 +78,7 @@ class Parameter:
     robot_field: bool = True
     geometry: bool = False
     actuator: str | None = None  # the omnijax.actuators.Actuator field it sets (a motor constant)
+    sensor: bool = False  # a sensor's mounting (the IMU's lever arm): an entry only where freed or given
 
 
 # The order of this table is the order of θ and of the report.
@@ -112,6 +113,10 @@ TABLE: dict[str, Parameter] = {p.name: p for p in (
               actuator="back_emf"),
     Parameter("effort_offset", "effort unit", SIGNED, False, False, True, lambda robot: 0.01, robot_field=False,
               actuator="offset"),
+    # The IMU's position from the centre of mass, body frame (the accelerometer stream): held at
+    # its [parameters.NAME] initial (default 0) unless freed; an entry only where freed or given.
+    Parameter("imu_lever_x", "m", SIGNED, False, False, False, lambda robot: 0.01, robot_field=False, sensor=True),
+    Parameter("imu_lever_y", "m", SIGNED, False, False, False, lambda robot: 0.01, robot_field=False, sensor=True),
 )}
 GEOMETRY = tuple(name for name, p in TABLE.items() if p.geometry)
 ACTUATOR = tuple(name for name, p in TABLE.items() if p.actuator)

@@ -133,8 +133,13 @@ def layout_of(spec) -> Layout:
     [torque] table) itself, and neither θ nor the report carries it.
     """
     n = spec.robot.n_wheels
-    return Layout(tuple((name, n if spec.parameters[name].per_wheel else 1) for name in TABLE
-                        if not (TABLE[name].geometry or TABLE[name].actuator) or spec.parameters[name].free), n)
+    def present(name):
+        p = spec.parameters[name]
+        if TABLE[name].sensor:
+            return p.free or p.initial != 0.0
+        return not (TABLE[name].geometry or TABLE[name].actuator) or p.free
+
+    return Layout(tuple((name, n if spec.parameters[name].per_wheel else 1) for name in TABLE if present(name)), n)
 
 
 def offset_guess(log, robot, search: float) -> float:
@@ -206,6 +211,8 @@ def _initial_values(spec, layout: Layout, offset: float) -> np.ndarray:
     for name, size in layout.entries:
         if name == "time_offset":
             values[name] = offset
+        elif TABLE[name].sensor:
+            values[name] = spec.parameters[name].initial
         elif TABLE[name].actuator:  # a motor constant: [torque]'s value is the start
             value = np.asarray(getattr(spec.torque.actuator(robot.n_wheels), TABLE[name].actuator), float)
             values[name] = np.full(size, float(np.mean(value))) if size == 1 else np.broadcast_to(value, (size,))

@@ -47,7 +47,8 @@ class ParameterSpec:
         per_wheel: one value per wheel (True) or one shared value (False).
         lower, upper: bounds in the parameter's unit (None: none beyond positivity).
         prior_mean, prior_sd: a Gaussian prior in the parameter's unit (None: none).
-        initial: the initial value of ``time_offset`` in s (the others come from [robot]).
+        initial: the initial value of ``time_offset`` in s, or of the IMU's lever arm in m (the
+            others come from [robot] and [torque]).
         uncertainty: for a fixed parameter, the standard deviation of its stated value (in its
             unit): the estimates that depend on it get their standard errors widened by it,
             and the report names them (None: taken as exact).
@@ -260,7 +261,7 @@ def _parameters(where, table: dict) -> dict:
             raise where.error(t, "per_wheel", "true or false", per_wheel)
         if per_wheel and name not in _CAN_BE_PER_WHEEL:
             raise where.error(t, "per_wheel", "false (a single value)", per_wheel)
-        signed = name in ("time_offset", "effort_offset")
+        signed = name in ("time_offset", "effort_offset") or TABLE[name].sensor
         vals = {}
         for key in ("lower", "upper", "prior_mean"):
             if key in sub:
@@ -279,8 +280,9 @@ def _parameters(where, table: dict) -> dict:
             raise where.error(t, "upper", f"a number > lower = {vals['lower']}", vals["upper"])
         initial = 0.0
         if "initial" in sub:
-            if not signed:
-                raise where.error(t, "initial", "no 'initial' here (initial values go in [robot])", sub["initial"])
+            if name != "time_offset" and not TABLE[name].sensor:
+                raise where.error(t, "initial", "no 'initial' here (initial values go in [robot], or [torque])",
+                                  sub["initial"])
             initial = _number(where, t, "initial", sub["initial"], low=-10.0, high=10.0)
         out[name] = ParameterSpec(name, free, per_wheel, initial=initial, **vals)
     return out
@@ -476,7 +478,7 @@ def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
         raise where.error("", "description", "a string", description)
     _check_actuator(where, torque, parameters)
     for name, p in parameters.items():
-        if name == "time_offset" or p.lower is None and p.upper is None:
+        if name == "time_offset" or TABLE[name].sensor or p.lower is None and p.upper is None:
             continue
         value = (np.asarray(getattr(torque.actuator(robot.n_wheels), TABLE[name].actuator), float)
                  if TABLE[name].actuator else initial_value(robot, name))
