@@ -89,3 +89,17 @@ def test_without_a_scale_the_gains_are_reported_and_the_scaled_values_are_not(vo
 def test_freeing_a_constant_the_effort_cannot_tell_is_refused(torque, parameters, message):
     with pytest.raises(SpecError, match=message):
         load_spec({"robot": ROBOT, "torque": torque, "parameters": parameters})
+
+
+def test_a_simulated_truth_names_the_motor_and_imu_constants_as_the_fit_does(voltage_log, tmp_path):
+    import json
+
+    from omnijax.identify.report import load_truth
+
+    _, truth = voltage_log
+    path = tmp_path / "truth.json"
+    path.write_text(json.dumps({**truth, "sensor_parameters": {"imu_lever_arm": [0.05, -0.03]}}))
+    flat = load_truth(path)
+    assert flat["torque_constant"] == MOTOR["torque_constant"] and flat["back_emf"] == MOTOR["back_emf"]
+    assert flat["resistance"] == MOTOR["resistance"]
+    assert (flat["imu_lever_x"], flat["imu_lever_y"]) == (0.05, -0.03)

@@ -117,6 +117,18 @@ def load_truth(path) -> dict[str, float]:
     offset = body.get("clock_offset_s")
     if "time_offset" not in flat and isinstance(offset, (int, float)) and not isinstance(offset, bool):
         flat["time_offset"] = float(offset)
+    # ... and the sensors' and motors' truth in their own tables, under the fit's names
+    sensors = body.get("sensor_parameters")
+    lever = sensors.get("imu_lever_arm") if isinstance(sensors, dict) else None
+    if isinstance(lever, list) and len(lever) == 2:
+        flat.setdefault("imu_lever_x", float(lever[0]))
+        flat.setdefault("imu_lever_y", float(lever[1]))
+    effort = body.get("effort")
+    if isinstance(effort, dict):
+        for key, name in (("torque_constant", "torque_constant"), ("resistance", "resistance"),
+                          ("back_emf", "back_emf"), ("offset", "effort_offset")):
+            if key in effort and name not in flat:
+                flat.update(flatten_parameters({name: effort[key]}))
     return flat
 
 
