@@ -34,7 +34,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.identify.dynamic import wheel_speed_signal
 from omnijax.identify.kinematic import wheel_angle_signal
 from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register
@@ -203,7 +202,8 @@ IMU_YAW = register(Stream(
 #
 #     f = a + α ẑ×ℓ − ω² ℓ + b,    a = ν̇ + ω ẑ×ν (the centre of mass's acceleration, body axes),
 #
-# with ν = K⁺(r) ω_w the body velocity from the wheel speeds, ω its yaw rate and b the
+# with ν = K⁺(r) ω_w the body velocity from the wheel speeds (central differences of the
+# encoder angles over one joint interval, not the logged speeds the dynamic stream reads), ω its yaw rate and b the
 # accelerometer's bias (profiled per stretch, as the gyro's). Over each window [t_a, t_b]
 # (those of the yaw stream) the mean of f by the trapezoid with Gregory's end correction is
 # compared with the model's mean: ν̇ and α average to (ν(t_b) − ν(t_a))/T, and ω ẑ×ν and ω²
@@ -226,6 +226,9 @@ def _window_mean(t, values, index):
 
 def _prepare_accel(context: PrepareContext):
     log = context.log
+    if not context.spec.method.imu_acceleration and not any(
+            name in context.free_names for name in ("imu_lever_x", "imu_lever_y")):
+        return None  # opt-in ([method] imu_acceleration, or a freed lever arm): see MethodSpec
     imu, joints = getattr(log, "imu", None), log.joints
     if imu is None or joints is None or len(imu.time) < 4 or len(joints.time) < 4:
         return None
@@ -234,7 +237,14 @@ def _prepare_accel(context: PrepareContext):
     if not np.isfinite(force).any():
         return None
     wheel_time = np.asarray(joints.time, float)
-    speed = wheel_speed_signal(joints)
+    # Wheel speeds from the encoders, central differences over one joint interval: the dynamic
+    # stream reads the logged speeds, and a speed noise shared by the two streams would
+    # correlate their residuals, which each stream's covariance takes to be independent
+    # (measured: radius coverage 0.85 with the logged speeds here, over 100 logs).
+    angle, _ = wheel_angle_signal(joints)
+    step = float(np.median(np.diff(wheel_time)))
+    speed_at = lambda when: (np.stack([np.interp(when + step, wheel_time, angle[:, i]) - np.interp(when - step, wheel_time,
+                             angle[:, i]) for i in range(angle.shape[1])], axis=-1) / (2.0 * step))
     dt = float(np.median(np.diff(t)))
     m = max(1, int(round(WINDOW_S / dt)))
     edges = np.arange(0, len(t) - m, m)
@@ -243,17 +253,16 @@ def _prepare_accel(context: PrepareContext):
     lo, hi = edges, edges + m
     index = lo[:, None] + np.arange(m + 1)[None, :]
     h = np.diff(t[index], axis=1)
-    inside = (t[lo] >= wheel_time[0]) & (t[hi] <= wheel_time[-1])
+    inside = (t[lo] - step >= wheel_time[0]) & (t[hi] + step <= wheel_time[-1])
     valid = inside & np.all(h <= 3.0 * dt, axis=1) & np.all(np.isfinite(force[index]), axis=(1, 2))
     if valid.sum() < MIN_WINDOWS:
         return None
     mean_force = _window_mean(t, np.where(np.isfinite(force), force, 0.0), index)
-    at = lambda when: np.stack([np.interp(when, wheel_time, speed[:, i]) for i in range(speed.shape[1])], axis=1)
     span = t[hi] - t[lo]
-    change = (at(t[hi]) - at(t[lo])) / span[:, None]  # (W, N): mean wheel acceleration
+    change = (speed_at(t[hi]) - speed_at(t[lo])) / span[:, None]  # (W, N): mean wheel acceleration
     # the second moment of the wheel speeds over each window, on a grid of its own m + 1 instants
     grid = t[index]
-    samples = np.stack([np.interp(grid, wheel_time, speed[:, i]) for i in range(speed.shape[1])], axis=-1)
+    samples = speed_at(grid)
     weights = np.zeros_like(grid)
     weights[:, :-1] += h / 2
     weights[:, 1:] += h / 2
