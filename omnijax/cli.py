@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("omnijax.commands.inspect", "list an MCAP log's channels and what a fit would use"),
     "simulate": ("omnijax.commands.simulate", "write a simulated MCAP log and its truth.json"),
     "sweep": ("omnijax.commands.sweep", "evaluate many wheel layouts against many trajectories"),
+    "design": ("omnijax.commands.design", "design an excitation trajectory that pins the fit's parameters down"),
     "demo": ("omnijax.commands.demo", "simulate a 4-wheel robot and print wheel speeds and torques"),
 }
 

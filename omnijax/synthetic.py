@@ -821,9 +821,12 @@ def _compiled(layout: _Layout):
     return jax.jit(run)
 
 
-def _drive_inputs(spec: dict, drive_seed: int) -> dict:
-    """The rollout's inputs for one drive (the reference and the controller gains)."""
-    amp, freq, phase = _drive_parameters(spec, drive_seed)
+def _drive_inputs(spec: dict, drive_seed: int, sines: dict | None = None) -> dict:
+    """The rollout's inputs for one drive (the reference and the controller gains); ``sines``
+    ({"amp", "freq", "phase"}, each (3, K)) replaces the spec's random sines."""
+    amp, freq, phase = (_drive_parameters(spec, drive_seed) if sines is None
+                        else (np.asarray(sines["amp"], float), np.asarray(sines["freq"], float),
+                              np.asarray(sines["phase"], float)))
     controller = spec["controller"]
     return {
         "amp": amp,
@@ -1262,12 +1265,16 @@ def _motion_summary(robot, poses, speeds, torques, dt_pose) -> dict:
 # --------------------------------------------------------------------------- entry points
 
 
-def make_logs(spec: dict | None, seeds) -> list[tuple[Log, dict]]:
+def make_logs(spec: dict | None, seeds, *, drive: dict | None = None) -> list[tuple[Log, dict]]:
     """Simulated logs for several seeds at once: one compilation, the seeds vmapped.
 
     Arguments:
         spec: a spec dict (checked by :func:`parse_spec`; a parsed one passes unchanged).
         seeds: ints ≥ 0.
+        drive: a given reference instead of the spec's random sines: {"amp", "freq" (Hz),
+            "phase"} each (3, K), the sums of sines in x, y, φ about the start pose (faded in
+            over ramp_s, with the spec's steady turn), e.g. a designed excitation
+            (``omnijax.design``). The seeds then differ only in noise and internal torques.
 
     Returns:
         [(log, truth)] in the order of ``seeds``, each as :func:`make_log` returns it.
@@ -1284,7 +1291,7 @@ def make_logs(spec: dict | None, seeds) -> list[tuple[Log, dict]]:
     with jax.enable_x64(True):
         robot = build_robot(spec, dtype=jnp.float64)
         projector = _null_projector(robot)
-        inputs = [_drive_inputs(spec, d) for d in unique]
+        inputs = [_drive_inputs(spec, d, drive) for d in unique]
         stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs), jnp.float64), *inputs)
         outputs = _compiled(layout)(robot, stacked, jnp.float64(spec["sim_dt_s"]))
         poses, angles, speeds, torques, *extended = (np.asarray(o, np.float64) for o in outputs)
