@@ -22,7 +22,7 @@ In one run, on logs generated once (a 3-wheel omni robot like ``data/omni3.mcap`
 Prints a table (stderr) and the JSON (stdout), and writes benchmarks/results/bench_fit_speed.json.
 
     python benchmarks/bench_fit_speed.py                  # 10-minute log; growth over 10, 30, 60 min
-    python benchmarks/bench_fit_speed.py --quick          # 2-minute log, no growth series (≤ 2 min)
+    python benchmarks/bench_fit_speed.py --quick          # 2-minute log, no breakdown or growth (≤ 2 min idle)
 """
 
 from __future__ import annotations
@@ -365,11 +365,16 @@ def main(argv=None) -> int:
     parser.add_argument("--rate", type=float, default=100.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--lengths", default="10,30,60", help="minutes of the growth series ('' to skip)")
-    parser.add_argument("--quick", action="store_true", help="a 2-minute log, 2 runs, no growth series")
+    parser.add_argument("--quick", action="store_true",
+                        help="a 2-minute log, 2 end-to-end runs, no breakdown, no growth series")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "omnijax-bench-fit-speed")
-    parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--out", default=None,
+                        help="where to write the JSON ('-': nowhere; default results/bench_fit_speed.json, "
+                             "--quick: results/bench_fit_speed_quick.json)")
     parser.add_argument("--breakdown", nargs=3, metavar=("LOG", "SPEC", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    # A smoke run writes beside the full results, never over them.
+    args.out = args.out or str(RESULTS.with_name("bench_fit_speed_quick.json") if args.quick else RESULTS)
     if args.breakdown:
         print(json.dumps(breakdown(*args.breakdown)))
         return 0
@@ -382,11 +387,16 @@ def main(argv=None) -> int:
                     "log": {"path": str(log), "minutes": minutes, "rate_hz": args.rate, "bytes": log.stat().st_size}}
     print("end to end ...", file=sys.stderr)
     result["end_to_end"] = end_to_end(log, spec, args.work / "out-e2e", repeats)
-    print("breakdown ...", file=sys.stderr)
-    proc = subprocess.run([sys.executable, __file__, "--breakdown", str(log), str(spec), str(args.work / "out-bd")],
-                          capture_output=True, text=True)
-    result["breakdown"] = (json.loads(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0
-                           else {"error": proc.stderr[-2000:]})
+    if args.quick:
+        # The breakdown is a second cold run in a fresh interpreter (it compiles everything again):
+        # left out of the smoke run to keep it within its 2 minutes.
+        result["breakdown"] = {"skipped": "--quick"}
+    else:
+        print("breakdown ...", file=sys.stderr)
+        proc = subprocess.run([sys.executable, __file__, "--breakdown", str(log), str(spec), str(args.work / "out-bd")],
+                              capture_output=True, text=True)
+        result["breakdown"] = (json.loads(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0
+                               else {"error": proc.stderr[-2000:]})
     print("solvers ...", file=sys.stderr)
     result["solvers"] = solvers(log, spec)
     if lengths:

@@ -105,8 +105,12 @@ def main(argv=None) -> int:
     parser.add_argument("--cpu-devices", type=positive_int, default=None,
                         help="host devices the fleet shards its logs over (default: one per usable core)")
     parser.add_argument("--quick", action="store_true", help="16 logs of 10 s")
-    parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--out", default=None,
+                        help="where to write the JSON ('-': nowhere; default results/bench_fleet.json, "
+                             "--quick: results/bench_fleet_quick.json)")
     args = parser.parse_args(argv)
+    # A smoke run writes beside the full results, never over them.
+    args.out = args.out or str(RESULTS.with_name("bench_fleet_quick.json") if args.quick else RESULTS)
     n_logs = args.logs or (16 if args.quick else 100)
     seconds = args.seconds or (10.0 if args.quick else 25.0)
     drives = args.drives or min(n_logs, 25)

@@ -83,8 +83,12 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-baseline", action="store_true", help="skip the two mcap-ros2-support baselines")
     parser.add_argument("--with-json", action="store_true", help="also time read_log on the same log in JSON")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_logs.json"))
+    parser.add_argument("--out", default=None,
+                        help="where to write the JSON (default results/bench_logs.json, --quick: "
+                             "results/bench_logs_quick.json)")
     args = parser.parse_args(argv)
+    # A smoke run writes beside the full results, never over them.
+    args.out = args.out or str(Path(__file__).parent / "results" / f"bench_logs{'_quick' if args.quick else ''}.json")
     minutes = args.minutes if args.minutes is not None else (1.0 if args.quick else 10.0)
 
     with tempfile.TemporaryDirectory() as tmp:
