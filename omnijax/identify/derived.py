@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from omnijax.identify.kinematic import wheel_angles_at
+
 __all__ = ["DERIVED_LIMIT", "POSE_SOURCES", "increment_agreement", "is_derived", "derived_warning"]
 
 # Median |pose increment − wheel-odometry increment| / median |increment| below which the pose
@@ -69,7 +71,7 @@ def increment_agreement(pose_time, pose, joint_time, wheel_angles, offset: float
     if inside.sum() < 10:
         return None
     pose_time, pose, at = pose_time[inside], pose[inside], at[inside]
-    theta = np.stack([np.interp(at, joint_time, angles[:, i]) for i in range(angles.shape[1])], axis=1)
+    theta = wheel_angles_at(at, joint_time, angles)
     turned = np.diff(theta, axis=0)  # (T-1, N)
     mid = 0.5 * (pose[1:, 2] + pose[:-1, 2])
     dx, dy = np.diff(pose[:, 0]), np.diff(pose[:, 1])

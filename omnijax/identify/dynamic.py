@@ -35,10 +35,12 @@ neighbouring windows in full.
 
 from __future__ import annotations
 
-import jax
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
+from omnijax.actuators import wheel_torque
 from omnijax.dynamics import coriolis_of_second_moment, friction_torque, mass_matrix, smooth_sign, torque_wrench
 from omnijax.identify import linalg
 from omnijax.identify.kinematic import wheel_angle_signal
@@ -178,8 +180,6 @@ def replace_spikes(signal: np.ndarray, threshold: float = SPIKE_SIGMAS) -> tuple
 def wheel_torque_signal(spec, joints, n: int) -> np.ndarray:
     """(T, N) N·m: the joint states' efforts as wheel torques, through the spec's ``[torque]``
     actuator (``omnijax.actuators``; a voltage's back-EMF on the logged wheel speeds)."""
-    from omnijax.actuators import wheel_torque
-
     return np.asarray(wheel_torque(spec.torque.actuator(n), np.asarray(joints.effort, float),
                                    wheel_speed_signal(joints)), float)
 
@@ -244,8 +244,6 @@ def _prepare(context: PrepareContext):
 
 def fitted_actuator(actuator, extras: dict):
     """``actuator`` with the motor constants in ``extras`` (the fit's free ones, by parameter name) set."""
-    import dataclasses
-
     fields = {TABLE[name].actuator: jnp.broadcast_to(value, jnp.shape(actuator.offset))
               for name, value in extras.items() if name in ACTUATOR}
     return dataclasses.replace(actuator, **fields)
@@ -253,9 +251,6 @@ def fitted_actuator(actuator, extras: dict):
 
 def _torque_moment(data, extras):
     """∫ψτ (W, N) from the effort's moments: τ is affine in (u − u₀, ω), so ∫ψτ is τ of (∫ψu − u₀∫ψ, ∫ψω)."""
-    import dataclasses
-
-    from omnijax.actuators import wheel_torque
 
     actuator = fitted_actuator(data["actuator"], extras)
     shifted = data["effort"] - actuator.offset * data["psi"][:, None]

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.identify.kinematic import wheel_angle_signal
+from omnijax.identify.kinematic import wheel_angle_signal, wheel_angles_at
 from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register
 from omnijax.kinematics import twist_estimator
@@ -47,6 +47,55 @@ MIN_WINDOWS = 20
 DEFAULT_NOISE = 1e-3  # rad per window, the start before the residuals give their own
 
 
+def _windows(t):
+    """(lo, hi, index (W, m+1), h (W, m), dt) of consecutive windows of WINDOW_S over IMU times
+    ``t`` (each window's end sample the next one's start), or None with fewer than MIN_WINDOWS."""
+    dt = float(np.median(np.diff(t)))
+    m = max(1, int(round(WINDOW_S / dt)))
+    lo = np.arange(0, len(t) - m, m)
+    if len(lo) < MIN_WINDOWS:
+        return None
+    index = lo[:, None] + np.arange(m + 1)[None, :]
+    return lo, lo + m, index, np.diff(t[index], axis=1), dt
+
+
+def _window_integral(t, values, index):
+    """(W, C) ∫ values dt over each window's samples ``index`` (W, m+1), values (T, C).
+
+    The trapezoid with Gregory's end correction, −h²/12 (g'(t_b) − g'(t_a)) with g' by the end
+    differences: the trapezoid alone is short by (h²/12)·Δġ, which on a sine of frequency f is a
+    fraction (2πf h)²/12 of the integral (1e-4 at 1 Hz, 200 Hz): for the gyro, a bias in the
+    radii several times their standard error on a 30 s log, while the correction adds only
+    ~h/12 of one sample's noise.
+    """
+    g = values[index]
+    h = np.diff(t[index], axis=1)[..., None]
+    total = np.sum(0.5 * (g[:, 1:] + g[:, :-1]) * h, axis=1)
+    return total - ((g[:, -1] - g[:, -2]) * h[:, -1] - (g[:, 1] - g[:, 0]) * h[:, 0]) / 12.0
+
+
+def _window_rows(t, lo, hi, valid):
+    """The rows every IMU stream's data has (time, the bias stretches, valid, weight, chunks), padded."""
+    stretch = np.floor((t[lo] - t[lo][0]) / BIAS_STRETCH_S).astype(np.int32)
+    k = bucket(len(lo))
+    return k, {
+        "time": pad_rows(0.5 * (t[lo] + t[hi]), k, "linear"),
+        "stretch": pad_rows(stretch, k, "edge"),
+        "stretches": np.zeros(bucket(int(stretch[-1]) + 1)),
+        "valid": pad_rows(valid, k, "zeros"),
+        "weight": pad_rows(valid, k, "zeros"),
+        "chunk": np.arange(k, dtype=np.int32),
+        "chunks": np.zeros(k),
+    }
+
+
+def _stretch_dof(data):
+    """The residual degrees of freedom: used windows less one bias per stretch with any."""
+    weight = data["weight"]
+    n_stretch = jnp.sum(jax.ops.segment_sum(weight, data["stretch"], num_segments=data["stretches"].shape[0]) > 0)
+    return jnp.maximum(jnp.sum(weight) - n_stretch, 1.0)
+
+
 def _prepare(context: PrepareContext):
     log = context.log
     imu, joints = getattr(log, "imu", None), log.joints
@@ -56,43 +105,21 @@ def _prepare(context: PrepareContext):
     rate = np.asarray(imu.angular_velocity, float)[:, 2]
     wheel_time = np.asarray(joints.time, float)
     angle, _ = wheel_angle_signal(joints)
-    dt = float(np.median(np.diff(t)))
-    m = max(1, int(round(WINDOW_S / dt)))
-    edges = np.arange(0, len(t) - m, m)
-    if len(edges) < MIN_WINDOWS:
+    windows = _windows(t)
+    if windows is None:
         return None
-    lo, hi = edges, edges + m
-    index = lo[:, None] + np.arange(m + 1)[None, :]
-    h = np.diff(t[index], axis=1)
-    g = rate[index]
-    heading = np.sum(0.5 * (g[:, 1:] + g[:, :-1]) * h, axis=1)
-    # Gregory's end correction, −h²/12 (g'(t_b) − g'(t_a)) with g' by the end differences: the
-    # trapezoid alone is short by (h²/12)·Δġ, which on a sine of frequency f is a fraction
-    # (2πf h)²/12 of the turn (1e-4 at 1 Hz, 200 Hz): a bias in the radii several times their
-    # standard error on a 30 s log, while the correction adds only ~h/12 of one sample's noise.
-    heading = heading - ((g[:, -1] - g[:, -2]) * h[:, -1] - (g[:, 1] - g[:, 0]) * h[:, 0]) / 12.0
+    lo, hi, index, h, dt = windows
+    heading = _window_integral(t, rate[:, None], index)[:, 0]
     inside = (t[lo] >= wheel_time[0]) & (t[hi] <= wheel_time[-1])
     valid = inside & np.all(h <= 3.0 * dt, axis=1) & np.all(np.isfinite(rate[index]), axis=1)
     if valid.sum() < MIN_WINDOWS:
         return None
-    theta = lambda at: np.stack([np.interp(at, wheel_time, angle[:, i]) for i in range(angle.shape[1])], axis=1)
-    turned = theta(t[hi]) - theta(t[lo])
-    stretch = np.floor((t[lo] - t[lo][0]) / BIAS_STRETCH_S).astype(np.int32)
-    n_stretch = int(stretch[-1]) + 1
-    k = bucket(len(edges))
+    turned = wheel_angles_at(t[hi], wheel_time, angle) - wheel_angles_at(t[lo], wheel_time, angle)
     valid = valid.astype(float)
-    return {
-        "time": pad_rows(0.5 * (t[lo] + t[hi]), k, "linear"),
-        "heading": pad_rows(np.where(valid > 0, heading, 0.0), k, "zeros"),
-        "turned": pad_rows(np.where(valid[:, None] > 0, turned, 0.0), k, "zeros"),
-        "span": pad_rows(t[hi] - t[lo], k, "edge"),
-        "stretch": pad_rows(stretch, k, "edge"),
-        "stretches": np.zeros(bucket(n_stretch)),
-        "valid": pad_rows(valid, k, "zeros"),
-        "weight": pad_rows(valid, k, "zeros"),
-        "chunk": np.arange(k, dtype=np.int32),
-        "chunks": np.zeros(k),
-    }
+    k, data = _window_rows(t, lo, hi, valid)
+    return dict(data, heading=pad_rows(np.where(valid > 0, heading, 0.0), k, "zeros"),
+                turned=pad_rows(np.where(valid[:, None] > 0, turned, 0.0), k, "zeros"),
+                span=pad_rows(t[hi] - t[lo], k, "edge"))
 
 
 def _residuals(data, point):
@@ -155,10 +182,7 @@ def _ma1_noise(raw, weight, dof):
 
 
 def _estimate_noise(raw, data, noise):
-    weight = data["weight"]
-    n_stretch = jnp.sum(jax.ops.segment_sum(weight, data["stretch"], num_segments=data["stretches"].shape[0]) > 0)
-    dof = jnp.maximum(jnp.sum(weight) - n_stretch, 1.0)
-    sigma, rho = _ma1_noise(raw, weight, dof)
+    sigma, rho = _ma1_noise(raw, data["weight"], _stretch_dof(data))
     return dict(noise, sigma=jnp.where(noise["estimate"], sigma[0], noise["sigma"]),
                 rho=jnp.where(noise["estimate"], rho[0], noise["rho"]))
 
@@ -215,15 +239,6 @@ IMU_YAW = register(Stream(
 # ``imu_lever_y``) can be freed (the yaw acceleration and the turn rate tell it).
 
 
-def _window_mean(t, values, index):
-    """(W, C) the mean over each window's samples ``index`` (W, m+1) by the end-corrected trapezoid."""
-    g = values[index]
-    h = np.diff(t[index], axis=1)[..., None]
-    total = np.sum(0.5 * (g[:, 1:] + g[:, :-1]) * h, axis=1)
-    total = total - ((g[:, -1] - g[:, -2]) * h[:, -1] - (g[:, 1] - g[:, 0]) * h[:, 0]) / 12.0
-    return total / np.sum(h, axis=1)
-
-
 def _prepare_accel(context: PrepareContext):
     log = context.log
     if not context.spec.method.imu_acceleration and not any(
@@ -243,22 +258,19 @@ def _prepare_accel(context: PrepareContext):
     # (measured: radius coverage 0.85 with the logged speeds here, over 100 logs).
     angle, _ = wheel_angle_signal(joints)
     step = float(np.median(np.diff(wheel_time)))
-    speed_at = lambda when: (np.stack([np.interp(when + step, wheel_time, angle[:, i]) - np.interp(when - step, wheel_time,
-                             angle[:, i]) for i in range(angle.shape[1])], axis=-1) / (2.0 * step))
-    dt = float(np.median(np.diff(t)))
-    m = max(1, int(round(WINDOW_S / dt)))
-    edges = np.arange(0, len(t) - m, m)
-    if len(edges) < MIN_WINDOWS:
+    speed_at = lambda when: (wheel_angles_at((when + step).ravel(), wheel_time, angle)
+                             - wheel_angles_at((when - step).ravel(), wheel_time, angle)).reshape(
+                                 np.shape(when) + (angle.shape[1],)) / (2.0 * step)
+    windows = _windows(t)
+    if windows is None:
         return None
-    lo, hi = edges, edges + m
-    index = lo[:, None] + np.arange(m + 1)[None, :]
-    h = np.diff(t[index], axis=1)
+    lo, hi, index, h, dt = windows
     inside = (t[lo] - step >= wheel_time[0]) & (t[hi] + step <= wheel_time[-1])
     valid = inside & np.all(h <= 3.0 * dt, axis=1) & np.all(np.isfinite(force[index]), axis=(1, 2))
     if valid.sum() < MIN_WINDOWS:
         return None
-    mean_force = _window_mean(t, np.where(np.isfinite(force), force, 0.0), index)
     span = t[hi] - t[lo]
+    mean_force = _window_integral(t, np.where(np.isfinite(force), force, 0.0), index) / span[:, None]
     change = (speed_at(t[hi]) - speed_at(t[lo])) / span[:, None]  # (W, N): mean wheel acceleration
     # the second moment of the wheel speeds over each window, on a grid of its own m + 1 instants
     grid = t[index]
@@ -267,22 +279,11 @@ def _prepare_accel(context: PrepareContext):
     weights[:, :-1] += h / 2
     weights[:, 1:] += h / 2
     second = np.einsum("wj,wjn,wjm->wnm", weights, samples, samples) / span[:, None, None]
-    stretch = np.floor((t[lo] - t[lo][0]) / BIAS_STRETCH_S).astype(np.int32)
-    k = bucket(len(edges))
     valid = valid.astype(float)
+    k, data = _window_rows(t, lo, hi, valid)
     zero = lambda a: np.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)) > 0, a, 0.0)
-    return {
-        "time": pad_rows(0.5 * (t[lo] + t[hi]), k, "linear"),
-        "force": pad_rows(zero(mean_force), k, "zeros"),
-        "change": pad_rows(zero(change), k, "zeros"),
-        "second": pad_rows(zero(second), k, "zeros"),
-        "stretch": pad_rows(stretch, k, "edge"),
-        "stretches": np.zeros(bucket(int(stretch[-1]) + 1)),
-        "valid": pad_rows(valid, k, "zeros"),
-        "weight": pad_rows(valid, k, "zeros"),
-        "chunk": np.arange(k, dtype=np.int32),
-        "chunks": np.zeros(k),
-    }
+    return dict(data, force=pad_rows(zero(mean_force), k, "zeros"), change=pad_rows(zero(change), k, "zeros"),
+                second=pad_rows(zero(second), k, "zeros"))
 
 
 def _accel_residuals(data, point):
@@ -305,9 +306,7 @@ def _accel_residuals(data, point):
 
 
 def _accel_estimate_noise(raw, data, noise):
-    weight = data["weight"]
-    n_stretch = jnp.sum(jax.ops.segment_sum(weight, data["stretch"], num_segments=data["stretches"].shape[0]) > 0)
-    sigma, rho = _ma1_noise(raw, weight, jnp.maximum(jnp.sum(weight) - n_stretch, 1.0))
+    sigma, rho = _ma1_noise(raw, data["weight"], _stretch_dof(data))
     return dict(noise, sigma=jnp.where(noise["estimate"], sigma, noise["sigma"]),
                 rho=jnp.where(noise["estimate"], rho, noise["rho"]))
 

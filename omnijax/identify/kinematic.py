@@ -38,7 +38,7 @@ from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pa
 from omnijax.kinematics import integrate_twist, twist_estimator
 from omnijax.signals import interval_lookup, resample
 
-__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_gaps", "stream_gaps", "kinematic_window", "log_span"]
+__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_angles_at", "wheel_gaps", "stream_gaps", "kinematic_window", "log_span"]
 
 COVERAGE_MARGIN_S = 0.02  # s kept clear of the wheel stream's ends and gaps: room for the offset to move
 MIN_SEGMENT_SAMPLES = 3  # a segment with fewer valid samples carries no information beyond its start pose
@@ -92,6 +92,11 @@ def stream_gaps(time: np.ndarray) -> np.ndarray:
 def wheel_gaps(wheel_time: np.ndarray) -> np.ndarray:
     """Indices g where the joint stream has a gap between samples g and g + 1 (over 3 median intervals)."""
     return stream_gaps(wheel_time)
+
+
+def wheel_angles_at(at, joint_time, angles) -> np.ndarray:
+    """(K, N) wheel angles (T, N) at the times ``at`` (K,), linear between the joint samples (host)."""
+    return np.stack([np.interp(at, joint_time, angles[:, i]) for i in range(angles.shape[1])], axis=1)
 
 
 def wheel_angle_signal(joints) -> tuple[np.ndarray, bool]:

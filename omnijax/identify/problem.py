@@ -18,7 +18,8 @@ import jax
 import numpy as np
 
 from omnijax.errors import InputError
-from omnijax.identify import dynamic, imu, kinematic, prior, twist  # noqa: F401  (they register the built-in streams)
+from omnijax.identify import dynamic, imu, kinematic, prior  # noqa: F401  (they register the built-in streams)
+from omnijax.identify import twist as _twist_stream  # noqa: F401  (registers it; `twist` names arrays below)
 from omnijax.identify.parameters import LOG, NONNEGATIVE, TABLE, Layout, initial_value
 from omnijax.identify.streams import REGISTRY, PrepareContext
 from omnijax.robot import Robot, geometry_numpy

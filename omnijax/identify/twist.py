@@ -31,7 +31,7 @@ import numpy as np
 
 from omnijax.identify.derived import DERIVED_LIMIT
 from omnijax.identify.dynamic import auto_lag
-from omnijax.identify.kinematic import wheel_angle_signal
+from omnijax.identify.kinematic import wheel_angle_signal, wheel_angles_at
 from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register
 from omnijax.kinematics import twist_estimator
@@ -41,11 +41,6 @@ __all__ = ["TWIST", "twist_agreement", "derived_twist_warning"]
 MIN_SAMPLES = 20
 DEFAULT_NOISE = (0.01, 0.01, 0.01)  # m/s, m/s, rad/s: the start before the residuals give their own
 MOVING = 0.05  # of the channel's largest |value|: samples slower than this say nothing of a map
-
-
-def _angles_at(time, joint_time, angle):
-    """(K, N) wheel angles at ``time``, linear between the joint samples."""
-    return np.stack([np.interp(time, joint_time, angle[:, i]) for i in range(angle.shape[1])], axis=1)
 
 
 def twist_agreement(twist_time, twist, joint_time, wheel_angles) -> dict | None:
@@ -63,7 +58,7 @@ def twist_agreement(twist_time, twist, joint_time, wheel_angles) -> dict | None:
     t, v = twist_time[inside], twist[inside]
     if len(t) < MIN_SAMPLES + 1:
         return None
-    theta = _angles_at(t, joint_time, wheel_angles)
+    theta = wheel_angles_at(t, joint_time, wheel_angles)
     dt = np.diff(t)
     rate = np.diff(theta, axis=0) / dt[:, None]
     v = v[1:]
@@ -117,8 +112,8 @@ def _prepare(context: PrepareContext):
     valid = (lo >= wheel_time[0]) & (hi <= wheel_time[-1]) & np.all(np.isfinite(value), axis=1)
     if valid.sum() < MIN_SAMPLES:
         return None
-    rate = np.where(valid[:, None], (_angles_at(np.clip(hi, wheel_time[0], wheel_time[-1]), wheel_time, angle)
-                                     - _angles_at(np.clip(lo, wheel_time[0], wheel_time[-1]), wheel_time, angle)) / h,
+    rate = np.where(valid[:, None], (wheel_angles_at(np.clip(hi, wheel_time[0], wheel_time[-1]), wheel_time, angle)
+                                     - wheel_angles_at(np.clip(lo, wheel_time[0], wheel_time[-1]), wheel_time, angle)) / h,
                     0.0)
     k = bucket(len(t))
     valid = valid.astype(float)

@@ -79,7 +79,7 @@ from omnijax import sharding
 from omnijax.actuators import Actuator
 from omnijax.errors import InputError
 from omnijax.robot import Robot
-from omnijax.sweep.core import CPU_COMPILER_OPTIONS, Limits, pad_robots, trajectory_features, wheel_coefficients
+from omnijax.sweep.core import CPU_COMPILER_OPTIONS, Limits, host_robots, trajectory_features, wheel_coefficients
 from omnijax.sweep.trajectories import Trajectories
 
 __all__ = [
@@ -441,34 +441,6 @@ _CPU_OPTIONS_REJECTED = False
 # ----------------------------------------------------------------------------- the driver
 
 
-def _host_robots(robots, mask, dtype):
-    """(per-field host arrays with the robot axis first, mask (R, N)) of stacked or listed robots."""
-    if isinstance(robots, Robot):
-        if np.ndim(robots.mass) != 1:
-            raise InputError(f"robots: expected a stacked Robot with leaves of leading axis R, got mass shape "
-                             f"{np.shape(robots.mass)}")
-        robot = robots
-        mask = np.ones(np.shape(robot.wheel_radius), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-    else:
-        if mask is not None:
-            raise InputError("mask: give a mask only with a stacked Robot; a list is padded here")
-        robot, mask = pad_robots(robots, dtype=dtype)
-    n_robots, n_wheels = mask.shape
-    if np.shape(robot.wheel_radius) != (n_robots, n_wheels):
-        raise InputError(f"mask: expected shape {np.shape(robot.wheel_radius)} (the robots' wheel shape), got {mask.shape}")
-    if np.any(mask.sum(axis=1) < 3):
-        raise InputError(f"mask: every robot needs at least 3 real wheels, got {mask.sum(axis=1).min()}")
-    host = {}
-    for field in dataclasses.fields(Robot):
-        value = np.asarray(getattr(robot, field.name), dtype=dtype)
-        if field.name in ("rolling_friction", "viscous_friction"):
-            value = np.broadcast_to(value[:, None] if value.shape == (n_robots,) else value, (n_robots, n_wheels))
-        elif field.name in ("friction_width", "gravity"):
-            value = np.broadcast_to(value, (n_robots,))
-        host[field.name] = np.ascontiguousarray(value)
-    return host, mask
-
-
 def _dtype(dtype):
     dtype = jnp.dtype(jnp.asarray(0.0).dtype if dtype is None else dtype)
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
@@ -595,7 +567,7 @@ def capability(
         raise InputError(f"trajectories: expected a Trajectories, got {type(trajectories).__name__}")
     if chunk_robots is not None and not (isinstance(chunk_robots, int) and chunk_robots >= 1):
         raise InputError(f"chunk_robots: expected an integer >= 1, got {chunk_robots!r}")
-    host, mask = _host_robots(robots, mask, dtype)
+    host, mask = host_robots(robots, mask, dtype)
     n_robots = mask.shape[0]
     mesh = sharding.batch_mesh() if mesh is None else mesh
     devices = sharding.mesh_size(mesh)
@@ -757,7 +729,7 @@ def envelopes(
     for name, value, least in (("directions", directions, 1), ("speeds", speeds, 2)):
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= least):
             raise InputError(f"{name}: expected an integer >= {least}, got {value!r}")
-    host, mask = _host_robots(robots, mask, dtype)
+    host, mask = host_robots(robots, mask, dtype)
     theta = 2.0 * np.pi * np.arange(directions) / directions
     fractions = np.linspace(0.0, 1.0, speeds)
     out = _ENVELOPE_KERNEL(Robot(**host), mask, theta.astype(dtype), fractions.astype(dtype),

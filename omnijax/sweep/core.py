@@ -66,6 +66,7 @@ __all__ = [
     "SweepResult",
     "METRICS",
     "pad_robots",
+    "host_robots",
     "stack_robots",
     "wheel_coefficients",
     "masked_wheel_speeds",
@@ -182,6 +183,41 @@ def pad_robots(robots: Sequence[Robot], n_wheels: int | None = None, dtype=None)
             columns[name].append(np.asarray(getattr(robot, name), float).reshape(()))
     stacked = Robot(**{name: np.stack(values).astype(dtype) for name, values in columns.items()})
     return stacked, mask
+
+
+def host_robots(robots, mask, dtype):
+    """(per-field host arrays with the robot axis first, mask (R, N) bool) of a stacked Robot
+    (leaves of leading axis R, with an optional mask) or a list of robots (padded here).
+
+    Per-wheel friction fields are expanded to (R, N) and the scalar fields to (R,), so that
+    every leaf has the robot axis first. Raises InputError for a mask that does not fit.
+    """
+    if isinstance(robots, Robot):
+        if np.ndim(robots.mass) != 1:
+            raise InputError(f"robots: expected a stacked Robot with leaves of leading axis R, got mass shape {np.shape(robots.mass)}")
+        robot = robots
+        mask = _full_mask(robot) if mask is None else np.asarray(mask, dtype=bool)
+    else:
+        if mask is not None:
+            raise InputError("mask: give a mask only with a stacked Robot; a list is padded here")
+        robot, mask = pad_robots(robots, dtype=dtype)
+    n_robots, n_wheels = mask.shape
+    if np.shape(robot.wheel_radius) != (n_robots, n_wheels):
+        raise InputError(f"mask: expected shape {np.shape(robot.wheel_radius)} (the robots' wheel shape), got {mask.shape}")
+    if np.any(mask.sum(axis=1) < 3):
+        raise InputError(f"mask: every robot needs at least 3 real wheels, got {mask.sum(axis=1).min()}")
+    # Per-wheel friction fields are expanded so that every leaf has the robot axis first.
+    host = {}
+    for field in dataclasses.fields(Robot):
+        value = np.asarray(getattr(robot, field.name), dtype=dtype)
+        if field.name in ("rolling_friction", "viscous_friction"):
+            if value.shape == (n_robots,):  # one value per robot (a stacked scalar field)
+                value = value[:, None]
+            value = np.broadcast_to(value, (n_robots, n_wheels))
+        elif field.name in ("friction_width", "gravity"):
+            value = np.broadcast_to(value, (n_robots,))
+        host[field.name] = np.ascontiguousarray(value)
+    return host, mask
 
 
 def _full_mask(robot: Robot) -> np.ndarray:
@@ -533,31 +569,8 @@ def evaluate(
     start = time.perf_counter()
     dtype = _dtype_of(dtype)
     limits = Limits() if limits is None else limits
-    if isinstance(robots, Robot):
-        if np.ndim(robots.mass) != 1:
-            raise InputError(f"robots: expected a stacked Robot with leaves of leading axis R, got mass shape {np.shape(robots.mass)}")
-        robot = robots
-        mask = _full_mask(robot) if mask is None else np.asarray(mask, dtype=bool)
-    else:
-        if mask is not None:
-            raise InputError("mask: give a mask only with a stacked Robot; a list is padded here")
-        robot, mask = pad_robots(robots, dtype=dtype)
+    host, mask = host_robots(robots, mask, dtype)
     n_robots, n_wheels = mask.shape
-    if np.shape(robot.wheel_radius) != (n_robots, n_wheels):
-        raise InputError(f"mask: expected shape {np.shape(robot.wheel_radius)} (the robots' wheel shape), got {mask.shape}")
-    if np.any(mask.sum(axis=1) < 3):
-        raise InputError(f"mask: every robot needs at least 3 real wheels, got {mask.sum(axis=1).min()}")
-    # Per-wheel friction fields are expanded so that every leaf has the robot axis first.
-    host = {}
-    for field in dataclasses.fields(Robot):
-        value = np.asarray(getattr(robot, field.name), dtype=dtype)
-        if field.name in ("rolling_friction", "viscous_friction"):
-            if value.shape == (n_robots,):  # one value per robot (a stacked scalar field)
-                value = value[:, None]
-            value = np.broadcast_to(value, (n_robots, n_wheels))
-        elif field.name in ("friction_width", "gravity"):
-            value = np.broadcast_to(value, (n_robots,))
-        host[field.name] = np.ascontiguousarray(value)
     if not isinstance(trajectories, Trajectories):
         raise InputError(f"trajectories: expected a Trajectories, got {type(trajectories).__name__}")
 
