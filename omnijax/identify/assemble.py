@@ -305,7 +305,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     timings["assemble"] = time.perf_counter() - t0
     if t_start is not None:
         timings["total"] = time.perf_counter() - t_start
-    feedforward = _feedforward(prepared, outputs, spec, log, robot, extras, solved, physical, kinds, names)
+    feedforward = _feedforward(prepared, outputs, spec, log, robot, extras, solved, derivative, names)
     return FitResult(
         feedforward=feedforward,
         parameters=tuple(params), robot=robot, free_names=tuple(names[i] for i in idx),
@@ -336,7 +336,7 @@ def _torque_scale(prepared: Prepared, layout, free, joint_free, warnings: list):
     return flagged
 
 
-def _feedforward(prepared: Prepared, outputs: dict, spec, log, robot, extras, solved, physical, kinds, names):
+def _feedforward(prepared: Prepared, outputs: dict, spec, log, robot, extras, solved, derivative, names):
     """The SysId gains with their delta-method errors, where the effort is a voltage or a motor constant was fitted."""
     from omnijax.export.formats import feedforward_gains
     from omnijax.identify.dynamic import fitted_actuator
@@ -348,8 +348,7 @@ def _feedforward(prepared: Prepared, outputs: dict, spec, log, robot, extras, so
     n = robot.n_wheels
     actuator = jax.tree.map(np.asarray, fitted_actuator(spec.torque.actuator(n), extras))
     idx = np.nonzero(solved)[0]
-    derivative = np.where(kinds == LOG, physical, 1.0)[idx]
-    covariance = np.asarray(outputs["covariance"], float)[np.ix_(idx, idx)] * np.outer(derivative, derivative)
+    covariance = np.asarray(outputs["covariance"], float)[np.ix_(idx, idx)] * np.outer(derivative[idx], derivative[idx])
     joint_names = list(getattr(log.joints, "names", None) or []) or None
     gains = feedforward_gains(robot, actuator, covariance, [names[i] for i in idx],
                               joint_names if joint_names and len(joint_names) == n else None)
@@ -413,18 +412,12 @@ def _implausible_scale(params, spec) -> list[str]:
 def series_inputs(log, spec, n_wheels: int, extras: dict | None = None) -> tuple[dict, dict | None]:
     """The measured streams the plot series compare with the model: (joints, pose) for ``series_stage``
     (the torques through the fitted motor constants where ``extras`` holds any)."""
-    from omnijax.actuators import wheel_torque
-    from omnijax.identify.dynamic import fitted_actuator, wheel_speed_signal, wheel_torque_signal
+    from omnijax.identify.dynamic import wheel_speed_signal, wheel_torque_signal
 
     joints = log.joints
     pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
-    speed = wheel_speed_signal(joints)
-    if extras and any(TABLE.get(name) is not None and TABLE[name].actuator for name in extras):
-        actuator = jax.tree.map(np.asarray, fitted_actuator(spec.torque.actuator(n_wheels), extras))
-        torque = np.asarray(wheel_torque(actuator, np.asarray(joints.effort, float), speed), float)
-    else:
-        torque = wheel_torque_signal(spec, joints, n_wheels)
-    return ({"time": joints.time, "speed": speed, "torque": torque}, pose)
+    return ({"time": joints.time, "speed": wheel_speed_signal(joints),
+             "torque": wheel_torque_signal(spec, joints, n_wheels, extras)}, pose)
 
 
 def _as_numpy(robot):

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -177,11 +178,12 @@ def replace_spikes(signal: np.ndarray, threshold: float = SPIKE_SIGMAS) -> tuple
     return np.where(spikes, median, signal), int(spikes.sum())
 
 
-def wheel_torque_signal(spec, joints, n: int) -> np.ndarray:
+def wheel_torque_signal(spec, joints, n: int, extras: dict | None = None) -> np.ndarray:
     """(T, N) N·m: the joint states' efforts as wheel torques, through the spec's ``[torque]``
-    actuator (``omnijax.actuators``; a voltage's back-EMF on the logged wheel speeds)."""
-    return np.asarray(wheel_torque(spec.torque.actuator(n), np.asarray(joints.effort, float),
-                                   wheel_speed_signal(joints)), float)
+    actuator (``omnijax.actuators``; a voltage's back-EMF on the logged wheel speeds), with the
+    fitted motor constants of ``extras`` (the fit's extras by parameter name) where it has any."""
+    actuator = jax.tree.map(np.asarray, fitted_actuator(spec.torque.actuator(n), extras or {}))
+    return np.asarray(wheel_torque(actuator, np.asarray(joints.effort, float), wheel_speed_signal(joints)), float)
 
 
 def _prepare(context: PrepareContext):
