@@ -29,6 +29,8 @@ The sets:
   0.05 rad/s, 5× ε (the errors-in-variables case of the friction's smooth sign);
 - ``sensor_imu``: the omni3 robot (one radius) with a 200 Hz gyro (bias 0.01 rad/s) and no
   tracked pose: the radius from the IMU yaw stream, M, J, η, J_w from the torques;
+- ``sensor_imu_accel``: ``sensor_imu`` with the IMU acceleration stream forced on
+  (``[method] imu_acceleration = true``) beside the yaw stream;
 - ``sensor_lidar_imu``: a lidar-like pose (10 Hz, 2 cm, 0.01 rad) and the gyro;
 - ``effort_current``, ``effort_voltage``: the omni3 robot logging motor current (k_t 0.03
   N·m/A through 19.2:1 at 85 %) or motor voltage (and R 1.2 Ω, k_e 0.03 V·s/rad), fitted with
@@ -132,6 +134,10 @@ def sets(duration: float) -> dict:
             name = f"effort_{effort_name}" if motion == "mocap" else (
                 f"sensor_{motion}" if effort_name == "torque" else f"{effort_name}_{motion}")
             out[name] = (sim, "omni3", overrides)
+    # the IMU-only set with the accelerometer's stream forced on as well as the gyro's
+    imu_sim, imu_spec, imu_overrides = out["sensor_imu"]
+    out["sensor_imu_accel"] = (copy.deepcopy(imu_sim), imu_spec,
+                               dict(copy.deepcopy(imu_overrides), method={"imu_acceleration": True}))
     return out
 
 

@@ -105,4 +105,21 @@ def test_the_accelerometer_gives_the_radius_and_the_imus_lever_arm():
     for name, true in (("wheel_radius", ROBOT["wheel_radius"]), ("imu_lever_x", LEVER[0]), ("imu_lever_y", LEVER[1])):
         p = result.parameter(name)
         assert p.identifiable and abs(p.value - true) < Z_LIMIT * p.standard_error, p
-    assert result.parameter("imu_lever_x").standard_error < 1e-3  # millimetres from 12 s of driving
+    # millimetres from 12 s of driving (1.1 mm: the five-point speeds' noise, 0.86 mm with central differences)
+    assert result.parameter("imu_lever_x").standard_error < 1.5e-3
+
+
+def test_the_accelerometers_wheel_speeds_are_exact_to_fourth_order():
+    """The accelerometer stream's wheel speeds (five-point local polynomials of the encoder
+    angles) against closed forms: exact on a quartic, 50x closer than a central difference."""
+    from omnijax.identify.imu import wheel_speeds_near
+
+    t = 0.0005 + 0.01 * np.arange(200)  # 100 Hz encoders
+    angles = np.stack([0.3 * t**4 - t**3 + 2 * t, np.sin(2 * np.pi * 1.2 * t)], axis=1)
+    at = np.array([0.1005, 0.1055, 0.73, 1.2345])  # on samples, midway, anywhere
+    speed = wheel_speeds_near(at, t, angles)
+    np.testing.assert_allclose(speed[:, 0], 1.2 * at**3 - 3 * at**2 + 2, atol=1e-10)
+    w = 2 * np.pi * 1.2
+    central = (np.sin(w * (at + 0.01)) - np.sin(w * (at - 0.01))) / 0.02
+    error = np.abs(speed[:, 1] - w * np.cos(w * at))
+    assert error.max() < 2e-5 and error.max() < np.abs(central - w * np.cos(w * at)).max() / 50

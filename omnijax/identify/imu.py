@@ -30,6 +30,8 @@ of the radii's variance scattered by factors of 30 from log to log.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -226,23 +228,56 @@ IMU_YAW = register(Stream(
 #
 #     f = a + α ẑ×ℓ − ω² ℓ + b,    a = ν̇ + ω ẑ×ν (the centre of mass's acceleration, body axes),
 #
-# with ν = K⁺(r) ω_w the body velocity from the wheel speeds (central differences of the
-# encoder angles over one joint interval, not the logged speeds the dynamic stream reads), ω its yaw rate and b the
+# with ν = K⁺(r) ω_w the body velocity from the wheel speeds, ω its yaw rate and b the
 # accelerometer's bias (profiled per stretch, as the gyro's). Over each window [t_a, t_b]
 # (those of the yaw stream) the mean of f by the trapezoid with Gregory's end correction is
 # compared with the model's mean: ν̇ and α average to (ν(t_b) − ν(t_a))/T, and ω ẑ×ν and ω²
 # are quadratic in the wheel speeds, so their means are K⁺ S K⁺ᵀ terms of the window's second
-# moment S = mean ω_w ω_wᵀ over its joint samples. The wheel speeds at the window's ends are
-# shared with its neighbours, so the residuals are MA(1) like the yaw stream's, and whitened
-# the same way (per axis). Accelerations in m/s² fix lengths absolutely: with no pose the
-# accelerometer, like the gyro, gives the radii; the lever arm (``imu_lever_x``,
-# ``imu_lever_y``) can be freed (the yaw acceleration and the turn rate tell it).
+# moment S = mean ω_w ω_wᵀ over its IMU samples. The wheel speeds are the derivative of the
+# local polynomial through the five encoder samples nearest each time (:func:`wheel_speeds_near`),
+# not the logged speeds the dynamic stream reads: a speed noise shared by the two streams would
+# correlate their residuals (measured: radius coverage 0.85 with the logged speeds, 100 logs).
+# A central difference over one joint interval, the first form, is off by ω̈h²/6: a smooth error
+# (noise-free residual rms 4.5e-4 m/s², 8e-5 with the polynomial) that moved the radius by 0.7
+# of its standard error with the accelerometer and torques alone (100 simulated IMU-only 30 s
+# logs: radius coverage 0.58, bias 1.7 s.e.; with the polynomial 0.89, 0.23 s.e.). The speeds'
+# noise adds a constant E[n nᵀ] to S, which the bias absorbs. The wheel speeds at the window's
+# ends are shared with its neighbours, so the residuals are MA(1) like the yaw stream's (ρ near
+# −½: estimated at the −0.49 limit in most logs), whitened the same way (per axis).
+# Accelerations in m/s² fix lengths absolutely: with no pose the accelerometer, like the gyro,
+# gives the radii; the lever arm (``imu_lever_x``, ``imu_lever_y``) can be freed (the yaw
+# acceleration and the turn rate tell it).
+
+SPEED_POINTS = 5  # encoder samples per local polynomial: derivative error O(h⁴) (a central difference: ω̈h²/6)
+
+
+def _local_weights(at, joint_time, derivative, points=SPEED_POINTS):
+    """(nodes (Q, p), weights (Q, p)): the ``derivative``-th derivative at the times ``at`` (Q,)
+    of the polynomial through the ``points`` joint samples nearest each (Lagrange weights)."""
+    n = len(joint_time)
+    right = np.clip(np.searchsorted(joint_time, at), 1, n - 1)
+    nearest = np.where(at - joint_time[right - 1] <= joint_time[right] - at, right - 1, right)
+    first = np.clip(nearest - points // 2, 0, n - points)
+    nodes = first[:, None] + np.arange(points)[None, :]
+    scale = float(np.median(np.diff(joint_time)))
+    tau = (joint_time[nodes] - at[:, None]) / scale  # (Q, p), in joint intervals
+    powers = tau[:, None, :] ** np.arange(points)[None, :, None]  # (Q, power, node)
+    rhs = np.zeros((len(at), points, 1))
+    rhs[:, derivative, 0] = math.factorial(derivative) / scale ** derivative
+    return nodes, np.linalg.solve(powers, rhs)[..., 0]
+
+
+def wheel_speeds_near(at, joint_time, angles, points=SPEED_POINTS):
+    """(..., N) rad/s: the wheel speeds at the times ``at`` (...), the derivative of the
+    polynomial through the ``points`` encoder samples nearest each time (host)."""
+    at = np.asarray(at, float)
+    nodes, weights = _local_weights(at.ravel(), joint_time, 1, points)
+    return np.einsum("qp,qpn->qn", weights, angles[nodes]).reshape(at.shape + (angles.shape[1],))
 
 
 def _prepare_accel(context: PrepareContext):
     log = context.log
-    if not context.spec.method.imu_acceleration and not any(
-            name in context.free_names for name in ("imu_lever_x", "imu_lever_y")):
+    if not _accel_wanted(context):
         return None  # opt-in ([method] imu_acceleration, or a freed lever arm): see MethodSpec
     imu, joints = getattr(log, "imu", None), log.joints
     if imu is None or joints is None or len(imu.time) < 4 or len(joints.time) < 4:
@@ -258,14 +293,13 @@ def _prepare_accel(context: PrepareContext):
     # (measured: radius coverage 0.85 with the logged speeds here, over 100 logs).
     angle, _ = wheel_angle_signal(joints)
     step = float(np.median(np.diff(wheel_time)))
-    speed_at = lambda when: (wheel_angles_at((when + step).ravel(), wheel_time, angle)
-                             - wheel_angles_at((when - step).ravel(), wheel_time, angle)).reshape(
-                                 np.shape(when) + (angle.shape[1],)) / (2.0 * step)
+    speed_at = lambda when: wheel_speeds_near(when, wheel_time, angle)
     windows = _windows(t)
     if windows is None:
         return None
     lo, hi, index, h, dt = windows
-    inside = (t[lo] - step >= wheel_time[0]) & (t[hi] + step <= wheel_time[-1])
+    reach = (SPEED_POINTS // 2 + 1) * step  # the encoder samples a speed's polynomial reads
+    inside = (t[lo] - reach >= wheel_time[0]) & (t[hi] + reach <= wheel_time[-1])
     valid = inside & np.all(h <= 3.0 * dt, axis=1) & np.all(np.isfinite(force[index]), axis=(1, 2))
     if valid.sum() < MIN_WINDOWS:
         return None
@@ -284,6 +318,12 @@ def _prepare_accel(context: PrepareContext):
     zero = lambda a: np.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)) > 0, a, 0.0)
     return dict(data, force=pad_rows(zero(mean_force), k, "zeros"), change=pad_rows(zero(change), k, "zeros"),
                 second=pad_rows(zero(second), k, "zeros"))
+
+
+def _accel_wanted(context: PrepareContext) -> bool:
+    """Whether the fit uses the accelerometer: ``[method] imu_acceleration`` true or a freed lever arm."""
+    return bool(context.spec.method.imu_acceleration) or any(
+        name in context.free_names for name in ("imu_lever_x", "imu_lever_y"))
 
 
 def _accel_residuals(data, point):
@@ -311,6 +351,31 @@ def _accel_estimate_noise(raw, data, noise):
                 rho=jnp.where(noise["estimate"], rho, noise["rho"]))
 
 
+def _accel_initial_noise(context, data) -> dict:
+    """The first noise level: the residuals' MA(1) moments at the spec's robot, less what a scale
+    error of the radii leaves (per axis, the least-squares multiple of the model's signal).
+
+    The fit runs its joint solve twice, the second time with the noise estimated at the first
+    optimum: a first level far off weights the stream wrongly there, and the second solve
+    starts from that optimum with a noise estimated where its residuals hold the first error.
+    Measured with the accelerometer and torques alone over 100 simulated IMU-only 30 s logs: a
+    fixed 0.05 m/s² (twice the stream's noise there) gave radius coverage 0.86 and bias 0.61
+    s.e., this start 0.89 and 0.23 s.e. (with a formulation whose noise is 0.006 m/s², the
+    fixed start left the radius 2–5 standard errors off: coverage 0.13)."""
+    from omnijax.identify.streams import Point
+
+    point = Point(robot=context.robot, extras={}, values={})
+    raw = np.array(_accel_residuals(data, point))
+    signal = np.asarray(data["force"]) - raw  # the model's weighted means (and the biases)
+    weight = np.asarray(data["weight"])
+    used = weight > 0
+    for c in range(raw.shape[1]):
+        x = signal[used, c] - signal[used, c].mean()
+        raw[used, c] -= x * (x @ raw[used, c]) / max(x @ x, 1e-300)
+    sigma, rho = _ma1_noise(jnp.asarray(raw), jnp.asarray(weight), _stretch_dof(data))
+    return {"sigma": np.asarray(sigma), "rho": np.asarray(rho), "estimate": np.array(True)}
+
+
 IMU_ACCEL = register(Stream(
     name="imu_accel",
     title="IMU acceleration (the accelerometer's specific force against the wheels' motion)",
@@ -323,7 +388,7 @@ IMU_ACCEL = register(Stream(
     residuals=_accel_residuals,
     whiten=_whiten,
     estimate_noise=_accel_estimate_noise,
-    initial_noise=lambda context, data: {"sigma": np.full(2, 0.05), "rho": np.zeros(2), "estimate": np.array(True)},
+    initial_noise=_accel_initial_noise,
     lags=_lags,
     channel_noise=lambda noise: ((jnp.sqrt(jnp.mean(noise["sigma"] ** 2)), noise["estimate"]),),
     absolute_scale=True,

@@ -144,7 +144,8 @@ class MethodSpec:
     friction_speed: str = "angles"
     friction_baseline: float = 0.04
     # The IMU acceleration stream is opt-in: over 100 simulated IMU-only logs its radius
-    # intervals held in 0.85–0.86 (sd/s.e. 1.2), against 0.91 with the gyro alone.
+    # intervals held in 0.89 (sd/s.e. 1.05; 0.85–0.86 before its five-point wheel speeds),
+    # against 0.91 with the gyro alone (fitting/README.md).
     imu_acceleration: bool = False
 
 
