@@ -186,6 +186,100 @@ def test_dynamic_residual_vanishes_at_the_truth_on_noise_free_motion():
     assert np.max(np.abs(kinematic[problem.streams["kinematic"]["valid"] > 0])) < 2e-5  # m, rad
 
 
+def test_friction_speeds_cancel_the_smoothing_of_the_difference():
+    """The speeds the friction's sign is evaluated on: exact on a quartic angle (cubic speed) in
+    the interior, where a plain central difference is off by a² ω''/6; on a sine within the
+    a⁴ remainder's bound; plain central (one-sided at the very ends) within 3k samples of an end."""
+    from omnijax.identify.dynamic import friction_speeds
+
+    time = np.arange(400) * 0.01
+    c = np.array([0.3, -1.2, 0.8, 0.25])
+    angle = (c[0] * time + c[1] * time**2 + c[2] * time**3 + c[3] * time**4)[:, None]
+    speed = c[0] + 2 * c[1] * time + 3 * c[2] * time**2 + 4 * c[3] * time**3
+    curvature = 6 * c[2] + 24 * c[3] * time  # ω''
+    got = friction_speeds(time, angle, 0.04)[:, 0]  # k = 2 samples, a = 0.02 s
+    k, a = 2, 0.02
+    interior = slice(3 * k, -3 * k)
+    np.testing.assert_allclose(got[interior], speed[interior], rtol=0, atol=1e-10)
+    plain = (angle[2 * k:, 0] - angle[:-2 * k, 0]) / (2 * a)
+    np.testing.assert_allclose(plain - speed[k:-k], a**2 * curvature[k:-k] / 6, atol=1e-10)
+    assert np.min(np.abs(plain - speed[k:-k])) > 1e-5  # so the exactness above is the correction's
+    np.testing.assert_allclose(got[k:3 * k], plain[:2 * k], atol=1e-12)
+    assert got[0] == pytest.approx((angle[k, 0] - angle[0, 0]) / (time[k] - time[0]))
+    frequency = 2 * np.pi * 1.5
+    sine = friction_speeds(time, np.sin(frequency * time)[:, None], 0.04)[:, 0]
+    bound = 0.075 * a**4 * frequency**5 * 1.01  # |ω⁗| ≤ frequency⁵ for θ = sin(frequency t)
+    assert np.max(np.abs(sine[interior] - frequency * np.cos(frequency * time[interior]))) < bound
+
+
+def test_the_dynamic_streams_speed_moments_come_from_the_angles_not_a_noisy_speed_sensor():
+    """∫ψω and ∫ψ'ω (regressors of M, J, J_w, b) are the encoder angles' by parts: speed-sensor
+    noise leaves them unchanged (it would attenuate those parameters), and on noise-free motion
+    they equal the speeds' moments to the quadrature's accuracy."""
+    with jax.enable_x64(True):
+        robot = omni(3, [0.05, 0.0504, 0.0497], 0.2, 12.0, inertia=0.215, rolling_friction=1e-3,
+                     wheel_inertia=2e-4, dtype=jnp.float64)
+        clean = _noise_free_log(robot, 3000)
+        noisy_speeds = clean.joints.velocity + np.random.default_rng(5).normal(0.0, 0.5, clean.joints.velocity.shape)
+        noisy = dataclasses.replace(clean, joints=dataclasses.replace(clean.joints, velocity=noisy_speeds))
+        spec = load_spec({"robot": SIM_ROBOT, "parameters": {"time_offset": {"free": False}}})
+        a = build_problem(clean, spec).problem.streams["dynamic"]
+        b = build_problem(noisy, spec).problem.streams["dynamic"]
+    for key in ("speed", "dspeed"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not np.allclose(a["second"], b["second"])  # the log's speeds did change
+    # Against the speeds' own moments on the same windows (ψ and ψ' weights by the trapezoid):
+    # the angles integrate the speeds by the trapezoid, so the two agree to O(dt²) of the motion.
+    speeds_moment = _speed_moments(clean, spec)
+    rows = len(speeds_moment)  # the stream's arrays are padded beyond its windows
+    valid = a["valid"][:rows] > 0
+    scale = np.max(np.abs(speeds_moment[valid]))
+    assert valid.sum() > 20 and scale > 1e-3
+    np.testing.assert_allclose(a["dspeed"][:rows][valid], speeds_moment[valid], atol=1e-4 * scale)
+
+
+def test_the_angle_moments_are_exact_to_sixth_order_at_100_hz():
+    """∫ψ'ω and ∫ψω from the angles at 100 Hz against fine quadratures of the closed-form speed:
+    with the Euler–Maclaurin end term within 1e-6 of the moment's scale (without it the
+    trapezoid of ψ''θ is 3e-5 off at 30 samples a window, ∫ψω's 1e-5)."""
+    from omnijax.identify.dynamic import _impulse_windows
+
+    time = np.arange(0.0, 3.0, 0.01)
+    k = 2 * np.pi * np.array([0.6, 1.3, 2.1])
+    phase = np.array([0.2, 1.1, -0.4])
+    angle = np.sin(k * time[:, None] + phase) / k + 5.0  # an offset the moments ignore
+    speed = np.cos(k * time[:, None] + phase)
+    arrays, valid, _, _ = _impulse_windows(time, np.zeros_like(speed), speed, angle, speed, 0.05, 0.3, 0.03, False)
+    assert valid.all()
+    m = int(round(0.3 / 0.01))
+    starts = np.arange(0, len(time) - m, m // 4)
+    fine = np.linspace(0.0, 1.0, 20001)
+    for key, weight in (("dspeed", lambda u, span: 4 * np.pi / span * np.sin(u) ** 3 * np.cos(u)),
+                        ("speed", lambda u, span: np.sin(u) ** 4)):
+        exact = []
+        for start in starts:
+            a, b = time[start], time[start + m]
+            t = a + (b - a) * fine
+            exact.append(np.trapezoid(weight(np.pi * fine, b - a)[:, None] * np.cos(k * t[:, None] + phase), t, axis=0))
+        exact = np.array(exact)
+        np.testing.assert_allclose(arrays[key], exact, rtol=0, atol=1e-6 * np.max(np.abs(exact)))
+
+
+def _speed_moments(log, spec):
+    """∫ψ'ω on the dynamic stream's windows, from the logged speeds (an independent form)."""
+    t, w = np.asarray(log.joints.time), np.asarray(log.joints.velocity)
+    dt = float(np.median(np.diff(t)))
+    m = max(8, int(round(spec.method.dynamic_window / dt)))
+    starts = np.arange(0, len(t) - m, max(1, m // 4))
+    out = np.zeros((len(starts), w.shape[1]))
+    for i, start in enumerate(starts):
+        tt = t[start:start + m + 1]
+        u = np.pi * (tt - tt[0]) / (tt[-1] - tt[0])
+        dpsi = 4 * np.pi / (tt[-1] - tt[0]) * np.sin(u) ** 3 * np.cos(u)
+        out[i] = np.trapezoid(dpsi[:, None] * w[start:start + m + 1], tt, axis=0)
+    return out
+
+
 def test_a_pose_gap_starts_a_new_odometry_segment():
     """Across a 1 s hole in the pose the odometry restarts: the residual still vanishes at the truth.
 

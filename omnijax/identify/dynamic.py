@@ -7,10 +7,14 @@ The balance of ``omnijax.dynamics`` in the body frame,
 is compared in wrench space (``dynamics.torque_wrench``), where the internal (null-space)
 torques of N > 3 robots vanish. With ``dynamic = "impulse"`` (default) it is multiplied by a
 smooth test function ψ_k (a sin⁴ bump over ``dynamic_window`` seconds, windows overlapping by
-three quarters) and integrated; by parts ∫ψ ω̇ = −∫ψ' ω, so no signal is differentiated and
-every measured signal enters through integrals that average its noise:
+three quarters) and integrated; by parts ∫ψ ω̇ = −∫ψ' ω = ∫ψ''θ and ∫ψω = −∫ψ'θ, so no signal
+is differentiated and every measured signal enters through integrals that average its noise:
 
     A diag(1/ρ) (∫ψT − (Mgη/N) ∫ψ tanh(ω/ε) − b ∫ψω + J_w ∫ψ'ω) − B (−K⁺∫ψ'ω + ∫ψ (ω × ν)).
+
+The linear moments ∫ψω and ∫ψ'ω are taken from the encoder angles θ (by parts), not from the
+logged speeds: they are regressors of M, J, J_w and b, and noise in a regressor is errors in
+variables, which attenuates its coefficient (see ``_impulse_windows``).
 
 With ``dynamic = "savgol"`` the same balance is evaluated per sample on Savitzky–Golay smoothed
 wheel speeds and torques and differentiated wheel speeds. Either way the body's motion comes
@@ -24,9 +28,12 @@ width ε is free, ∫ψ tanh(ω/ε) is recomputed from the window's samples at e
 **Errors in variables in the friction.** tanh(ω/ε) is nonlinear: evaluated on noisy measured
 speeds it averages to a flattened sign near ω = 0 (by the noise's size against ε), which biases
 η and, through it, M and J. By default (``friction_speed = "angles"``) the sign is evaluated
-on speeds differenced from the wheel angles over ``friction_baseline`` seconds, where encoder
+on speeds differenced from the wheel angles over ``friction_baseline`` seconds (with Richardson's
+correction of the difference's own smoothing, see :func:`friction_speeds`), where encoder
 noise enters far less than a speed sensor's (``benchmarks/bench_identification.py`` measures
-both). The linear terms keep the measured speeds: their noise averages out.
+both). The second moment ∫ψ ωωᵀ keeps the measured speeds: their noise adds E[n nᵀ] ∫ψ to it,
+which enters the Coriolis terms only through the yaw row's overlap with the translation rows of
+K⁺ (zero for a symmetric layout).
 
 Noise: a full 3×3 covariance of the window residuals (force x, force y, moment), estimated
 from the residuals; windows overlap, so the sandwich covariance counts the correlation of
@@ -72,21 +79,38 @@ def wheel_speed_signal(joints) -> np.ndarray:
 
 
 def friction_speeds(time: np.ndarray, angle: np.ndarray, baseline: float) -> np.ndarray:
-    """(T, N) rad/s: wheel speeds as central differences of the angles over ``baseline`` seconds.
+    """(T, N) rad/s: wheel speeds from the angles, differenced over ``baseline`` seconds.
 
-    (θ_{j+k} − θ_{j−k}) / (t_{j+k} − t_{j−k}) with k = round(baseline / (2 Δt)) ≥ 1, one-sided
-    (shorter) at the ends. Encoder noise σ_θ becomes σ_θ √2 / baseline; a smooth speed is
-    exact up to baseline² ω''' / 24.
+    A central difference D_a = (θ(t+a) − θ(t−a)) / 2a is the mean speed over ±a, which is
+    ω + a² ω''/6 + O(a⁴): near a speed reversal that shifts the friction's sign by a time of
+    its own, a deterministic bias of η (measured −0.011 to −0.015 % of η on noise-free 10-minute
+    logs with a = 0.02 s: half a standard error at 20 minutes, growing like √T in standard
+    errors). Richardson's combination (9 D_a − D_3a)/8 cancels the a² term (leaving
+    −0.075 a⁴ ω⁗; measured −0.0004 to −0.0011 % on the same logs) at 1.13× the noise of D_a
+    alone: encoder noise σ_θ enters as 0.80 σ_θ / a. Here a = k Δt with k = round(baseline /
+    (2 Δt)) ≥ 1 samples; within 3k samples of an end the plain D_a, one-sided (shorter) at the
+    ends.
+
+    Arguments:
+        time: (T,) s, increasing.
+        angle: (T, N) rad, the wheel angles (unwrapped).
+        baseline: s, the span 2a of the inner difference.
     """
     n = len(time)
     dt = float(np.median(np.diff(time)))
     k = max(1, int(round(baseline / (2.0 * dt))))
-    hi = np.minimum(np.arange(n) + k, n - 1)
-    lo = np.maximum(np.arange(n) - k, 0)
-    return (angle[hi] - angle[lo]) / (time[hi] - time[lo])[:, None]
+    j = np.arange(n)
+
+    def central(hops):
+        hi, lo = np.minimum(j + hops, n - 1), np.maximum(j - hops, 0)
+        return (angle[hi] - angle[lo]) / (time[hi] - time[lo])[:, None]
+
+    inner = central(k)
+    interior = ((j >= 3 * k) & (j + 3 * k <= n - 1))[:, None]
+    return np.where(interior, (9.0 * inner - central(3 * k)) / 8.0, inner)
 
 
-def _impulse_windows(wheel_time, torque, speed, sign_speed, width, window, max_gap, free_width):
+def _impulse_windows(wheel_time, torque, speed, angle, sign_speed, width, window, max_gap, free_width):
     n = len(wheel_time)
     dt = float(np.median(np.diff(wheel_time)))
     m = max(8, int(round(window / dt)))  # samples per window span (the window covers m intervals)
@@ -102,27 +126,43 @@ def _impulse_windows(wheel_time, torque, speed, sign_speed, width, window, max_g
     # 30 samples a window); shifted by a quarter window the bumps sum to a constant.
     psi = np.sin(np.pi * s) ** 4
     dpsi = 4 * np.pi / span * np.sin(np.pi * s) ** 3 * np.cos(np.pi * s)
+    ddpsi = (np.pi / span) ** 2 * (12 * np.sin(np.pi * s) ** 2 * np.cos(np.pi * s) ** 2 - 4 * np.sin(np.pi * s) ** 4)
     h = np.diff(t, axis=1)
     weight = np.zeros_like(t)  # trapezoid weights on the actual times
     weight[:, :-1] += h / 2
     weight[:, 1:] += h / 2
-    wp, wdp = psi * weight, dpsi * weight
+    wp, wdp, wddp = psi * weight, dpsi * weight, ddpsi * weight
     T, w, ws = torque[idx], speed[idx], sign_speed[idx]
+    # The linear speed moments by parts from the encoder angles: ∫ψω = −∫ψ'θ, ∫ψ'ω = −∫ψ''θ
+    # (ψ and ψ' vanish at the ends). They multiply M, J and J_w, and a speed sensor's noise in
+    # a regressor is errors in variables that attenuates them (measured: M −0.9 of its standard errors on 10-minute logs with 0.05 rad/s speed
+    # noise from the logged speeds, −0.2 from the angles), where the encoders' noise (5e-4 rad)
+    # enters 4× less than that speed noise in a 0.3 s window.
+    theta = angle[idx] - angle[idx[:, :1]]  # from each window's start: the moments ignore a constant
+    # The trapezoid sums of ψ''θ and ψ'θ leave Euler–Maclaurin's h⁴ term, −h⁴/720 [f''']: at the
+    # ends f''' is 3ψ⁗ω resp. ψ⁗θ (ψ'' and ψ''' vanish there), with ψ⁗ = 24 (π/span)⁴. Uncorrected, ∫ψ''θ came out 3e-5 small
+    # (three times the speeds' own sum's error), which the weakly determined J_w absorbs: +0.3 %
+    # of it on noise-free logs, half its standard error at 20 minutes. With the correction the
+    # error is O(h⁶) (2.6e-7 on a 1 Hz sine at 30 samples a window).
+    end_term = (np.mean(h, axis=1, keepdims=True) * np.pi / span) ** 4  # (W, 1): h⁴ (π/T)⁴
+    dspeed = -np.einsum("wj,wjn->wn", wddp, theta) - 0.1 * end_term * (ws[:, -1] - ws[:, 0])
+    mean_speed = -np.einsum("wj,wjn->wn", wdp, theta) - end_term / 30.0 * theta[:, -1]
     arrays = dict(
         torque=np.einsum("wj,wjn->wn", wp, T),
         friction=np.einsum("wj,wjn->wn", wp, np.tanh(ws / width)),
-        speed=np.einsum("wj,wjn->wn", wp, w),
-        dspeed=np.einsum("wj,wjn->wn", wdp, w),
+        speed=mean_speed,
+        dspeed=dspeed,
         second=np.einsum("wj,wjn,wjm->wnm", wp, w, w),
     )
     if free_width:
         arrays["friction_samples"] = ws
         arrays["friction_weights"] = wp
-    valid = np.all(h <= max_gap, axis=1) & np.all(np.isfinite(T), axis=(1, 2)) & np.all(np.isfinite(w), axis=(1, 2))
+    valid = (np.all(h <= max_gap, axis=1) & np.all(np.isfinite(T), axis=(1, 2)) & np.all(np.isfinite(w), axis=(1, 2))
+             & np.all(np.isfinite(theta), axis=(1, 2)))
     return arrays, valid, t.mean(axis=1), np.sum(wp**2, axis=1)
 
 
-def _savgol_samples(wheel_time, torque, speed, sign_speed, width, window, max_gap, free_width):
+def _savgol_samples(wheel_time, torque, speed, angle, sign_speed, width, window, max_gap, free_width):
     n = len(wheel_time)
     dt = float(np.median(np.diff(wheel_time)))
     m = max(5, int(round(window / dt)) | 1)
@@ -219,7 +259,7 @@ def _prepare(context: PrepareContext):
     dt = float(np.median(np.diff(wheel_time)))
     build = _impulse_windows if method.dynamic == "impulse" else _savgol_samples
     free_width = "friction_width" in context.free_names
-    arrays, valid, window_time, psi2 = build(wheel_time, torque, speed, sign_speed,
+    arrays, valid, window_time, psi2 = build(wheel_time, torque, speed, angle, sign_speed,
                                              float(robot.friction_width), method.dynamic_window, 3.0 * dt, free_width)
     if not valid.any():
         return None
