@@ -560,3 +560,25 @@ def test_a_prior_that_carries_the_estimate_is_named(spinning_wheels):
     shares = {a["subject"]: a for a in result.adequacy if a["check"] == "prior_share"}
     assert set(shares) == {"mass"} and not shares["mass"]["passed"] and shares["mass"]["value"] > 0.9
     assert any(w.startswith("mass: its prior carries") for w in result.identifiability.warnings)
+
+
+def test_the_joint_solve_repeats_until_the_noise_settles(spinning_wheels):
+    """fit_core re-estimates the noise after each joint solve and solves again until no stream's
+    noise moves by NOISE_TOLERANCE: one more pass from its optimum moves the noise by less, and
+    the change weighs an MA(1) ρ by the spectrum's low end 1 − 2|ρ| (slow to settle near ±½)."""
+    change = fitting._noise_change
+    base = {"s": {"sigma": np.float64(1.0), "rho": np.float64(-0.45), "estimate": np.array(True)}}
+    moved = {"s": dict(base["s"], sigma=np.float64(1.002))}
+    assert change(base, moved, 0) == pytest.approx(2e-3)
+    assert change(base, {"s": dict(base["s"], rho=np.float64(-0.4501))}, 0) == pytest.approx(2e-3)
+    log, _ = spinning_wheels
+    with jax.enable_x64(True):
+        problem = build_problem(log, load_spec({"robot": ROBOT_GUESS})).problem
+        out = fitting.fit_core(problem)
+        passes = int(out["joint_passes"])
+        assert 2 <= passes < fitting.JOINT_PASSES and len(out["joint_iterations"]) == passes
+        settled = problem.replace(noise=out["noise"])
+        free = np.asarray(out["joint_free"])
+        _, again = fitting.stage_program(settled, out["x"], fitting._use(settled, settled.config.streams), free,
+                                         np.zeros_like(free), np.int32(problem.config.max_iterations), np.bool_(False))
+        assert change(out["noise"], again, 0) < fitting.NOISE_TOLERANCE

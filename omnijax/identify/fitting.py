@@ -5,7 +5,8 @@
    M, J, η, J_w, b from a Gauss–Newton warm start in the physical values, the radii held),
    then its noise is estimated from its residuals;
 2. *joint*: every free parameter some stream depends on, with every stream weighted by its
-   estimated noise, twice (the noise re-estimated after each);
+   estimated noise, re-estimated after each solve and the solve repeated until the noise
+   settles (``NOISE_TOLERANCE``, at most ``JOINT_PASSES`` solves);
 3. *covariance*: sandwich (default), bootstrap or Gauss–Newton; identifiability from the
    scaled information's eigen-directions;
 4. *statistics* of every stream's residuals, per channel and axis;
@@ -29,10 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omnijax import sharding
 from omnijax.identify import objective, programs, uncertainty
 from omnijax.identify.parameters import LOG
 from omnijax.identify.problem import FitProblem, build_problem
-from omnijax.identify.solver import levenberg_marquardt
+from omnijax.identify.solver import Solution, levenberg_marquardt
 from omnijax.identify.streams import REGISTRY
 
 __all__ = ["fit", "fit_core", "Stages", "DEFAULT_STAGES", "stage_program", "finish_program", "validation_weights", "prediction_program",
@@ -232,6 +234,61 @@ def joint_mask(problem: FitProblem) -> np.ndarray:
     return problem.config.layout.mask(sorted(names))
 
 
+# The joint solve is repeated, each time with the noise re-estimated at the last optimum, until
+# no stream's noise moves by more than NOISE_TOLERANCE (relative, :func:`_noise_change`) between
+# passes, or JOINT_PASSES solves have run. A relative change δ of a stream's weight moves the
+# estimate by about δ times the distance between that stream's own optimum and the joint one
+# (a few standard errors at most), so 1e-3 leaves it far closer to the fixed point than its
+# spread. Measured on the 200 logs of the benchmark's sensor_imu and sensor_imu_accel sets
+# (30 s), whose near-unit-root MA(1) noise is slowest to settle: 3–4 passes (at most 5; 1–3 on
+# omni3), every z-score (error / s.e.) within 7e-4 of the fixed point (tolerance 1e-7), where
+# the former two fixed passes left the radius up to 1.7 s.e. from it (sd 0.35 s.e.).
+NOISE_TOLERANCE = 1e-3
+JOINT_PASSES = 6
+
+
+def _noise_change(old: dict, new: dict, batch_ndim: int) -> np.ndarray:
+    """The largest relative change of any stream's noise (its whitening scale) from old to new:
+    per log, () or (B,) with ``batch_ndim`` 1 (host numpy; the noise dicts are gathered).
+
+    Scales (σ, pose noise) by their relative change; an MA(1) correlation ρ by the relative
+    change of the smallest value σ²(1 − 2|ρ|) of its spectrum, 2|Δρ| / (1 − 2|ρ|) (near the unit
+    root the low-frequency weight 1/(1 + 2ρ) is what moves); a covariance matrix Σ by
+    |ΔΣ_ij| / √(Σ_ii Σ_jj). Flags (``estimate``) are skipped.
+    """
+    old, new = sharding.gather(old), sharding.gather(new)
+    change = np.zeros(np.shape(jax.tree.leaves(new)[0])[:batch_ndim]) if batch_ndim else np.float64(0.0)
+    for name in new:
+        flat_old = dict(jax.tree_util.tree_flatten_with_path(old[name])[0])
+        for path, b in jax.tree_util.tree_flatten_with_path(new[name])[0]:
+            a, b = np.asarray(flat_old[path]), np.asarray(b)
+            if a.dtype.kind not in "fc":
+                continue
+            key = getattr(path[-1], "key", None) if path else None
+            per_log = a.shape[batch_ndim:]
+            with np.errstate(invalid="ignore", over="ignore"):  # a fit gone non-finite: NaN, below
+                if key == "rho":
+                    step = 2.0 * np.abs(b - a) / np.maximum(1.0 - 2.0 * np.abs(a), 1e-12)
+                elif len(per_log) >= 2 and per_log[-1] == per_log[-2]:
+                    d = np.sqrt(np.maximum(np.abs(np.diagonal(a, axis1=-2, axis2=-1)), 1e-300))
+                    step = np.abs(b - a) / (d[..., :, None] * d[..., None, :])
+                else:
+                    step = np.abs(b - a) / np.maximum(np.abs(a), 1e-300)
+            step = np.reshape(step, np.shape(step)[:batch_ndim] + (-1,))
+            # NaN counts as unsettled (it runs to the cap, as a fit that fails does anyway)
+            worst = np.max(np.where(np.isnan(step), np.inf, step), axis=-1, initial=0.0)
+            change = np.maximum(change, worst)
+    return change
+
+
+def _keep(settled: np.ndarray, new, old):
+    """new, with the logs that have ``settled`` (B,) keeping old (host numpy; any leading B axis)."""
+    def pick(n, o):
+        n, o = np.asarray(n), np.asarray(o)
+        return np.where(np.reshape(settled, settled.shape + (1,) * (n.ndim - settled.ndim)), o, n)
+    return jax.tree.map(pick, sharding.gather(new), sharding.gather(old))
+
+
 @dataclasses.dataclass(frozen=True)
 class Stages:
     """The stage functions :func:`fit_core` runs: these jitted ones for one problem, or their
@@ -260,7 +317,9 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
 
     Returns:
         a dict of arrays: ``x`` (P,) the estimate, ``cost`` and ``status`` of the last joint
-        solve, ``joint_iterations`` (the iterations of each joint solve), ``stages`` {stage:
+        solve, ``joint_iterations`` (the iterations of each joint solve: a tuple of one to
+        ``JOINT_PASSES``; 0 for a stacked log that had settled), ``joint_passes`` (the joint
+        solves each log used, until its noise settled), ``stages`` {stage:
         (iterations, cost, status)}, ``noise`` (the final noise models), ``joint_free``, the
         outputs of :func:`finish_program`, and ``validation`` (or None).
 
@@ -298,16 +357,35 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
         problem = problem.replace(noise=noise)
     joint_free = free & joint_mask(problem)
     use = _use(problem, config.streams)
-    joint_iterations = []
-    for _ in range(2):  # the second time with the noise estimated at the first optimum
+    # Solve, re-estimate the noise at the optimum, and again until it settles (NOISE_TOLERANCE).
+    # A stack stops when every log has settled; a log that settled keeps its last pass through
+    # the later ones (its x, noise and solve; 0 iterations), so that it ends as its own fit would.
+    batch_ndim = 1 if program.batched else 0
+    settled = np.zeros(np.shape(free)[:batch_ndim], bool)
+    passes = np.zeros(settled.shape, np.int32)
+    joint_iterations, last = [], None
+    for _ in range(JOINT_PASSES):
         solution, noise = run(JOINT, problem, x, use, joint_free)
-        x = solution.x
+        change = _noise_change(problem.noise, noise, batch_ndim)
+        if np.any(settled):  # a stack only: a single fit stops when it settles
+            solution = Solution(x=put(_keep(settled, solution.x, x)), cost=_keep(settled, solution.cost, last.cost),
+                                iterations=np.where(settled, 0, np.asarray(sharding.gather(solution.iterations))),
+                                status=_keep(settled, solution.status, last.status), aux=None)
+            noise = put(_keep(settled, noise, problem.noise))
+            change = np.where(settled, 0.0, change)
+        passes += ~settled
+        x, last = solution.x, solution
         joint_iterations.append(solution.iterations)
         problem = problem.replace(noise=noise)
+        settled = settled | (change < NOISE_TOLERANCE)
+        if np.all(settled):
+            break
+    record[JOINT] = (solution.iterations, solution.cost, solution.status)
     if progress is not None:
         progress("covariance", 0, None, float(np.sum(solution.cost)))
     final, _ = run(None, problem, x, use, joint_free, max_iterations=np.int32(0), blocks=True)
-    outputs = dict(x=x, cost=solution.cost, joint_iterations=tuple(joint_iterations), status=solution.status,
+    outputs = dict(x=x, cost=solution.cost, joint_iterations=tuple(joint_iterations), joint_passes=passes,
+                   status=solution.status,
                    stages=record, noise=problem.noise, joint_free=joint_free,
                    **program.finish_program(problem, x, put(joint_free), scale_mask(problem), final.aux))
     outputs["validation"] = None
