@@ -127,7 +127,8 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     names, owners = layout.scalar_names(), layout.owners()
     kinds = layout.transforms()
     x = np.asarray(outputs["x"], float)
-    physical = np.where(kinds == LOG, np.exp(x), x)
+    # the same transform as the robot's (robot_of): a report value and the exported robot agree to the bit
+    physical = np.asarray(layout.to_physical(x), float)
     initial = np.asarray(prepared.initial, float)
     free = np.asarray(problem.free, bool)
     joint_free = np.asarray(outputs["joint_free"], bool)
