@@ -143,9 +143,9 @@ class MethodSpec:
     seed: int = 0
     friction_speed: str = "angles"
     friction_baseline: float = 0.04
-    # The IMU acceleration stream is opt-in: over 100 simulated IMU-only logs its radius
-    # intervals held in 0.89 (sd/s.e. 1.05; 0.85–0.86 before its five-point wheel speeds),
-    # against 0.91 with the gyro alone (fitting/README.md).
+    # The IMU acceleration stream is opt-in: calibrated (100 simulated IMU-only logs: radius
+    # coverage 0.94, sd/s.e. 1.04, as the gyro alone on the same logs), but it adds ~1 % of the
+    # radius's information beside a gyro and a misaligned accelerometer biases it (fitting/README.md).
     imu_acceleration: bool = False
 
 
