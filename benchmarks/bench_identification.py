@@ -46,7 +46,7 @@ the logged speeds instead of on differenced wheel angles). Results go to
 ``benchmarks/results/bench_identification.json``.
 
     python benchmarks/bench_identification.py            # 100 logs per set
-    python benchmarks/bench_identification.py --quick    # 12 per set, a smoke run (≤ 2 min)
+    python benchmarks/bench_identification.py --quick    # 8 per set, a smoke run (≤ 2 min; to *_quick.json)
 """
 
 from __future__ import annotations
@@ -285,7 +285,8 @@ def verdict(entry: dict, name: str) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="12 logs per set, 10 s each (smoke run)")
+    parser.add_argument("--quick", action="store_true",
+                        help="8 logs per set, 10 s each (a smoke run, ≤ 2 min; to bench_identification_quick.json)")
     parser.add_argument("--logs", type=int, default=None, help="logs per set (default 100)")
     parser.add_argument("--duration", type=float, default=None, help="s per simulated log (default 30)")
     parser.add_argument("--sets", default=None, help="comma-separated set names (default: all)")
@@ -295,11 +296,13 @@ def main(argv=None) -> int:
                         help="the first set's first log seed (each later set starts 1000 further on)")
     parser.add_argument("--kinematic-window", type=float, default=None,
                         help="s, the fit spec's [method] kinematic_window (default: the spec's; long logs)")
-    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_identification.json"))
+    parser.add_argument("--out", default=None, help="the JSON to write (default results/bench_identification.json, "
+                        "--quick: results/bench_identification_quick.json)")
     args = parser.parse_args(argv)
-    n_logs = args.logs or (12 if args.quick else 100)
+    args.out = args.out or str(ROOT / "benchmarks" / "results" / f"bench_identification{'_quick' if args.quick else ''}.json")
+    n_logs = args.logs or (8 if args.quick else 100)
     duration = args.duration or (10.0 if args.quick else 30.0)
-    crb_logs = min(args.crb_logs, n_logs, 4 if args.quick else args.crb_logs)
+    crb_logs = min(args.crb_logs, n_logs, 1 if args.quick else args.crb_logs)  # quick: the bound once per set (its compile is most of it)
     started = time.perf_counter()
     chosen = sets(duration)
     if args.sets:
