@@ -582,3 +582,26 @@ def test_the_joint_solve_repeats_until_the_noise_settles(spinning_wheels):
         _, again = fitting.stage_program(settled, out["x"], fitting._use(settled, settled.config.streams), free,
                                          np.zeros_like(free), np.int32(problem.config.max_iterations), np.bool_(False))
         assert change(out["noise"], again, 0) < fitting.NOISE_TOLERANCE
+
+
+def test_wrapped_wheel_angles_are_unwrapped_and_a_glitch_is_refused():
+    """A driver's ±π-wrapped angles give the same problem as the unwrapped ones (with a note);
+    a jump the logged speeds do not explain is an InputError naming the wheel and the time."""
+    log, _ = _sim_log(11, duration=10.0)
+    spec = load_spec({"robot": ROBOT_GUESS})
+    angle = np.asarray(log.joints.position)
+    wrapped = dataclasses.replace(log, joints=dataclasses.replace(log.joints, position=(angle + np.pi) % (2 * np.pi) - np.pi))
+    with jax.enable_x64(True):
+        plain, folded = build_problem(log, spec), build_problem(wrapped, spec)
+    assert any("unwrapped" in note for note in folded.notes) and not any("unwrapped" in n for n in plain.notes)
+    ours = dict(jax.tree_util.tree_flatten_with_path(folded.problem.streams)[0])
+    for path, value in jax.tree_util.tree_flatten_with_path(plain.problem.streams)[0]:
+        got, value = np.asarray(ours[path], float), np.asarray(value, float)
+        if "wheel_angle" in jax.tree_util.keystr(path):  # the unwrapped angles start at the wrapped first one
+            got = got - (got[0] - value[0])
+        # a 2π fold and back loses ~1e-15 rad of each angle: the moments agree to rounding
+        np.testing.assert_allclose(got, value, rtol=1e-9, atol=1e-9, err_msg=jax.tree_util.keystr(path))
+    glitch = angle.copy()
+    glitch[400:, 1] += 5.0
+    with pytest.raises(InputError, match=r"wheel 1's angle jumps by 5\.\d+ rad .* t = 4\.000 s"):
+        build_problem(dataclasses.replace(log, joints=dataclasses.replace(log.joints, position=glitch)), spec)

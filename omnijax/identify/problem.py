@@ -106,6 +106,46 @@ jax.tree_util.register_dataclass(
 MIN_WHEEL_TRAVEL = 0.1  # rad
 
 
+# rad: how far an unwrapped angle step may sit from the logged speeds' trapezoid over it. Encoder
+# noise, speed noise × Δt and the trapezoid's error stay at milliradians; a glitch of a few
+# radians that unwrapping folds back by 2π stays far above it.
+WRAP_MISMATCH = 0.25
+
+
+def unwrapped_wheel_angles(log, notes: list):
+    """``log`` with wheel angles that a driver wrapped (to ±π or [0, 2π)) unwrapped, and a note; as
+    it is where no step between samples exceeds π.
+
+    Every stream reads the wheel angles (the odometry, the dynamic stream's speed moments, the
+    friction's sign), and a wrapped angle's 2π jumps wreck them all: the fit then ends
+    unconverged at nonsense (mass 0.001 kg for 12). A real angle steps by more than π per sample
+    only above π / Δt (314 rad/s at 100 Hz), so such steps are wraps; where the logged speeds say
+    otherwise (an unwrapped step more than :data:`WRAP_MISMATCH` from their trapezoid), the
+    angles are refused.
+
+    Raises:
+        InputError: steps over π that unwrapping does not reconcile with the logged speeds.
+    """
+    joints = log.joints
+    angle = np.asarray(joints.position, float) if joints is not None else np.zeros((0, 0))
+    if angle.shape[0] < 2 or not np.all(np.isfinite(angle)) or not np.any(np.abs(np.diff(angle, axis=0)) > np.pi):
+        return log
+    unwrapped = np.unwrap(angle, axis=0)
+    speed, t = np.asarray(joints.velocity, float), np.asarray(joints.time, float)
+    expected = 0.5 * (speed[1:] + speed[:-1]) * np.diff(t)[:, None]
+    mismatch = np.abs(np.diff(unwrapped, axis=0) - expected)
+    if np.any(np.isfinite(mismatch) & (mismatch > WRAP_MISMATCH)):
+        j, wheel = np.unravel_index(int(np.nanargmax(mismatch)), mismatch.shape)
+        raise InputError(
+            f"{log.source or 'log'}: wheel {wheel}'s angle jumps by {float(np.diff(angle, axis=0)[j, wheel]):.3g} rad "
+            f"between samples {j} and {j + 1} (at t = {t[j + 1] - t[0]:.3f} s from the start), which neither its logged speed "
+            f"({float(expected[j, wheel]):.3g} rad over that step) nor a wrap of 2π explains: an encoder reset or glitch; "
+            "cut the log there")
+    jumps = int(np.sum(np.abs(np.diff(angle, axis=0)) > np.pi))
+    notes.append(f"wheel angles wrapped by the driver (to ±π or [0, 2π)): unwrapped them ({jumps} jumps of 2π)")
+    return dataclasses.replace(log, joints=dataclasses.replace(joints, position=unwrapped))
+
+
 def check_log_matches_spec(log, spec) -> None:
     """Raise InputError unless the log has wheel joint states with the spec robot's wheel count,
     and some wheel turns (a robot at rest tells nothing: it gave radii of 1.8 m and 2e-5 m)."""
@@ -312,6 +352,8 @@ def build_problem(log, spec, streams=None) -> Prepared:
     Raises:
         InputError: the log does not fit the spec, or no stream finds data in it.
     """
+    notes: list[str] = []
+    log = unwrapped_wheel_angles(log, notes)
     check_log_matches_spec(log, spec)
     layout = layout_of(spec)
     free_names = tuple(name for name in TABLE if spec.parameters[name].free)
@@ -319,7 +361,6 @@ def build_problem(log, spec, streams=None) -> Prepared:
     guess = offset_spec.initial
     if offset_spec.free and spec.method.offset_search > 0:
         guess = offset_guess(log, spec.robot, spec.method.offset_search)
-    notes: list[str] = []
     context = PrepareContext(log=log, spec=spec, robot=spec.robot, layout=layout, offset_guess=guess,
                              free_names=free_names, notes=notes)
     names = tuple(REGISTRY) if streams is None else tuple(streams)
