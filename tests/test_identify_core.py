@@ -584,6 +584,20 @@ def test_the_joint_solve_repeats_until_the_noise_settles(spinning_wheels):
         assert change(out["noise"], again, 0) < fitting.NOISE_TOLERANCE
 
 
+def test_noise_that_does_not_settle_is_a_warning(spinning_wheels, monkeypatch):
+    """Joint solves that end at the cap with the noise still moving say so (a tolerance of 0
+    never settles: two passes, then the warning), and a fit that settled says nothing."""
+    log, _ = spinning_wheels
+    spec = load_spec({"robot": ROBOT_GUESS, "method": {"consistency": False, "free_run": False,
+                                                       "validation_fraction": 0.0}})
+    settled = fit(log, spec)
+    monkeypatch.setattr(fitting, "NOISE_TOLERANCE", 0.0)
+    monkeypatch.setattr(fitting, "JOINT_PASSES", 2)
+    moving = fit(log, spec)
+    said = [w for w in moving.identifiability.warnings if "still moving after 2 joint solves" in w]
+    assert said and not any("still moving" in w for w in settled.identifiability.warnings)
+
+
 def test_wrapped_wheel_angles_are_unwrapped_and_a_glitch_is_refused():
     """A driver's ±π-wrapped angles give the same problem as the unwrapped ones (with a note);
     a jump the logged speeds do not explain is an InputError naming the wheel and the time."""

@@ -14,6 +14,7 @@ import time
 import jax
 import numpy as np
 
+from omnijax.identify import fitting
 from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, series_stage
 from omnijax.identify.parameters import LOG, TABLE
 from omnijax.identify.problem import Prepared
@@ -180,6 +181,12 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     pose_record, pose_warning, blind = _pose_source(log, spec, float(extras.get("time_offset", 0.0)), layout)
     if pose_warning:
         warnings.append(pose_warning)
+    if not bool(np.all(outputs.get("noise_settled", True))):
+        passes = int(np.max(outputs.get("joint_passes", fitting.JOINT_PASSES)))
+        warnings.append(f"the streams' noise estimates were still moving after {passes} joint solves (each "
+                        f"re-weighted by the last one's residuals, settled when none moves by {fitting.NOISE_TOLERANCE:g}): the "
+                        "weights and standard errors rest on an unsettled noise model; a stream whose residuals are "
+                        "far from its noise model's form (see the residual table) is the usual cause")
     twist_warning = derived_twist_warning(log) if "twist" in REGISTRY else None
     if twist_warning:
         warnings.append(twist_warning)

@@ -319,7 +319,8 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
         a dict of arrays: ``x`` (P,) the estimate, ``cost`` and ``status`` of the last joint
         solve, ``joint_iterations`` (the iterations of each joint solve: a tuple of one to
         ``JOINT_PASSES``; 0 for a stacked log that had settled), ``joint_passes`` (the joint
-        solves each log used, until its noise settled), ``stages`` {stage:
+        solves each log used, until its noise settled), ``noise_settled`` (whether it did within
+        ``JOINT_PASSES``), ``stages`` {stage:
         (iterations, cost, status)}, ``noise`` (the final noise models), ``joint_free``, the
         outputs of :func:`finish_program`, and ``validation`` (or None).
 
@@ -385,6 +386,7 @@ def fit_core(problem: FitProblem, progress=None, stages: Stages | None = None, p
         progress("covariance", 0, None, float(np.sum(solution.cost)))
     final, _ = run(None, problem, x, use, joint_free, max_iterations=np.int32(0), blocks=True)
     outputs = dict(x=x, cost=solution.cost, joint_iterations=tuple(joint_iterations), joint_passes=passes,
+                   noise_settled=settled,
                    status=solution.status,
                    stages=record, noise=problem.noise, joint_free=joint_free,
                    **program.finish_program(problem, x, put(joint_free), scale_mask(problem), final.aux))
