@@ -21,3 +21,19 @@ class SpecError(InputError):
 
 class FitError(RuntimeError):
     """A fit failed numerically on a log it accepted; the message names the log and the stage."""
+
+
+def read_toml(path, what: str) -> dict:
+    """The TOML file ``path`` as a dict; a SpecError naming ``what`` (e.g. "fit spec") and the file
+    where it is missing, unreadable or not valid TOML (not UTF-8 included)."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as handle:
+            return tomllib.load(handle)
+    except FileNotFoundError:
+        raise SpecError(f"{what} {path}: no such file") from None
+    except OSError as error:
+        raise SpecError(f"{what} {path}: cannot read it ({error.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise SpecError(f"{what} {path}: not valid TOML ({error})") from None

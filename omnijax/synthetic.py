@@ -162,7 +162,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import tomllib
 import warnings
 from pathlib import Path
 from typing import Any
@@ -171,7 +170,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.errors import SpecError
+from omnijax.errors import SpecError, read_toml
 from omnijax.logs.types import ImuTrack, JointStates, Log, PoseTrack, TwistTrack
 from omnijax.robot_table import parse_table, robot_from_table, wheel_count
 from omnijax.robot import STANDARD_GRAVITY
@@ -410,13 +409,7 @@ def load_spec(path, *, notes: list | None = None) -> dict:
             names the file and the key.
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except OSError as error:
-        raise SpecError(f"{path}: cannot read the spec: {error.strerror}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise SpecError(f"{path}: not valid TOML: {error}") from None
+    raw = read_toml(path, "simulation spec")
     found: list[str] = []
     try:
         spec = parse_spec(raw, notes=found)

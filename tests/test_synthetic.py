@@ -370,7 +370,7 @@ def test_cli_bad_spec_exits_2_naming_the_key(tmp_path, capsys):
     assert err.count("\n") == 0 and "robot.mas: unknown key" in err and "bad.toml" in err
     assert not (tmp_path / "x.mcap").exists()
     assert main(["simulate", "--spec", str(tmp_path / "none.toml"), "--out", str(tmp_path / "x.mcap")]) == 2
-    assert "cannot read the spec" in capsys.readouterr().err
+    assert "none.toml: no such file" in capsys.readouterr().err  # the same words as every spec reader
     broken = _write_toml(tmp_path / "broken.toml", "[robot\nmass = 1")
     assert main(["simulate", "--spec", str(broken), "--out", str(tmp_path / "x.mcap")]) == 2
     assert "not valid TOML" in capsys.readouterr().err

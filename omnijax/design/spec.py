@@ -55,14 +55,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from omnijax.errors import InputError, SpecError
+from omnijax.errors import InputError, SpecError, read_toml
 
 __all__ = ["DesignSpec", "load_spec", "parse_spec", "TABLES"]
 
@@ -348,13 +347,5 @@ def load_spec(path) -> DesignSpec:
         SpecError: an unreadable file, invalid TOML, an unknown key or a bad value (named).
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            raw = tomllib.load(handle)
-    except FileNotFoundError:
-        raise SpecError(f"design spec {path}: no such file") from None
-    except OSError as error:
-        raise SpecError(f"design spec {path}: cannot read it ({error.strerror})") from None
-    except tomllib.TOMLDecodeError as error:
-        raise SpecError(f"design spec {path}: not valid TOML ({error})") from None
+    raw = read_toml(path, "design spec")
     return parse_spec(raw, source=str(path), base=path.parent)

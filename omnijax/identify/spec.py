@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -19,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omnijax.errors import InputError, SpecError
+from omnijax.errors import InputError, SpecError, read_toml
 from omnijax.identify.derived import POSE_SOURCES
 from omnijax.identify.parameters import ACTUATOR, GEOMETRY, TABLE, geometry_values, initial_value
 from omnijax.robot import Robot, geometry_numpy
@@ -447,15 +446,7 @@ def load_spec(path_or_dict, *, notes: list | None = None) -> FitSpec:
         raw, source, base = dict(path_or_dict), "<dict>", Path(".")
     else:
         source = str(path_or_dict)
-        try:
-            with open(path_or_dict, "rb") as handle:
-                raw = tomllib.load(handle)
-        except FileNotFoundError:
-            raise SpecError(f"fit spec {source}: no such file") from None
-        except OSError as error:
-            raise SpecError(f"fit spec {source}: cannot read it ({error.strerror})") from None
-        except tomllib.TOMLDecodeError as error:
-            raise SpecError(f"fit spec {source}: not valid TOML ({error})") from None
+        raw = read_toml(path_or_dict, "fit spec")
         base = Path(path_or_dict).parent
     where = _Where(source)
     for key in raw:

@@ -79,7 +79,7 @@ from omnijax import sharding
 from omnijax.actuators import Actuator
 from omnijax.errors import InputError
 from omnijax.robot import Robot
-from omnijax.sweep.core import CPU_COMPILER_OPTIONS, Limits, host_robots, trajectory_features, wheel_coefficients
+from omnijax.sweep.core import CPU_COMPILER_OPTIONS, Limits, checked_dtype, host_robots, trajectory_features, wheel_coefficients
 from omnijax.sweep.trajectories import Trajectories
 
 __all__ = [
@@ -441,15 +441,6 @@ _CPU_OPTIONS_REJECTED = False
 # ----------------------------------------------------------------------------- the driver
 
 
-def _dtype(dtype):
-    dtype = jnp.dtype(jnp.asarray(0.0).dtype if dtype is None else dtype)
-    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
-        raise InputError("dtype: float64 needs 64-bit JAX; run inside `with jax.enable_x64(True):`")
-    if dtype not in (jnp.float32, jnp.float64):
-        raise InputError(f"dtype: expected float32 or float64, got {dtype}")
-    return dtype
-
-
 def _limits(limits) -> DriveLimits:
     if limits is None:
         return DriveLimits()
@@ -561,7 +552,7 @@ def capability(
     1.0
     """
     start = time.perf_counter()
-    dtype = _dtype(dtype)
+    dtype = checked_dtype(dtype)
     limits = _limits(limits)
     if not isinstance(trajectories, Trajectories):
         raise InputError(f"trajectories: expected a Trajectories, got {type(trajectories).__name__}")
@@ -724,7 +715,7 @@ def envelopes(
     [2.0, 2.0, 2.0, 2.0]
     """
     start = time.perf_counter()
-    dtype = _dtype(dtype)
+    dtype = checked_dtype(dtype)
     limits = _limits(limits)
     for name, value, least in (("directions", directions, 1), ("speeds", speeds, 2)):
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= least):

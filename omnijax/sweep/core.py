@@ -46,7 +46,7 @@ import dataclasses
 import math
 import sys
 import time
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -506,7 +506,8 @@ class SweepResult:
         }
 
 
-def _dtype_of(dtype):
+def checked_dtype(dtype):
+    """The sweep's float dtype (default: JAX's), refused unless float32, or float64 with 64-bit JAX enabled."""
     dtype = jnp.dtype(jnp.asarray(0.0).dtype if dtype is None else dtype)
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise InputError("dtype: float64 needs 64-bit JAX; run inside `with jax.enable_x64(True):`")
@@ -567,7 +568,7 @@ def evaluate(
     (2, [1])
     """
     start = time.perf_counter()
-    dtype = _dtype_of(dtype)
+    dtype = checked_dtype(dtype)
     limits = Limits() if limits is None else limits
     host, mask = host_robots(robots, mask, dtype)
     n_robots, n_wheels = mask.shape

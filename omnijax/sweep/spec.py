@@ -73,13 +73,12 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from omnijax.errors import InputError, SpecError
+from omnijax.errors import InputError, SpecError, read_toml
 from omnijax.robot import Robot
 from omnijax.robot_table import (LAYOUT_KEYS, LAYOUTS, check_keys, parse_table, resolve_deprecated, robot_from_table,
                                  wheel_count)
@@ -390,12 +389,7 @@ def load_spec(spec: str | Path | dict, *, notes: list | None = None) -> SweepSpe
         source, data = "<dict>", spec
     else:
         source = str(spec)
-        try:
-            data = tomllib.loads(Path(spec).read_text())
-        except FileNotFoundError:
-            raise SpecError(f"sweep spec {source}: no such file") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-            raise SpecError(f"sweep spec {source}: not valid TOML ({error})") from None
+        data = read_toml(spec, "sweep spec")
     tables = ("robots", "trajectories", "limits", "sweep", "capability", "actuator")
     for key in data:
         if key not in tables:
