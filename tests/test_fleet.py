@@ -265,4 +265,7 @@ def test_sharded_over_four_devices_equals_one_device(fleet, sharded_run):
                 assert a["standard_error"] == pytest.approx(b["standard_error"], rel=SHARDED_SE_RTOL), a["name"]
         scale = np.max(np.abs(local["covariance"]))
         np.testing.assert_allclose(sharded["covariance"], local["covariance"], rtol=0, atol=SHARDED_SE_RTOL * scale)
-        assert (sharded["iterations"], sharded["converged"]) == (local["iterations"], local["converged"])
+        # a tie in the last stopping test (see TIE_VALUE_RTOL) may stop one a step apart: on an
+        # AVX-512 machine the sharded fits took 5 iterations against 6, their values equal to 1e-10
+        assert sharded["converged"] == local["converged"]
+        assert abs(sharded["iterations"] - local["iterations"]) <= 1
