@@ -86,3 +86,94 @@ def test_the_bootstrap_agrees_with_the_sandwich():
     boot = _covariance(_problem(covariance="bootstrap", samples=4000), scores, blocks)
     np.testing.assert_allclose(np.diag(boot), np.diag(sandwich), rtol=BOOTSTRAP_RTOL)
 
+
+
+# ------------------------------------------------------------------ pooled autocovariance meat
+
+# Rows, residual columns and entries of the small linear models below.
+ROWS, COLUMNS, ENTRIES = 400, 2, 3
+# The pooled meat's mean over DRAWS noise draws against Xᵀ Σ X: its own sampling error is about
+# √(2/DRAWS) × a few ≈ 2-4 %, so 8 % is two to four of those.
+POOLED_MEAN_RTOL = 0.08
+DRAWS = 300
+
+
+def _pooled_reference(white, weight, jac, lags):
+    """Σ_k J_kᵀ Γ_l J_{k+l} per lag, Γ_l the used rows' mean of r_k r_{k+l}ᵀ, written as loops."""
+    used = weight > 0
+    count = used.sum()
+    out = []
+    for lag in range(lags + 1):
+        pairs = [k for k in range(len(white) - lag) if used[k] and used[k + lag]]
+        gamma = sum(np.outer(white[k], white[k + lag]) for k in pairs) / len(pairs)
+        gamma = gamma * count / (count - jac.shape[2])
+        out.append(sum(jac[k].T @ gamma @ jac[k + lag] for k in range(len(white) - lag)))
+    return np.stack(out)
+
+
+def test_the_pooled_lag_information_matches_its_formula():
+    from omnijax.identify.objective import _pooled_lag_information
+
+    rng = np.random.default_rng(4)
+    white = rng.standard_normal((60, COLUMNS))
+    weight = (rng.uniform(size=60) > 0.2).astype(float)
+    white = white * weight[:, None]
+    jac = rng.standard_normal((60, COLUMNS, ENTRIES))
+    columns = np.array([0, 2, 3])  # the stream's entries among P = 5
+    got = np.asarray(_pooled_lag_information(white, weight, jac, 3, columns, 5))
+    want = _pooled_reference(white, weight, jac, 3)
+    np.testing.assert_allclose(got[:, columns[:, None], columns[None, :]], want, rtol=ALGEBRA_RTOL)
+    assert not got[:, 1].any() and not got[:, :, 4].any()  # entries the stream does not depend on
+
+
+def _ma2_draws(seed):
+    """A regression with MA(2) noise: X (K, d, p) and residuals (DRAWS, K, d), and Σ's Xᵀ Σ X."""
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((ROWS, COLUMNS, ENTRIES)) * (1.0 + 3.0 * (np.arange(ROWS) < 40))[:, None, None]
+    taps = np.array([1.0, 0.6, 0.25])
+    e = rng.standard_normal((DRAWS, ROWS + 2, COLUMNS))
+    noise = taps[0] * e[:, 2:] + taps[1] * e[:, 1:-1] + taps[2] * e[:, :-2]
+    acov = [np.sum(taps[: 3 - l] * taps[l:]) for l in range(3)]
+    flat = x.reshape(ROWS * COLUMNS, ENTRIES)
+    sigma = np.zeros((ROWS * COLUMNS, ROWS * COLUMNS))
+    for lag, value in enumerate(acov):
+        block = np.eye(ROWS, k=lag) * value
+        sigma += np.kron(block + (block.T if lag else 0), np.eye(COLUMNS))
+    return x, noise, flat.T @ sigma @ flat
+
+
+def test_the_pooled_meat_is_unbiased_and_steadier_than_the_scores_for_stationary_noise():
+    """For stationary MA(2) noise (first 40 rows carrying most of the information, as an
+    accelerating stretch carries the mass's) the pooled meat averages to Xᵀ Σ X, and its
+    estimate of the first entry's variance scatters less than the flat Newey–West one."""
+    from omnijax.identify.objective import _pooled_lag_information
+
+    x, noise, truth = _ma2_draws(7)
+    columns = np.arange(ENTRIES)
+    weight = np.ones(ROWS)
+
+    def both(r):
+        lagged = _pooled_lag_information(r, weight, x, 3, columns, ENTRIES)
+        scores = jax.numpy.einsum("kdp,kd->kp", x, r)
+        return uncertainty.pooled_meat(lagged), uncertainty.newey_west(scores, 2, 2, 2)
+
+    pooled, scored = (np.asarray(m) for m in jax.jit(jax.vmap(both))(noise))
+    np.testing.assert_allclose(pooled.mean(axis=0), truth, rtol=POOLED_MEAN_RTOL, atol=POOLED_MEAN_RTOL * truth[0, 0])
+    inverse = np.linalg.inv(np.einsum("kdp,kdq->pq", x, x))
+    variance = lambda m: np.einsum("i,nij,j->n", inverse[0], m, inverse[0])  # noqa: E731
+    spread = lambda v: v.std() / v.mean()  # noqa: E731
+    assert spread(variance(pooled)) < 0.5 * spread(variance(scored))
+
+
+def test_the_wider_of_keeps_the_pooled_correlations_and_raises_short_variances():
+    rng = np.random.default_rng(2)
+    root = rng.standard_normal((6, P))
+    pooled = root.T @ root
+    scores = pooled * np.outer([1.0, 2.0, 1.0, 0.5], [1.0, 2.0, 1.0, 0.5])  # entry 1 wider, entry 3 narrower
+    got = np.asarray(uncertainty.wider_of(pooled, scores))
+    np.testing.assert_allclose(np.diag(got), np.maximum(np.diag(pooled), np.diag(scores)), rtol=ALGEBRA_RTOL)
+    d = np.sqrt(np.diag(got))
+    np.testing.assert_allclose(got / np.outer(d, d), pooled / np.outer(np.sqrt(np.diag(pooled)), np.sqrt(np.diag(pooled))),
+                               rtol=ALGEBRA_RTOL)
+    assert np.linalg.eigvalsh(got).min() > 0
+    np.testing.assert_allclose(np.asarray(uncertainty.wider_of(pooled, pooled)), pooled, rtol=ALGEBRA_RTOL)

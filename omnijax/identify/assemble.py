@@ -74,12 +74,17 @@ def _label(problem, outputs) -> str:
         return "Gauss–Newton (JᵀJ)⁻¹ with estimated noise"
     if method == "bootstrap":
         return f"moving-block bootstrap of the leave-one-block-out scores, {problem.config.bootstrap_samples} samples"
-    parts = []
+    parts, pooled = [], []
     for name, (lag, flat) in outputs["lags"].items():
         if REGISTRY[name].meat != "scores":
             continue
         parts.append(f"{int(lag)}{f' (flat to {int(flat)})' if int(flat) else ''} ({name})")
-    return "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(parts)
+        if REGISTRY[name].pooled_lags(problem.config):
+            pooled.append(f"{REGISTRY[name].pooled_lags(problem.config)} ({name})")
+    label = "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(parts)
+    if pooled:
+        label += "; the wider of that and pooled autocovariances to lag " + ", ".join(pooled)
+    return label
 
 
 OVERFLOWING_RESIDUAL = 1e150  # its square is within a few decades of float64's largest, 1.8e308

@@ -37,7 +37,9 @@ K⁺ (zero for a symmetric layout).
 
 Noise: a full 3×3 covariance of the window residuals (force x, force y, moment), estimated
 from the residuals; windows overlap, so the sandwich covariance counts the correlation of
-neighbouring windows in full.
+neighbouring windows in full, both from the windows' scores and from the residuals' pooled
+autocovariances up to ``OVERLAP_HOPS + 2`` windows apart (``uncertainty.pooled_meat``; each
+standard error the wider of the two).
 """
 
 from __future__ import annotations
@@ -373,4 +375,5 @@ DYNAMIC = register(Stream(
     padding={"time": "linear", "chunk": "edge"},
     # Windows overlap up to OVERLAP_HOPS rows: white sample noise correlates them that far, no further.
     independent_lag=lambda config: OVERLAP_HOPS[config.dynamic] + 1,
+    pooled_lags=lambda config: OVERLAP_HOPS[config.dynamic] + 2,
 ))

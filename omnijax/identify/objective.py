@@ -142,8 +142,36 @@ def _stream_terms(problem, x, blocks, *, name: str):
         return jnp.zeros((n_chunks, p, p), x.dtype).at[:, columns[:, None], columns[None, :]].set(sub)
 
     chunk_information = jax.lax.cond(blocks, information, lambda: jnp.zeros((n_chunks, p, p), x.dtype))
-    return {"cost": 0.5 * jnp.sum(mapped**2), "h": h, "g": g, "raw": raw, "scores": scores,
-            "information": chunk_information}
+    out = {"cost": 0.5 * jnp.sum(mapped**2), "h": h, "g": g, "raw": raw, "scores": scores,
+           "information": chunk_information}
+    lags = entry.pooled_lags(problem.config)
+    if lags:
+        def pooled():
+            return _pooled_lag_information(weighted, data["weight"], jac, lags, columns, p)
+
+        out["lag_information"] = jax.lax.cond(blocks, pooled, lambda: jnp.zeros((lags + 1, p, p), x.dtype))
+    return out
+
+
+def _pooled_lag_information(white, weight, jac, lags: int, columns, p: int):
+    """(L+1, P, P): Σ_k J_kᵀ Γ_l J_{k+l} for l = 0..L, with Γ_l (d, d) the residuals' pooled
+    autocovariance at lag l (over rows both used), scaled by K/(K − p_s) for the fitted entries.
+
+    The meat of a sandwich whose residual covariance is stationary and zero beyond lag L,
+    estimated from the whole log's autocovariances rather than from each row's own products
+    (which scatter with the few rows that carry most of an entry's information)."""
+    used = (weight > 0).astype(white.dtype)
+    count = jnp.sum(used)
+    dof = count / jnp.maximum(count - len(columns), 1.0)
+    out = []
+    for lag in range(lags + 1):
+        k = white.shape[0] - lag
+        pair = used[:k] * used[lag:]
+        gamma = (white[:k] * pair[:, None]).T @ white[lag:] / jnp.maximum(jnp.sum(pair), 1.0) * dof
+        cross = sum(gamma[a, b] * (jac[:k, a].T @ jac[lag:, b]) for a in range(white.shape[1])
+                    for b in range(white.shape[1]))
+        out.append(jnp.zeros((p, p), white.dtype).at[np.ix_(columns, columns)].set(cross))
+    return jnp.stack(out)
 
 
 @jax.jit

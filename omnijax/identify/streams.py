@@ -22,7 +22,10 @@ one :class:`Stream` entry:
   ``channel_noise(noise)``: each channel's noise level, and whether it was estimated;
   ``independent_lag(config)``: the first lag (in rows) at which its residuals share no
   measured sample, so that the model itself predicts no correlation there (1 for white
-  per-sample residuals; more where windows overlap): the whiteness check reads that lag.
+  per-sample residuals; more where windows overlap): the whiteness check reads that lag;
+  ``pooled_lags(config)``: for residuals whose noise is stationary and correlated over at most
+  that many rows, the sandwich is also formed from their pooled autocovariances (each standard
+  error the wider of the two, ``uncertainty.wider_of``); 0 (default): from the scores only.
 
 Every stream's data is a dict with at least ``time`` (K,) s, ``valid`` (K,) 0/1 (the rows that
 hold data), ``weight`` (K,) (the rows the fit uses: ``valid``, or its early part in the
@@ -112,6 +115,9 @@ class Stream:
     warm_start: bool = False  # linear in its owned parameters' physical values: a Gauss–Newton start
     validates: bool = True  # held out by the validation split
     independent_lag: Callable = lambda config: 1  # rows apart at which the model predicts uncorrelated residuals
+    # Rows over which its residuals may correlate when its sandwich uses pooled autocovariances
+    # (``uncertainty.covariance``); 0: its meat is from its chunks' scores.
+    pooled_lags: Callable = lambda config: 0
 
 
 REGISTRY: dict[str, Stream] = {}

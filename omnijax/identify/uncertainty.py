@@ -13,6 +13,17 @@ score is taken as if the chunk had been left out of the fit, (I − A_k H⁻¹)�
 information (the cluster jackknife, CR3): at the optimum the scores sum to zero, and their
 spread understates the noise by the share of the information each chunk carries.
 
+A stream whose residuals are stationary in time with a known reach (``Stream.pooled_lags``:
+the dynamic stream's overlapping windows) also gets a *pooled* meat, Σ_{|l|≤L} Σ_k J_kᵀ Γ_l J_{k+l}
+with Γ_l its residuals' autocovariance at lag l over the whole log: the same sandwich with each
+row's own products r_k r_{k+l}ᵀ replaced by their average. The scores' meat leans on the few
+rows that carry most of an entry's information (an accelerating stretch for the mass) and its
+standard errors scattered with a coefficient of variation of 0.15–0.20 from one noise draw of a
+trajectory to the next, 5 % small on average; the pooled one scatters 0.05–0.07 (measured on
+the omni3 sample's trajectories, 40 draws each). It assumes the noise does not change with the
+motion, which a current-proportional torque noise breaks, so each entry's variance is the wider
+of the two (:func:`wider_of`), with the pooled correlations.
+
 Everything works on the full θ (P entries) with a free mask: fixed entries get no covariance.
 """
 
@@ -24,7 +35,8 @@ import jax.numpy as jnp
 from omnijax.identify import linalg
 from omnijax.identify.streams import REGISTRY
 
-__all__ = ["masked_inverse", "newey_west", "covariance", "cluster_scores", "identifiability", "score_test"]
+__all__ = ["masked_inverse", "newey_west", "covariance", "pooled_meat", "wider_of", "cluster_scores", "identifiability",
+           "score_test"]
 
 # Independent clusters needed before their spread replaces the chunks' (the cluster estimate's
 # variance is about 2/G for G clusters: 10 give ±45 % in the variance at 95 %, and its bias
@@ -123,6 +135,7 @@ def covariance(problem, terms, free):
         return inverse * jnp.outer(d, d), h
     p = h.shape[0]
     meat = jnp.zeros((p, p), h.dtype)
+    meat_pooled = jnp.zeros((p, p), h.dtype)
     boot = []
     for name in streams:
         entry, data = REGISTRY[name], problem.streams[name]
@@ -130,7 +143,10 @@ def covariance(problem, terms, free):
         blocks = terms[name]["information"] * jnp.outer(d, d)
         if entry.meat == "information":
             meat = meat + blocks.sum(axis=0)
+            meat_pooled = meat_pooled + blocks.sum(axis=0)
             continue
+        pooled_part = pooled_meat(terms[name]["lag_information"] * jnp.outer(d, d)) \
+            if "lag_information" in terms[name] else None
         lag, flat = entry.lags(config, data)
         scores, blocks, clustered = cluster_scores(data, scores, blocks)
         # Clusters are independent: their scores are uncorrelated at every lag.
@@ -145,12 +161,30 @@ def covariance(problem, terms, free):
         if flat and "cluster" in data:  # the flat part of the kernel would correlate clusters
             hac = jnp.where(clustered, adjusted.T @ adjusted, hac)
         meat = meat + hac
+        meat_pooled = meat_pooled + (hac if pooled_part is None else pooled_part)
     if config.covariance == "bootstrap":
         cov = _bootstrap(inverse, boot, config.bootstrap_samples, config.seed) + inverse @ meat @ inverse
     else:
-        cov = inverse @ meat @ inverse
+        cov = wider_of(inverse @ meat_pooled @ inverse, inverse @ meat @ inverse)
     cov = 0.5 * (cov + cov.T)
     return jnp.where(both, cov, 0.0) * jnp.outer(d, d), h
+
+
+def pooled_meat(lagged):
+    """The meat Γ-sandwich Σ_{|l|≤L} Σ_k J_kᵀ Γ_l J_{k+l} (P, P) from ``objective``'s per-lag terms
+    M_l = Σ_k J_kᵀ Γ_l J_{k+l} (L+1, P, P): M_0 + Σ_{l≥1} (M_l + M_lᵀ), projected onto the positive
+    semi-definite matrices (an autocovariance estimate need not be a valid one)."""
+    pooled = lagged[0] + sum(lagged[l] + lagged[l].T for l in range(1, lagged.shape[0]))
+    values, vectors = linalg.eigh(0.5 * (pooled + pooled.T))
+    return (vectors * jnp.maximum(values, 0.0)) @ vectors.T
+
+
+def wider_of(pooled, scores):
+    """The pooled covariance (P, P) with each entry's variance raised to the scores' sandwich's
+    where that is larger: C_p,ij · w_i w_j, w_i = √max(1, S_ii / C_p,ii) (positive semi-definite,
+    the pooled correlations kept). Equal to ``pooled`` when no stream pools."""
+    widen = jnp.sqrt(jnp.maximum(jnp.diag(scores) / jnp.maximum(jnp.diag(pooled), 1e-300), 1.0))
+    return pooled * jnp.outer(widen, widen)
 
 
 def cluster_scores(data, scores, blocks):
