@@ -116,6 +116,7 @@ def test_covariance_sanity(short):
     np.testing.assert_allclose(np.diag(result.correlation), 1.0, rtol=1e-12)
     assert np.all(np.abs(result.correlation) <= 1 + 1e-12)
     assert result.covariance_method.startswith("sandwich (leave-one-block-out scores), Newey–West")
+    assert result.covariance_method.endswith("; the wider of that and pooled autocovariances to lag 5 (dynamic)")
     assert result.identifiability.rank == len(free)
 
 
