@@ -172,8 +172,7 @@ def test_the_wider_of_keeps_the_pooled_correlations_and_raises_short_variances()
     scores = pooled * np.outer([1.0, 2.0, 1.0, 0.5], [1.0, 2.0, 1.0, 0.5])  # entry 1 wider, entry 3 narrower
     got = np.asarray(uncertainty.wider_of(pooled, scores))
     np.testing.assert_allclose(np.diag(got), np.maximum(np.diag(pooled), np.diag(scores)), rtol=ALGEBRA_RTOL)
-    d = np.sqrt(np.diag(got))
-    np.testing.assert_allclose(got / np.outer(d, d), pooled / np.outer(np.sqrt(np.diag(pooled)), np.sqrt(np.diag(pooled))),
-                               rtol=ALGEBRA_RTOL)
+    d, d_pooled = np.sqrt(np.diag(got)), np.sqrt(np.diag(pooled))
+    np.testing.assert_allclose(got / np.outer(d, d), pooled / np.outer(d_pooled, d_pooled), rtol=ALGEBRA_RTOL)
     assert np.linalg.eigvalsh(got).min() > 0
     np.testing.assert_allclose(np.asarray(uncertainty.wider_of(pooled, pooled)), pooled, rtol=ALGEBRA_RTOL)

@@ -155,7 +155,9 @@ def _stream_terms(problem, x, blocks, *, name: str):
 
 def _pooled_lag_information(white, weight, jac, lags: int, columns, p: int):
     """(L+1, P, P): Σ_k J_kᵀ Γ_l J_{k+l} for l = 0..L, with Γ_l (d, d) the residuals' pooled
-    autocovariance at lag l (over rows both used), scaled by K/(K − p_s) for the fitted entries.
+    autocovariance at lag l (over rows both used), scaled by K/(K − p_s) for the entries fitted
+    to them (p_s: the stream's columns, fixed ones too: an upper bound, ~1 % in a 10 s log's
+    standard errors).
 
     The meat of a sandwich whose residual covariance is stationary and zero beyond lag L,
     estimated from the whole log's autocovariances rather than from each row's own products
