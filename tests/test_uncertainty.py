@@ -87,7 +87,6 @@ def test_the_bootstrap_agrees_with_the_sandwich():
     np.testing.assert_allclose(np.diag(boot), np.diag(sandwich), rtol=BOOTSTRAP_RTOL)
 
 
-
 # ------------------------------------------------------------------ pooled autocovariance meat
 
 # Rows, residual columns and entries of the small linear models below.

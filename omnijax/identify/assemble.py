@@ -79,8 +79,9 @@ def _label(problem, outputs) -> str:
         if REGISTRY[name].meat != "scores":
             continue
         parts.append(f"{int(lag)}{f' (flat to {int(flat)})' if int(flat) else ''} ({name})")
-        if REGISTRY[name].pooled_lags(problem.config):
-            pooled.append(f"{REGISTRY[name].pooled_lags(problem.config)} ({name})")
+        reach = REGISTRY[name].pooled_lags(problem.config)
+        if reach:
+            pooled.append(f"{reach} ({name})")
     label = "sandwich (leave-one-block-out scores), Newey–West lag " + ", ".join(parts)
     if pooled:
         label += "; the wider of that and pooled autocovariances to lag " + ", ".join(pooled)

@@ -69,10 +69,14 @@ def newey_west(scores, lag, flat: int, max_lag: int):
         taper = 1.0 - (l - flat) / (top - flat + 1.0)
         weight = jnp.where(l <= flat, 1.0, jnp.where(l <= top, taper, 0.0))
         out = out + weight * (gamma + gamma.T)
-    if flat:
-        values, vectors = linalg.eigh(out)
-        out = (vectors * jnp.maximum(values, 0.0)) @ vectors.T
-    return out
+    return _nearest_psd(out) if flat else out
+
+
+def _nearest_psd(a):
+    """Symmetric a (P, P) with its negative eigenvalues set to 0: a lag-weighted sum of
+    autocovariance estimates need not be a valid covariance itself."""
+    values, vectors = linalg.eigh(0.5 * (a + a.T))
+    return (vectors * jnp.maximum(values, 0.0)) @ vectors.T
 
 
 def _leave_one_out(scores, blocks, h, free):
@@ -173,10 +177,8 @@ def covariance(problem, terms, free):
 def pooled_meat(lagged):
     """The meat Γ-sandwich Σ_{|l|≤L} Σ_k J_kᵀ Γ_l J_{k+l} (P, P) from ``objective``'s per-lag terms
     M_l = Σ_k J_kᵀ Γ_l J_{k+l} (L+1, P, P): M_0 + Σ_{l≥1} (M_l + M_lᵀ), projected onto the positive
-    semi-definite matrices (an autocovariance estimate need not be a valid one)."""
-    pooled = lagged[0] + sum(lagged[l] + lagged[l].T for l in range(1, lagged.shape[0]))
-    values, vectors = linalg.eigh(0.5 * (pooled + pooled.T))
-    return (vectors * jnp.maximum(values, 0.0)) @ vectors.T
+    semi-definite matrices."""
+    return _nearest_psd(lagged[0] + sum(lagged[l] + lagged[l].T for l in range(1, lagged.shape[0])))
 
 
 def wider_of(pooled, scores):
