@@ -165,15 +165,18 @@ def _pooled_lag_information(white, weight, jac, lags: int, columns, p: int):
     used = (weight > 0).astype(white.dtype)
     count = jnp.sum(used)
     dof = count / jnp.maximum(count - len(columns), 1.0)
+    d, p_s = jac.shape[1], jac.shape[2]
     out = []
     for lag in range(lags + 1):
         k = white.shape[0] - lag
         pair = used[:k] * used[lag:]
         gamma = (white[:k] * pair[:, None]).T @ white[lag:] / jnp.maximum(jnp.sum(pair), 1.0) * dof
-        cross = sum(gamma[a, b] * (jac[:k, a].T @ jac[lag:, b]) for a in range(white.shape[1])
-                    for b in range(white.shape[1]))
-        out.append(jnp.zeros((p, p), white.dtype).at[np.ix_(columns, columns)].set(cross))
-    return jnp.stack(out)
+        # Σ_ab Γ_ab J_k,aᵀ J_k+l,b as one long contraction: first Γ applied over the short d
+        # axis (multiply–adds), then a single (k d, p_s)ᵀ (k d, p_s) product. Written as d²
+        # small products it was ~9 % of the stage program's operations (compile time).
+        mixed = sum(gamma[:, b, None] * jac[lag:, b, None, :] for b in range(d))  # (k, d, p_s)
+        out.append(jac[:k].reshape(k * d, p_s).T @ mixed.reshape(k * d, p_s))
+    return jnp.zeros((lags + 1, p, p), white.dtype).at[:, columns[:, None], columns[None, :]].set(jnp.stack(out))
 
 
 @jax.jit
