@@ -49,11 +49,11 @@ import numpy as np
 
 from omnijax.frames import wrap_angle
 from omnijax.identify.kinematic import stream_gaps
-from omnijax.identify.streams import bucket
+from omnijax.identify.streams import BUCKET_QUANTUM, bucket
 from omnijax.kinematics import twist_estimator, wheel_jacobian
 from omnijax.rollout import _rk4_body
 
-__all__ = ["HORIZONS", "FREE_RUN_LIMIT", "MIN_STARTS", "third_difference_noise", "free_run", "free_run_ahead"]
+__all__ = ["HORIZONS", "FREE_RUN_LIMIT", "MIN_STARTS", "starts_bucket", "third_difference_noise", "free_run", "free_run_ahead"]
 
 HORIZONS = (0.5, 1.0, 2.0, 5.0)  # s
 # Errors twice what the noise alone gives (rms; eᵀΣ⁻¹e/dim of 4): over 4 or more starts a
@@ -180,6 +180,23 @@ def _program(steps: tuple):
     return _PROGRAMS[steps]
 
 
+def starts_bucket(n: int) -> int:
+    """The padded number of starts for ``n``: the next power of two up to the streams' smallest
+    bucket, their ladder (``streams.bucket``) beyond.
+
+    The rollout's cost is linear in its starts (measured 3.2 ms for 4, 50 ms for 64 on a 10 s
+    log), and a short log has a handful: padding them to the streams' 64 rows made the free
+    run most of a short fit's time. Powers of two keep the programs few (4, 8, 16, 32, 64).
+
+    >>> [starts_bucket(n) for n in (4, 5, 11, 64, 65)]
+    [4, 8, 16, 64, 128]
+    """
+    n = max(int(n), MIN_STARTS)
+    if n > BUCKET_QUANTUM:
+        return bucket(n)
+    return 1 << (n - 1).bit_length()
+
+
 def _inputs(offset, joints, pose, pose_noise, torque_noise, horizons):
     """(the program, its arguments after the robot, the starts, the horizon steps, the host
     arrays the predictions are compared with), or None when the log has too few starts."""
@@ -207,7 +224,7 @@ def _inputs(offset, joints, pose, pose_noise, torque_noise, horizons):
     speed_sigma = third_difference_noise(speed, t)
     torque_sigma = (np.full(n, float(torque_noise)) if torque_noise is not None
                     else third_difference_noise(torque, t))
-    size = bucket(len(starts))
+    size = starts_bucket(len(starts))
     padded = np.concatenate([starts, np.repeat(starts[-1:], size - len(starts))])
     window = padded[:, None] + np.arange(span + 2)[None, :]
     pose0 = _pose_at(pose_time, poses, t[padded] - offset)
