@@ -154,6 +154,12 @@ def assert_same(batched, single):
         scale = float(np.nanmax(np.abs(values))) if np.size(values) and np.any(np.isfinite(values)) else 0.0
         np.testing.assert_allclose(batched.series[key], values, rtol=se_rtol, atol=se_rtol * scale + 1e-12,
                                    err_msg=key)
+    runs = [[a for a in result.adequacy if a["check"] == "free_run"] for result in (batched, single)]
+    assert [a["subject"] for a in runs[0]] == [a["subject"] for a in runs[1]]
+    for b, s in zip(*runs):  # the fleet's rollouts run stacked: the same arithmetic, vmapped
+        assert (b["passed"], b["starts"]) == (s["passed"], s["starts"]), s["subject"]
+        for key in ("value", "rms", "floor", "without_worst"):
+            assert b[key] == pytest.approx(s[key], rel=se_rtol), (s["subject"], key)
     assert batched.to_dict().keys() == single.to_dict().keys()
 
 
@@ -163,6 +169,7 @@ def test_fit_many_equals_the_single_fits(fleet, singles):
     assert info.groups == [[0, 1, 2]]  # one compiled batch
     for batched, single in zip(results, singles[0]):
         assert single.converged
+        assert any(a["check"] == "free_run" for a in single.adequacy)  # compared by assert_same
         assert_same(batched, single)
     # progress as fit reports it: (stage, step, total, cost) from the host, every stage
     stages = {c[0] for c in calls}

@@ -27,7 +27,7 @@ from omnijax.identify.solver import CONVERGED_STATUS, NON_FINITE, STATUS
 from omnijax.identify.streams import REGISTRY
 from omnijax.identify.twist import derived_twist_warning
 
-__all__ = ["assemble", "LOW_ROTATION", "BOUND_TOLERANCE"]
+__all__ = ["assemble", "free_run_request", "LOW_ROTATION", "BOUND_TOLERANCE"]
 
 LOW_ROTATION = 0.05  # rad/s: below this yaw rate (95th percentile) a log "has no rotation"
 # s: below this a fit's standard errors are noted as approximate. Measured on omni3 logs, each its
@@ -111,20 +111,42 @@ def _check_finite(prepared: Prepared, outputs: dict, log) -> None:
                    + (f" ({'; '.join(streams)})" if streams else "") + "; no estimates are reported")
 
 
-def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None = None):
+def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None = None,
+             free_runs: list | None = None):
     """The FitResult of one fit (``outputs``: numpy arrays of one problem's ``fit_core``).
+
+    ``free_runs``: the free run's rows for this fit where the caller computed them (``fit_many``
+    runs every log's at once from :func:`free_run_request`); None: computed here.
 
     Raises FitError where a stage's cost was not finite (every estimate would be a start value)
     or where the host's linear algebra breaks down on the outputs.
     """
     _check_finite(prepared, outputs, log)
     try:
-        return _assemble(prepared, outputs, log, spec, timings, t_start)
+        return _assemble(prepared, outputs, log, spec, timings, t_start, free_runs)
     except (np.linalg.LinAlgError, FloatingPointError) as error:
         raise FitError(f"{log.source or 'log'}: the fit failed while computing its report: {error}") from None
 
 
-def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None):
+def free_run_request(prepared: Prepared, outputs: dict, log, spec) -> tuple | None:
+    """The arguments of ``freerun.free_run`` for this fit (the fitted robot and clock offset, the
+    measured streams, the pose noise estimates), or None where the spec or the log has no free run."""
+    from omnijax.identify.parameters import robot_of
+
+    config = prepared.problem.config
+    noise = {channel.name: float(numbers["sigma"]) for name in config.streams
+             for channel, numbers in zip(channels_of(REGISTRY[name], config), outputs["statistics"][name]["channels"])}
+    if not spec.method.free_run or log.pose is None or "pose_position" not in noise or "pose_heading" not in noise:
+        return None
+    robot, extras = robot_of(prepared.problem.robot, config.layout, np.asarray(outputs["x"], float))
+    robot = _as_numpy(robot)
+    joints, pose = series_inputs(log, spec, robot.n_wheels, extras)
+    return (robot, float(extras.get("time_offset", 0.0)), joints, pose,
+            (noise["pose_position"], noise["pose_heading"]), spec.noise.torque)
+
+
+def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None,
+              free_runs: list | None):
     from omnijax.identify.parameters import robot_of
     from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate, StreamResidual
 
@@ -278,11 +300,9 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     offset = float(extras.get("time_offset", 0.0))
     series.update(series_stage(robot, offset, *measured))
     adequacy_records = list(adequacy_records) + ([pose_record] if pose_record else [])
-    noise = {s.name: s.noise_estimate for s in stats}
-    if spec.method.free_run and measured[1] is not None and "pose_position" in noise and "pose_heading" in noise:
-        runs = free_run(robot, offset, measured[0], measured[1], (noise["pose_position"], noise["pose_heading"]),
-                        spec.noise.torque)
-        records, run_warnings = adequacy.free_run_checks(runs)
+    request = free_run_request(prepared, outputs, log, spec)
+    if request is not None:
+        records, run_warnings = adequacy.free_run_checks(free_run(*request) if free_runs is None else free_runs)
         adequacy_records += records
         warnings.extend(run_warnings)
 

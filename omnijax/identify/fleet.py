@@ -12,7 +12,9 @@ fleet fit is the same stages with each one ``vmap``-ped over a *log axis*:
 3. ``fit_core`` runs on the stack with batched stages: ``shard_map`` of ``vmap`` over a 1-D
    device mesh (``omnijax.sharding``), so each device fits its share of the logs, each log's
    solver loop on the device that holds it;
-4. each log's slice of the outputs becomes its :class:`FitResult` (``assemble``), as in ``fit``.
+4. each log's slice of the outputs becomes its :class:`FitResult` (``assemble``), as in ``fit``;
+   the free-run rollouts of the report (``freerun``) are stacked too, one sharded call for all
+   logs with the same horizons.
 
 So ``fit_many`` returns, for every log, what ``fit`` returns (the tests compare them field by
 field): the same arithmetic, batched. Logs of different lengths share a compiled batch (padded
@@ -38,14 +40,13 @@ import time
 from typing import Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec
 
 from omnijax import sharding
 from omnijax.errors import FitError, InputError
-from omnijax.identify import fitting
-from omnijax.identify.assemble import assemble
+from omnijax.identify import fitting, freerun
+from omnijax.identify.assemble import assemble, free_run_request
 from omnijax.identify.problem import build_problem, pad_problem
 from omnijax.identify.spec import FitSpec
 
@@ -67,18 +68,49 @@ class FleetInfo:
     timings: dict = dataclasses.field(default_factory=dict)
 
 
+def _batched(mesh, fn, batched_args):
+    """``fn`` vmapped over the leading axis of the arguments flagged in ``batched_args`` (the others
+    shared), that axis sharded over ``mesh``: jitted ``shard_map`` of ``vmap``."""
+    axis = PartitionSpec(sharding.BATCH_AXIS)
+    local = jax.vmap(fn, in_axes=tuple(0 if b else None for b in batched_args))
+    specs = tuple(axis if b else PartitionSpec() for b in batched_args)
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=axis, check_vma=False),
+                   compiler_options=fitting.COMPILER_OPTIONS)
+
+
+@functools.lru_cache(maxsize=32)
+def _free_run_kernel(mesh, steps: tuple, arguments: int):
+    return _batched(mesh, freerun.kernel(steps), (True,) * arguments)
+
+
+def _free_runs(requests: dict, mesh) -> dict:
+    """{log index: its free-run rows} for ``requests`` {index: ``free_run_request`` (not None)}: the
+    rollouts of logs with the same horizons and shapes stacked into one batched, sharded call,
+    where log by log each was a call of its own (most of a short log's report time)."""
+    rollouts = {i: freerun.prepare(*request[1:]) for i, request in requests.items()}
+    runs = {i: [] for i, r in rollouts.items() if r is None}  # too few starts: no rows, as in fit
+    groups: dict = {}
+    for i, r in rollouts.items():
+        if r is not None:
+            inputs = (requests[i][0], *r.args)
+            key = (r.steps, jax.tree.structure(inputs), tuple((np.shape(a), np.result_type(a)) for a in jax.tree.leaves(inputs)))
+            groups.setdefault(key, []).append((i, inputs))
+    for (steps, _, _), members in groups.items():
+        stacked = jax.tree.map(lambda *leaves: np.stack([np.asarray(leaf) for leaf in leaves]),
+                               *[inputs for _, inputs in members])
+        stacked, _ = sharding.pad_to_multiple(stacked, sharding.mesh_size(mesh))
+        kernel = _free_run_kernel(mesh, steps, len(stacked))
+        out, cov = sharding.gather(kernel(*sharding.shard_batch(stacked, mesh)))
+        for row, (i, _) in enumerate(members):
+            runs[i] = freerun.records(rollouts[i], requests[i][1], out[row], cov[row])
+    return runs
+
+
 @functools.lru_cache(maxsize=8)
 def batched_stages(mesh) -> fitting.Stages:
     """The fit's stages mapped over a leading log axis sharded over ``mesh``: shard_map of vmap
     (made once per mesh, so a second fleet fit reuses the compiled batches)."""
-    axis = PartitionSpec(sharding.BATCH_AXIS)
-
-    def batched(fn, batched_args):
-        local = jax.vmap(fn, in_axes=tuple(0 if b else None for b in batched_args))
-        specs = tuple(axis if b else PartitionSpec() for b in batched_args)
-        return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=axis, check_vma=False),
-                       compiler_options=fitting.COMPILER_OPTIONS)
-
+    batched = functools.partial(_batched, mesh)
     return fitting.Stages(
         stage_program=batched(fitting.stage_program_impl, (True, True, False, True, True, False, False)),
         finish_program=batched(fitting.finish_program_impl, (True, True, True, False, True)),
@@ -164,11 +196,14 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
             outputs = fitting.fit_core(sharding.shard_batch(stacked, mesh), progress, stages=run,
                                        put=lambda a: sharding.shard_batch(a, mesh))
             outputs = jax.tree.map(np.asarray, sharding.gather(outputs))
-            for row, i in enumerate(members):
+            rows = {i: _row(outputs, row) for row, i in enumerate(members)}
+            requests = {i: free_run_request(prepared[i], rows[i], logs[i], specs[i]) for i in members}
+            runs = _free_runs({i: r for i, r in requests.items() if r is not None}, mesh)
+            for i in members:
                 t1 = time.perf_counter()
                 try:
-                    results[i] = assemble(prepared[i], _row(outputs, row), logs[i], specs[i],
-                                          {"prepare": 0.0, "batch": len(members)}, t1)
+                    results[i] = assemble(prepared[i], rows[i], logs[i], specs[i],
+                                          {"prepare": 0.0, "batch": len(members)}, t1, runs.get(i))
                 except FitError as error:
                     if errors == "raise":
                         raise

@@ -42,6 +42,7 @@ such starts at 5 s is checked over the horizons it allows (a 15 s log: 0.5, 1 an
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +54,8 @@ from omnijax.identify.streams import BUCKET_QUANTUM, bucket
 from omnijax.kinematics import twist_estimator, wheel_jacobian
 from omnijax.rollout import _rk4_body
 
-__all__ = ["HORIZONS", "FREE_RUN_LIMIT", "MIN_STARTS", "starts_bucket", "third_difference_noise", "free_run", "free_run_ahead"]
+__all__ = ["HORIZONS", "FREE_RUN_LIMIT", "MIN_STARTS", "Rollouts", "starts_bucket", "third_difference_noise", "free_run",
+           "free_run_ahead", "prepare", "kernel", "records"]
 
 HORIZONS = (0.5, 1.0, 2.0, 5.0)  # s
 # Errors twice what the noise alone gives (rms; eᵀΣ⁻¹e/dim of 4): over 4 or more starts a
@@ -169,15 +171,30 @@ def _kernel(robot, pose0, speed0, samples, dt, steps, pose_var, speed_var, torqu
 _PROGRAMS: dict = {}
 
 
+def kernel(steps: tuple):
+    """The rollout for these horizon steps as a function of (robot, *``Rollouts.args``): one log's
+    (predictions, covariances), to jit, or to vmap over a stack of logs (``fit_many`` does)."""
+    return lambda robot, *arrays: _kernel(robot, *arrays[:4], steps, *arrays[4:])
+
+
 def _program(steps: tuple):
     """The kernel for these horizon steps, through the fit's traced-program cache."""
     from omnijax.identify import programs
 
     if steps not in _PROGRAMS:
-        _PROGRAMS[steps] = programs.cached(
-            f"free_run_{'_'.join(map(str, steps))}",
-            lambda robot, *arrays: _kernel(robot, *arrays[:4], steps, *arrays[4:]))
+        _PROGRAMS[steps] = programs.cached(f"free_run_{'_'.join(map(str, steps))}", kernel(steps))
     return _PROGRAMS[steps]
+
+
+class Rollouts(NamedTuple):
+    """One log's free run, prepared on the host (:func:`prepare`): ``kernel(steps)(robot, *args)``
+    runs it, :func:`records` reads its outputs."""
+
+    steps: tuple  # the horizons' step counts (static: the kernel's shape)
+    args: tuple  # the kernel's arrays after the robot (starts padded by ``starts_bucket``)
+    starts: np.ndarray  # the starts' joint-sample indices (unpadded)
+    horizons: tuple  # s, those the log allows
+    measured: tuple  # (t, speed, pose_time, poses): what the predictions are compared with
 
 
 def starts_bucket(n: int) -> int:
@@ -197,9 +214,9 @@ def starts_bucket(n: int) -> int:
     return 1 << (n - 1).bit_length()
 
 
-def _inputs(offset, joints, pose, pose_noise, torque_noise, horizons):
-    """(the program, its arguments after the robot, the starts, the horizon steps, the host
-    arrays the predictions are compared with), or None when the log has too few starts."""
+def prepare(offset: float, joints: dict, pose: dict, pose_noise: tuple[float, float], torque_noise=None,
+            horizons=HORIZONS) -> Rollouts | None:
+    """The log's :class:`Rollouts` (arguments as for :func:`free_run`), or None when it has too few starts."""
     t = np.asarray(joints["time"], float)
     speed = np.asarray(joints["speed"], float)
     torque = np.asarray(joints["torque"], float)
@@ -232,17 +249,16 @@ def _inputs(offset, joints, pose, pose_noise, torque_noise, horizons):
     # (clipped far above any sensor's noise: an absurd log's squares stay finite)
     speed_var, torque_var = (np.clip(v, RESOLUTION, 1e100) ** 2 for v in (speed_sigma, torque_sigma))
     args = (pose0, speed[padded], torque[window], np.float64(dt), pose_var, speed_var, torque_var)
-    return _program(steps), args, starts, horizons, steps, (t, speed, pose_time, poses)
+    return Rollouts(steps, args, starts, horizons, (t, speed, pose_time, poses))
 
 
 def free_run_ahead(robot, offset: float, joints: dict, pose: dict, torque_noise=None, horizons=HORIZONS):
     """The free-run program traced for a fit of this log (``robot`` may be abstract, ``offset``
     a guess); its compile thunk, or None (see ``programs.cached``'s ``ahead``)."""
-    prepared = _inputs(offset, joints, pose, (1e-3, 1e-3), torque_noise, horizons)
-    if prepared is None:
+    rollouts = prepare(offset, joints, pose, (1e-3, 1e-3), torque_noise, horizons)
+    if rollouts is None:
         return None
-    program, args = prepared[:2]
-    ahead = program.ahead(robot, *args)
+    ahead = _program(rollouts.steps).ahead(robot, *rollouts.args)
     return None if ahead is None else ahead[1]
 
 
@@ -268,15 +284,20 @@ def free_run(robot, offset: float, joints: dict, pose: dict, pose_noise: tuple[f
         stretches without a gap (a 15 s log is checked 0.5, 1 and 2 s ahead); empty when it
         has not even that many for the shortest.
     """
-    prepared = _inputs(offset, joints, pose, pose_noise, torque_noise, horizons)
-    if prepared is None:
+    rollouts = prepare(offset, joints, pose, pose_noise, torque_noise, horizons)
+    if rollouts is None:
         return []
-    program, args, starts, horizons, steps, (t, speed, pose_time, poses) = prepared
-    out, cov = program(robot, *args)
+    return records(rollouts, offset, *_program(rollouts.steps)(robot, *rollouts.args))
+
+
+def records(rollouts: Rollouts, offset: float, out, cov) -> list[dict]:
+    """:func:`free_run`'s rows from the kernel's outputs for ``rollouts`` (padded starts included)."""
+    starts, horizons, steps = rollouts.starts, rollouts.horizons, rollouts.steps
+    t, speed, pose_time, poses = rollouts.measured
     out, cov = np.asarray(out)[: len(starts)], np.asarray(cov)[: len(starts)]
     diverged = not (np.all(np.isfinite(out)) and np.all(np.isfinite(cov)))
     n = speed.shape[1]
-    records = []
+    rows = []
     for h, (horizon, step) in enumerate(zip(horizons, steps)):
         at = starts + step
         measured = np.concatenate([_pose_at(pose_time, poses, t[at] - offset), speed[at]], axis=-1)
@@ -295,7 +316,7 @@ def free_run(robot, offset: float, joints: dict, pose: dict, pose_noise: tuple[f
                 # the same without the one start that misses most (see the module docstring)
                 rest = math.sqrt((np.sum(chi2) - np.max(chi2)) / ((len(chi2) - 1) * dim))
                 floor = math.sqrt(np.mean(np.trace(sub, axis1=1, axis2=2)) / dim)
-            records.append({"horizon_s": float(horizon), "channel": name, "unit": unit, "starts": int(len(starts)),
+            rows.append({"horizon_s": float(horizon), "channel": name, "unit": unit, "starts": int(len(starts)),
                             "rms": float(rms), "floor": float(floor), "ratio": float(ratio),
                             "ratio_without_worst": float(rest)})
-    return records
+    return rows
