@@ -63,15 +63,27 @@ def source_digest() -> str:
     return digest.hexdigest()[:24]
 
 
-def _key(name: str, leaves, tree) -> str:
+@functools.lru_cache(maxsize=256)
+def _static_key(name: str, tree) -> bytes:
+    """The digest of what a key shares across calls (the tree's repr, with the static fit config,
+    is long: hashed once per structure, not per call)."""
     from omnijax import __version__
 
     digest = hashlib.sha256()
     parts = (name, repr(tree), jax.__version__, __version__, source_digest(), jax.default_backend())
     for part in parts:
         digest.update(str(part).encode())
-    for leaf in leaves:
-        digest.update(f"{tuple(leaf.shape)}{leaf.dtype}".encode())
+    return digest.digest()
+
+
+@functools.lru_cache(maxsize=64)
+def _dtype_name(dtype) -> str:
+    return str(dtype)  # numpy's dtype names are Python code: 10 µs a leaf, hundreds of leaves a call
+
+
+def _key(name: str, leaves, tree) -> str:
+    digest = hashlib.sha256(_static_key(name, tree))
+    digest.update(repr([(tuple(leaf.shape), _dtype_name(leaf.dtype)) for leaf in leaves]).encode())
     return digest.hexdigest()[:32]
 
 
@@ -89,8 +101,10 @@ def cached(name: str, impl, compiler_options=None):
         # Every input committed to one device: host arrays and committed device arrays lower to
         # different argument mappings, so a mix would compile the same program twice.
         device = jax.devices()[0]
-        leaves = [leaf if isinstance(leaf, (jax.Array, jax.ShapeDtypeStruct)) and getattr(leaf, "committed", True)
-                  else jax.device_put(leaf, device) for leaf in leaves]
+        placed = [isinstance(leaf, (jax.Array, jax.ShapeDtypeStruct)) and getattr(leaf, "committed", True)
+                  for leaf in leaves]
+        moved = iter(jax.device_put([leaf for leaf, done in zip(leaves, placed) if not done], device))  # one call
+        leaves = [leaf if done else next(moved) for leaf, done in zip(leaves, placed)]
         key = _key(name, leaves, tree)
         keys.add(key)
         if not enabled():
