@@ -93,8 +93,8 @@ def _free_runs(requests: dict, mesh) -> dict:
     for i, r in rollouts.items():
         if r is not None:
             inputs = (requests[i][0], *r.args)
-            key = (r.steps, jax.tree.structure(inputs), tuple((np.shape(a), np.result_type(a)) for a in jax.tree.leaves(inputs)))
-            groups.setdefault(key, []).append((i, inputs))
+            shapes = tuple((np.shape(a), np.result_type(a)) for a in jax.tree.leaves(inputs))
+            groups.setdefault((r.steps, jax.tree.structure(inputs), shapes), []).append((i, inputs))
     for (steps, _, _), members in groups.items():
         stacked = jax.tree.map(lambda *leaves: np.stack([np.asarray(leaf) for leaf in leaves]),
                                *[inputs for _, inputs in members])
@@ -102,7 +102,10 @@ def _free_runs(requests: dict, mesh) -> dict:
         kernel = _free_run_kernel(mesh, steps, len(stacked))
         out, cov = sharding.gather(kernel(*sharding.shard_batch(stacked, mesh)))
         for row, (i, _) in enumerate(members):
-            runs[i] = freerun.records(rollouts[i], requests[i][1], out[row], cov[row])
+            try:
+                runs[i] = freerun.records(rollouts[i], requests[i][1], out[row], cov[row])
+            except (np.linalg.LinAlgError, FloatingPointError):
+                runs[i] = None  # assemble runs it again alone and reports the failure as fit does
     return runs
 
 

@@ -54,8 +54,8 @@ from omnijax.identify.streams import BUCKET_QUANTUM, bucket
 from omnijax.kinematics import twist_estimator, wheel_jacobian
 from omnijax.rollout import _rk4_body
 
-__all__ = ["HORIZONS", "FREE_RUN_LIMIT", "MIN_STARTS", "Rollouts", "starts_bucket", "third_difference_noise", "free_run",
-           "free_run_ahead", "prepare", "kernel", "records"]
+__all__ = ["HORIZONS", "FREE_RUN_LIMIT", "MIN_STARTS", "Rollouts", "starts_bucket", "third_difference_noise",
+           "free_run", "free_run_ahead", "prepare", "kernel", "records"]
 
 HORIZONS = (0.5, 1.0, 2.0, 5.0)  # s
 # Errors twice what the noise alone gives (rms; eᵀΣ⁻¹e/dim of 4): over 4 or more starts a
