@@ -279,20 +279,45 @@ def best_peaks(measurements: list[dict]) -> dict:
 
 
 def copy_bandwidth(rounds: int = 7, elements: int = COPY_ELEMENTS) -> dict:
-    """Bytes per second (read + written) of numpy ``copyto`` on a 256 MB float32 array, best of ``rounds``.
+    """Bytes per second (read + written) of numpy ``copyto`` on a 256 MB float32 array, best of
+    ``rounds``: on one thread, and split into one contiguous part per usable core, each copied by
+    a thread of its own at once (numpy releases the GIL while it copies). The larger is the
+    ceiling: XLA:CPU runs an elementwise kernel on every core, and one thread's copy does not
+    saturate the memory of every machine (on a 2-core AMD EPYC with AVX-512, 30 GB/s on one
+    thread, where the models wrote 43 GB/s).
 
-    Returns ``{"bytes_per_s": best, "all_bytes_per_s": [each round], "bytes": bytes per copy}``.
+    Returns ``{"bytes_per_s": the larger best, "one_thread_bytes_per_s", "threads_bytes_per_s",
+    "threads", "all_bytes_per_s": [each one-thread round], "all_threads_bytes_per_s": [each
+    threaded round], "bytes": bytes per copy}``.
     """
+    import threading
+
     source = np.random.default_rng(0).random(elements, dtype=np.float32)
     target = np.empty_like(source)
     np.copyto(target, source)  # fault the target's pages in before timing
     moved = 2 * source.nbytes
-    rates = []
+    threads = usable_cores()
+    bounds = np.linspace(0, elements, threads + 1).astype(int)
+    parts = [(target[a:b], source[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def threaded() -> None:
+        workers = [threading.Thread(target=np.copyto, args=part) for part in parts]
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join()
+
+    rates, threaded_rates = [], []
     for _ in range(max(int(rounds), 1)):
         start = time.perf_counter()
         np.copyto(target, source)
         rates.append(moved / (time.perf_counter() - start))
-    return {"bytes_per_s": max(rates), "all_bytes_per_s": rates, "bytes": moved}
+        start = time.perf_counter()
+        threaded()
+        threaded_rates.append(moved / (time.perf_counter() - start))
+    return {"bytes_per_s": max(max(rates), max(threaded_rates)), "one_thread_bytes_per_s": max(rates),
+            "threads_bytes_per_s": max(threaded_rates), "threads": threads, "all_bytes_per_s": rates,
+            "all_threads_bytes_per_s": threaded_rates, "bytes": moved}
 
 
 def roofline(samples_per_s: float, bytes_per_sample: float, flops_per_sample: float,
