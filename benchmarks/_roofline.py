@@ -282,9 +282,9 @@ def copy_bandwidth(rounds: int = 7, elements: int = COPY_ELEMENTS) -> dict:
     """Bytes per second (read + written) of numpy ``copyto`` on a 256 MB float32 array, best of
     ``rounds``: on one thread, and split into one contiguous part per usable core, each copied by
     a thread of its own at once (numpy releases the GIL while it copies). The larger is the
-    ceiling: XLA:CPU runs an elementwise kernel on every core, and one thread's copy does not
-    saturate the memory of every machine (on a 2-core AMD EPYC with AVX-512, 30 GB/s on one
-    thread, where the models wrote 43 GB/s).
+    ceiling: XLA:CPU runs an elementwise kernel on every core, and one thread's copy need not
+    saturate a machine's memory (on the 2-core AMD EPYC with AVX-512 the two were equal, 33–35
+    GB/s).
 
     Returns ``{"bytes_per_s": the larger best, "one_thread_bytes_per_s", "threads_bytes_per_s",
     "threads", "all_bytes_per_s": [each one-thread round], "all_threads_bytes_per_s": [each
