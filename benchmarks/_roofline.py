@@ -18,12 +18,13 @@ How the two machine figures are measured:
   contracts each a·x + b into one FMA instruction (vfmadd…ps), counted as 2 FLOPs. Which chain
   count schedules best depends on register allocation and load (on the 2-core AMD EPYC, one
   thread: 8, 10 and 16 chains gave 68, 64 and 73 GFLOP/s in float32 in one run, 33, 40 and 57
-  in a busier one), so the peak is the best over a few chain counts and repeats. XLA:CPU runs
-  such a loop on one thread (CPU time / wall time 1.0), so :func:`peak_flops_cores` runs it in
-  one child process per usable CPU, each pinned to its CPU, at once: their sum is the machine's
-  peak, the fastest one that of one core (the ceiling of a kernel that XLA runs on one thread).
+  in a busier one), so the peak is the best over a few chain counts and repeats. XLA:CPU ran
+  such a loop on one thread on the AVX2 EPYC (CPU time / wall time 1.0) and on both cores of the
+  AVX-512 one (2.0–2.25), so :func:`peak_flops_cores` runs it in one child process per usable
+  CPU, each pinned to its CPU, at once: their sum is the machine's peak, the fastest one that of
+  one core (the ceiling of a kernel that XLA runs on one thread).
 - B (:func:`copy_bandwidth`): numpy ``copyto`` of a 256 MB array into a reused target, read
-  plus written bytes, the best of several rounds. Measured in the parent process only: a child
+  plus written bytes, the best of several rounds, on one thread and on one thread per core. Measured in the parent process only: a child
   process under the same load measures less, so it is handed the parent's figure instead.
   glibc's ``memcpy`` writes such a copy with streaming stores, so it moves exactly read + write
   bytes; a kernel that writes with ordinary stores also reads each output cache line first, so
@@ -196,7 +197,8 @@ def _fma_loop(chains: int, depth: int, dtype):
 
 def peak_flops(dtype, repeats: int = 5, chains=PEAK_CHAINS, depth: int = PEAK_DEPTH,
                elements: int = PEAK_ELEMENTS) -> dict:
-    """Peak FLOP/s of ``dtype`` (float32 or float64) reached by an XLA FMA loop on one thread (module docstring).
+    """Peak FLOP/s of ``dtype`` (float32 or float64) reached by an XLA FMA loop (module docstring): on one
+    thread where XLA:CPU runs it on one, which ``cpu_over_wall`` tells (pinned to one CPU, it is one).
 
     Returns ``{"flops_per_s", "best_chains", "by_chains": {chains: FLOP/s}, "cpu_over_wall",
     "elements", "depth", "dtype"}``; FLOPs counted 2 per FMA (the loop's adds and its final sum
@@ -229,9 +231,9 @@ def peak_flops_cores(repeats: int = 3) -> dict | None:
     """The machine's peak FLOP/s: :func:`peak_flops` in one child process per usable CPU, each
     pinned to its CPU (``os.sched_setaffinity``), all started at once.
 
-    XLA:CPU runs an elementwise loop on one thread, and two executions in one process do not
-    overlap (measured here: two Python threads calling the loop at once reach the FLOP rate of
-    one), so the cores are measured by processes. A child pinned to one CPU cannot exceed its
+    Where XLA:CPU runs an elementwise loop on one thread, two executions in one process do not
+    overlap (measured on the AVX2 EPYC: two Python threads calling the loop at once reach the FLOP
+    rate of one), so the cores are measured by processes. A child pinned to one CPU cannot exceed its
     core's rate, so the sum over children is the machine's peak even where they do not overlap
     exactly. Returns ``{"cpus": [...], "per_cpu": [{"float32": peak_flops, "float64": ...}],
     "total": {dtype: summed FLOP/s}, "one_core": {dtype: the fastest CPU's}}``, or None where the
@@ -254,25 +256,34 @@ def peak_flops_cores(repeats: int = 3) -> dict | None:
 
 
 def measure_peaks(repeats: int = 5) -> dict:
-    """Both dtypes' peaks: :func:`peak_flops` in this process (one XLA thread) and :func:`peak_flops_cores`."""
+    """Both dtypes' peaks: :func:`peak_flops` in this process (as many threads as XLA:CPU gives the
+    loop: its ``cpu_over_wall`` says) and :func:`peak_flops_cores`."""
     return {"in_process": {name: peak_flops(name, repeats) for name in ("float32", "float64")},
             "cores": peak_flops_cores(repeats)}
+
+
+ONE_THREAD_CPU_OVER_WALL = 1.3  # above this the in-process FMA loop used more than one core
 
 
 def best_peaks(measurements: list[dict]) -> dict:
     """The best of several :func:`measure_peaks`: ``flops_per_s_<dtype>`` (the machine: all cores)
     and ``flops_per_s_one_core_<dtype>`` for float32 and float64, and ``machine_peak_from``.
 
-    Where no child measured the cores, the machine's peak is the in-process one-thread figure
+    Where no child measured the cores, the machine's peak is the in-process figure
     (``machine_peak_from`` says so): a ceiling that is then too low on a machine of several cores.
+    The in-process loop counts as one core's only where it ran on one (CPU time / wall time ≤
+    :data:`ONE_THREAD_CPU_OVER_WALL`): some jaxlib builds split the loop over every core (2.0–2.25
+    on the 2-core AMD EPYC with AVX-512, where it then read as twice one core's peak).
     """
     best, cores = {}, [m["cores"] for m in measurements if m.get("cores")]
     for name in ("float32", "float64"):
-        one = [m["in_process"][name]["flops_per_s"] for m in measurements] + [c["one_core"][name] for c in cores]
-        best[f"flops_per_s_one_core_{name}"] = max(one)
+        runs = [m["in_process"][name] for m in measurements]
+        one = ([r["flops_per_s"] for r in runs if r["cpu_over_wall"] <= ONE_THREAD_CPU_OVER_WALL]
+               + [c["one_core"][name] for c in cores])
+        best[f"flops_per_s_one_core_{name}"] = max(one or [r["flops_per_s"] for r in runs])
         # Under other jobs' load the pinned children can sum to less than one unpinned thread
         # reached: the machine can do at least that.
-        best[f"flops_per_s_{name}"] = max([c["total"][name] for c in cores] + one)
+        best[f"flops_per_s_{name}"] = max([c["total"][name] for c in cores] + [r["flops_per_s"] for r in runs])
     best["machine_peak_from"] = (f"{len(cores[0]['cpus'])} pinned child processes at once, summed" if cores
                                  else "one thread in this process (no per-core children)")
     return best
