@@ -285,7 +285,7 @@ def best_peaks(measurements: list[dict]) -> dict:
         # reached: the machine can do at least that.
         best[f"flops_per_s_{name}"] = max([c["total"][name] for c in cores] + [r["flops_per_s"] for r in runs])
     best["machine_peak_from"] = (f"{len(cores[0]['cpus'])} pinned child processes at once, summed" if cores
-                                 else "one thread in this process (no per-core children)")
+                                 else "the loop in this process (no per-core children)")
     return best
 
 

@@ -9,9 +9,9 @@ inertia) in float32 at 1000 × 1000 and 4096 × 1000 samples (``--quick``: the f
   lacks AVX-512, 256-bit where it has it);
 * samples/s of numpy doing the same maths, every variant below, the fastest one kept;
 * both rooflines (``_roofline``): bytes (the inputs read and the N outputs written per sample)
-  against the copy bandwidth (measured in this process), and arithmetic (:func:`flops_per_sample`,
-  counted below) against the float32 peak of an FMA loop (one thread in this process, and one
-  child pinned to each CPU at once: their sum is the machine's peak), both at the start and the
+  against the copy bandwidth (measured in this process, on one thread and on one per core), and
+  arithmetic (:func:`flops_per_sample`, counted below) against the float32 peak of an FMA loop
+  (in this process, and one child pinned to each CPU at once: their sum is the machine's peak), both at the start and the
   end of the run (best of each); the binding one is reported, with the fraction of one core's
   peak beside it;
 * ``jax.grad`` of Σ ω² and of Σ T² over every robot parameter, against the forward pass;

@@ -114,8 +114,9 @@ def test_fma_loop_computes_its_counted_multiply_adds():
 
 
 def test_best_peaks_sums_cores_and_never_falls_below_one_thread():
-    def measurement(thread32, cores32):
-        in_process = {"float32": {"flops_per_s": thread32}, "float64": {"flops_per_s": thread32 / 2}}
+    def measurement(thread32, cores32, cpu_over_wall=1.0):
+        in_process = {"float32": {"flops_per_s": thread32, "cpu_over_wall": cpu_over_wall},
+                      "float64": {"flops_per_s": thread32 / 2, "cpu_over_wall": cpu_over_wall}}
         cores = None if cores32 is None else {
             "cpus": [0, 1], "total": {"float32": sum(cores32), "float64": sum(cores32) / 2},
             "one_core": {"float32": max(cores32), "float64": max(cores32) / 2}}
@@ -129,13 +130,19 @@ def test_best_peaks_sums_cores_and_never_falls_below_one_thread():
     starved = _roofline.best_peaks([measurement(70e9, (25e9, 25e9))])
     assert starved["flops_per_s_float32"] == pytest.approx(70e9)
     alone = _roofline.best_peaks([measurement(70e9, None)])
-    assert alone["flops_per_s_float32"] == pytest.approx(70e9) and "one thread" in alone["machine_peak_from"]
+    assert alone["flops_per_s_float32"] == pytest.approx(70e9) and "in this process" in alone["machine_peak_from"]
+    # An in-process loop that XLA split over both cores (CPU time / wall 2) is the machine's, not one core's.
+    split = _roofline.best_peaks([measurement(140e9, (72e9, 68e9), cpu_over_wall=2.0)])
+    assert split["flops_per_s_one_core_float32"] == pytest.approx(72e9)
+    assert split["flops_per_s_float32"] == pytest.approx(140e9)
 
 
 def test_copy_bandwidth_counts_read_and_written_bytes():
     result = _roofline.copy_bandwidth(rounds=3, elements=2**12)
     assert result["bytes"] == 2 * 4 * 2**12
-    assert result["bytes_per_s"] == max(result["all_bytes_per_s"]) and len(result["all_bytes_per_s"]) == 3
+    assert result["one_thread_bytes_per_s"] == max(result["all_bytes_per_s"]) and len(result["all_bytes_per_s"]) == 3
+    assert result["threads_bytes_per_s"] == max(result["all_threads_bytes_per_s"])
+    assert result["bytes_per_s"] == max(result["one_thread_bytes_per_s"], result["threads_bytes_per_s"])
 
 
 @pytest.mark.parametrize("name", ["wheel_speeds_world", "wheel_torques"])
