@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 
 from omnijax.errors import FitError, InputError
@@ -66,5 +68,29 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``omnijax`` console script: :func:`main` on ``sys.argv``, then the process ends at once.
+
+    After a fit the interpreter's own teardown (collecting every module's objects, JAX's
+    backends, XLA's thread pools) took 0.6–0.8 s of a 4–7 s warm ``omnijax fit`` on 2 cores, for
+    nothing: the report and plots are written and closed by then. So the script flushes the
+    standard streams and the logging handlers and leaves with ``os._exit``; :func:`main` itself,
+    called from Python, returns as usual.
+    """
+    try:
+        code = main()
+    except SystemExit as exit_:  # argparse's usage errors and --help
+        code = exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+        if exit_.code is not None and not isinstance(exit_.code, int):
+            print(exit_.code, file=sys.stderr)
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (BrokenPipeError, ValueError):  # a reader that went away, or a closed stream
+            code = code or 1
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -35,6 +35,19 @@ def test_help_lists_every_command_without_importing_jax():
         assert name in result.stdout
 
 
+def test_the_console_script_flushes_and_keeps_the_exit_status():
+    # entry() leaves with os._exit: what it printed must still arrive through a pipe, whole.
+    def script(*argv):
+        code = f"import sys; sys.argv = ['omnijax', *{list(argv)!r}]; from omnijax.cli import entry; entry()"
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+    done = script("demo", "--json", "--wheels", "3", "--duration", "0.5")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["wheels"] == 3  # the whole document: it parses
+    usage = script("frobnicate")
+    assert usage.returncode == 2 and "invalid choice" in usage.stderr
+
+
 def test_unknown_command_and_missing_command_are_usage_errors():
     assert run("frobnicate")[0] == 2
     assert run()[0] == 2
