@@ -80,9 +80,12 @@ def entry() -> None:
     try:
         code = main()
     except SystemExit as exit_:  # argparse's usage errors and --help
-        code = exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
-        if exit_.code is not None and not isinstance(exit_.code, int):
-            print(exit_.code, file=sys.stderr)
+        code = exit_.code
+        if code is None:
+            code = 0
+        elif not isinstance(code, int):  # as the interpreter treats sys.exit("message")
+            print(code, file=sys.stderr)
+            code = 1
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         try:

@@ -133,14 +133,22 @@ def free_run_request(prepared: Prepared, outputs: dict, log, spec) -> tuple | No
     measured streams, the pose noise estimates), or None where the spec or the log has no free run."""
     from omnijax.identify.parameters import robot_of
 
-    config = prepared.problem.config
-    noise = {channel.name: float(numbers["sigma"]) for name in config.streams
-             for channel, numbers in zip(channels_of(REGISTRY[name], config), outputs["statistics"][name]["channels"])}
-    if not spec.method.free_run or log.pose is None or "pose_position" not in noise or "pose_heading" not in noise:
+    if not spec.method.free_run or log.pose is None:
         return None
+    config = prepared.problem.config
     robot, extras = robot_of(prepared.problem.robot, config.layout, np.asarray(outputs["x"], float))
     robot = _as_numpy(robot)
-    joints, pose = series_inputs(log, spec, robot.n_wheels, extras)
+    noise = {channel.name: float(numbers["sigma"]) for name in config.streams
+             for channel, numbers in zip(channels_of(REGISTRY[name], config), outputs["statistics"][name]["channels"])}
+    return _free_run_args(spec, robot, extras, series_inputs(log, spec, robot.n_wheels, extras), noise)
+
+
+def _free_run_args(spec, robot, extras: dict, measured: tuple, noise: dict) -> tuple | None:
+    """``free_run_request``'s tuple from the fitted robot, its extras, the measured (joints, pose)
+    and each channel's noise {name: σ}; None where there is no free run to make."""
+    joints, pose = measured
+    if not spec.method.free_run or pose is None or "pose_position" not in noise or "pose_heading" not in noise:
+        return None
     return (robot, float(extras.get("time_offset", 0.0)), joints, pose,
             (noise["pose_position"], noise["pose_heading"]), spec.noise.torque)
 
@@ -300,7 +308,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     offset = float(extras.get("time_offset", 0.0))
     series.update(series_stage(robot, offset, *measured))
     adequacy_records = list(adequacy_records) + ([pose_record] if pose_record else [])
-    request = free_run_request(prepared, outputs, log, spec)
+    request = _free_run_args(spec, robot, extras, measured, {s.name: s.noise_estimate for s in stats})
     if request is not None:
         records, run_warnings = adequacy.free_run_checks(free_run(*request) if free_runs is None else free_runs)
         adequacy_records += records
