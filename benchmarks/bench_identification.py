@@ -36,7 +36,15 @@ The sets:
   N·m/A through 19.2:1 at 85 %) or motor voltage (and R 1.2 Ω, k_e 0.03 V·s/rad), fitted with
   the same [torque] constants;
 - ``current_imu``, ``current_lidar_imu``, ``voltage_imu``, ``voltage_lidar_imu``: those
-  efforts with the two motion references above (every effort × reference pair).
+  efforts with the two motion references above (every effort × reference pair);
+- ``geometry_free``, ``mecanum_geometry_free``: the omni3 and mecanum4 sets with the layout's
+  length started 2 cm off and free (``wheel_distance`` 0.22 m for 0.20; ``half_width`` 0.17 m
+  for 0.15, with ``half_length`` known: a 45° mecanum tells only their sum);
+- ``current_motor_free``: ``effort_current`` with the torque constant started 17 % low
+  (0.025 N·m/A) and free, the robot weighed (mass held at its truth: without an absolute
+  scale the torque constant is not in the log);
+- ``voltage_motor_free``: ``voltage_lidar_imu`` with the torque constant (0.025) and the
+  back-EMF constant (0.025 V·s/rad) free, the robot weighed.
 
 The Cramér–Rao bound models pose and wheel-torque noise only, so the sensor and effort sets get
 none.
@@ -72,6 +80,7 @@ from omnijax.cpu import cpu_info
 from omnijax.dynamics import wheel_torques_body
 from omnijax.identify import fit, load_spec, objective
 from omnijax.identify.problem import build_problem
+from omnijax.identify.report import truth_parameters
 from omnijax.kinematics import body_twist
 from omnijax.robot import effective_geometry, wrench_matrix
 
@@ -79,7 +88,12 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGET_COVERAGE = (0.90, 0.99)
 TARGET_BIAS = 1.0 / 3.0
 TARGET_EFFICIENCY = 1.2
-JUDGED = ("mass", "inertia", "wheel_radius", "rolling_friction", "wheel_inertia")
+# Issue 10's bars on every log's error, relative to the truth: the scale, inertia, radii and layout
+# lengths within 1 %, friction, spin inertia and motor constants within 5 % (the worst of a set).
+TARGET_WORST_ERROR = {"mass": 0.01, "inertia": 0.01, "wheel_radius": 0.01, "wheel_distance": 0.01, "half_width": 0.01,
+                      "rolling_friction": 0.05, "wheel_inertia": 0.05, "torque_constant": 0.05, "back_emf": 0.05}
+JUDGED = ("mass", "inertia", "wheel_radius", "rolling_friction", "wheel_inertia", "wheel_distance", "half_width",
+          "torque_constant", "back_emf")
 
 
 def _sample_spec(name: str) -> dict:
@@ -138,6 +152,24 @@ def sets(duration: float) -> dict:
     imu_sim, imu_spec, imu_overrides = out["sensor_imu"]
     out["sensor_imu_accel"] = (copy.deepcopy(imu_sim), imu_spec,
                                dict(copy.deepcopy(imu_overrides), method={"imu_acceleration": True}))
+    # Free geometry and motor constants, each started off its truth (issue 10).
+    omni_sim, _, _ = out["omni3"]
+    out["geometry_free"] = (copy.deepcopy(omni_sim), "omni3",
+                            {"robot": {"wheel_distance": 0.22}, "parameters": {"wheel_distance": {"free": True}}})
+    mecanum_sim, _, _ = out["mecanum4"]
+    out["mecanum_geometry_free"] = (copy.deepcopy(mecanum_sim), "mecanum4",
+                                    {"robot": {"half_width": 0.17}, "parameters": {"half_width": {"free": True}}})
+    weighed = {"free": False}
+    current_sim, _, current_overrides = out["effort_current"]
+    out["current_motor_free"] = (copy.deepcopy(current_sim), "omni3", {
+        "torque": dict(current_overrides["torque"], torque_constant=0.025),
+        "robot": {"mass": current_sim["robot"]["mass"]},
+        "parameters": {"torque_constant": {"free": True}, "mass": weighed}})
+    voltage_sim, _, voltage_overrides = out["voltage_lidar_imu"]
+    out["voltage_motor_free"] = (copy.deepcopy(voltage_sim), "omni3", {
+        "torque": dict(voltage_overrides["torque"], torque_constant=0.025, back_emf=0.025),
+        "robot": {"mass": voltage_sim["robot"]["mass"]},
+        "parameters": {"torque_constant": {"free": True}, "back_emf": {"free": True}, "mass": weighed}})
     return out
 
 
@@ -159,6 +191,13 @@ def true_value(truth: dict, name: str) -> float:
     base = name.split("[")[0]
     if base == "time_offset":
         return truth["clock_offset_s"]
+    if base not in truth["robot"]:  # layout lengths, motor and sensor constants: as the report reads them
+        flat = truth_parameters(truth)
+        per_wheel = [v for k, v in flat.items() if k.startswith(base + "[")]
+        value = flat.get(name, float(np.mean(per_wheel)) if per_wheel and "[" not in name else None)
+        if value is None:
+            raise KeyError(f"no truth for {name}")
+        return float(value)
     value = truth["robot"][base]
     if isinstance(value, list):
         return value[int(name.split("[")[1].rstrip("]"))] if "[" in name else float(np.mean(value))
@@ -280,6 +319,9 @@ def verdict(entry: dict, name: str) -> list[str]:
         problems.append(f"bias {entry['bias_over_se']:.2f} SE" if entry["bias_over_se"] is not None else "no SE")
     if entry.get("se_over_crb") is not None and entry["se_over_crb"] > TARGET_EFFICIENCY:
         problems.append(f"SE {entry['se_over_crb']:.2f}x CRB")
+    worst, bar = entry.get("max_relative_error"), TARGET_WORST_ERROR.get(base)
+    if worst is not None and bar is not None and worst > bar:
+        problems.append(f"worst error {100 * worst:.2f} % > {100 * bar:g} %")
     return problems
 
 
@@ -316,7 +358,8 @@ def main(argv=None) -> int:
                      "first_seed": args.first_seed,
                      "kinematic_window": args.kinematic_window,
                      "targets": {"coverage_95": TARGET_COVERAGE, "bias_over_se_below": TARGET_BIAS,
-                                 "se_over_crb_at_most": TARGET_EFFICIENCY}},
+                                 "se_over_crb_at_most": TARGET_EFFICIENCY,
+                                 "worst_relative_error_at_most": TARGET_WORST_ERROR}},
         "sets": {},
     }
     failures = []
@@ -338,7 +381,8 @@ def main(argv=None) -> int:
             results["sets"][key] = out
             print(f"{key}: {n_logs} logs in {time.perf_counter() - t0:.1f} s"
                   f"{'; not converged: ' + '; '.join(out['failures']) if out['failures'] else ''}", file=sys.stderr)
-            print(f"  {'parameter':18s} {'cover95':>7s} {'bias/SE':>7s} {'sd/SE':>6s} {'SE/CRB':>6s} {'bound':>5s}",
+            print(f"  {'parameter':18s} {'cover95':>7s} {'bias/SE':>7s} {'sd/SE':>6s} {'SE/CRB':>6s} {'bound':>5s} "
+                  f"{'worst %':>7s}",
                   file=sys.stderr)
             for pname, e in out["parameters"].items():
                 bad = verdict(e, pname) if label == "default" else []
@@ -348,7 +392,8 @@ def main(argv=None) -> int:
                 def f(v):
                     return float("nan") if v is None else v
                 print(f"  {pname:18s} {f(e['coverage_95']):7.2f} {f(e['bias_over_se']):7.2f} {f(e['sd_over_se']):6.2f} "
-                      f"{f(e.get('se_over_crb')):6.2f} {e['at_bound']:5d}{'  <- ' + ', '.join(bad) if bad else ''}",
+                      f"{f(e.get('se_over_crb')):6.2f} {e['at_bound']:5d} {100 * f(e.get('max_relative_error')):7.2f}"
+                      f"{'  <- ' + ', '.join(bad) if bad else ''}",
                       file=sys.stderr)
             failures.extend(f"{key}: not converged: {m}" for m in out["failures"])
     results["failures"] = failures

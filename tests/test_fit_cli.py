@@ -411,6 +411,23 @@ def test_truth_file_errors_name_the_file(tmp_path):
     assert load_truth(odd) == {"mass": 3.0, "wheel_radius[0]": 0.1, "wheel_radius[1]": 0.2, "time_offset": -0.01}
 
 
+def test_a_parsed_truth_gives_what_its_file_gives(tmp_path):
+    # the benchmarks read simulated truths in memory: the same names and values as the file
+    from omnijax.errors import InputError
+    from omnijax.identify.report import load_truth, truth_parameters
+
+    body = {"robot": {"mass": 3.0, "wheel_position": [[0.2, 0.0], [-0.1, 0.1], [-0.1, -0.1]]},
+            "effort": {"source": "current", "torque_constant": 0.03}, "clock_offset_s": 0.004}
+    path = tmp_path / "parsed.truth.json"
+    path.write_text(json.dumps(body))
+    flat = truth_parameters(body)
+    assert flat == load_truth(path)
+    assert flat["torque_constant"] == 0.03 and flat["time_offset"] == 0.004
+    np.testing.assert_allclose(flat["wheel_distance[0]"], 0.2)
+    with pytest.raises(InputError, match=r"in memory: expected an object with a \"parameters\""):
+        truth_parameters([1.0], "in memory")
+
+
 # ---------------------------------------------------------------------------------------------
 # A pure-translation log: J is reported unidentifiable, with no number
 # ---------------------------------------------------------------------------------------------

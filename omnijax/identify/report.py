@@ -26,6 +26,7 @@ from omnijax.errors import InputError
 __all__ = [
     "REPORT_SCHEMA",
     "load_truth",
+    "truth_parameters",
     "flatten_parameters",
     "truth_values",
     "format_value",
@@ -92,12 +93,25 @@ def load_truth(path) -> dict[str, float]:
         body = json.loads(text)
     except json.JSONDecodeError as error:
         raise InputError(f"truth file {path}: not JSON (line {error.lineno}: {error.msg})") from None
+    return truth_parameters(body, f"truth file {path}")
+
+
+def truth_parameters(body, source: str = "truth") -> dict[str, float]:
+    """:func:`load_truth` of an already parsed truth object (``synthetic.make_log``'s truth dict).
+
+    Arguments:
+        body: the parsed JSON object.
+        source: how an error names it.
+
+    Raises:
+        InputError: ``body`` has neither a "parameters" nor a "robot" object.
+    """
     table = None
     if isinstance(body, dict):
         table = body.get("parameters") if isinstance(body.get("parameters"), dict) else body.get("robot")
     if not isinstance(table, dict):
         got = type(body).__name__ if not isinstance(body, dict) else "keys " + ", ".join(sorted(body)[:8])
-        raise InputError(f"truth file {path}: expected an object with a \"parameters\" (or \"robot\") "
+        raise InputError(f"{source}: expected an object with a \"parameters\" (or \"robot\") "
                          f"object, got {got}")
     flat = flatten_parameters(table)
     import types
