@@ -8,6 +8,7 @@ residual statistics per channel, the validation, and the plot series (``fitting.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -37,12 +38,35 @@ SHORT_LOG_S = 10.0
 BOUND_TOLERANCE = 1e-9  # of an entry's scale: an estimate this close to a bound sits on it
 
 
-def _excitation(log, robot) -> tuple[float, float]:
-    """(95th percentile of |yaw rate|, of |speed|) of the wheel-derived body twist."""
-    from omnijax.identify.dynamic import wheel_speed_signal
+@functools.partial(jax.jit, static_argnums=1)
+def _fitted_point(base, layout, x):
+    """The fitted robot, its extras, θ's physical values and the robot's wheel Jacobian, as one program.
+
+    Run eagerly these are ~20 small device operations, each its own lowering and compilation-cache
+    read (0.15–0.25 s of a warm 10-minute fit); one program is one. In the same program, a report
+    value and the exported robot's field are the same floating-point operation (agree to the bit).
+    """
+    from omnijax.identify.parameters import robot_of
     from omnijax.kinematics import wheel_jacobian
 
-    twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(np.asarray(wheel_jacobian(robot), float)).T
+    robot, extras = robot_of(base, layout, x)
+    return robot, extras, layout.to_physical(x), wheel_jacobian(robot)
+
+
+def fitted_point(problem, x) -> tuple:
+    """(robot, extras, physical (P,), wheel Jacobian (N, 3)) on the host at internal θ ``x`` (P,)."""
+    with jax.enable_x64(True):
+        robot, extras, physical, jacobian = jax.device_get(
+            _fitted_point(problem.robot, problem.config.layout, np.asarray(x, np.float64)))
+    return robot, extras, np.asarray(physical, float), np.asarray(jacobian, float)
+
+
+def _excitation(log, jacobian) -> tuple[float, float]:
+    """(95th percentile of |yaw rate|, of |speed|) of the wheel-derived body twist (``jacobian``: the
+    robot's (N, 3) wheel Jacobian)."""
+    from omnijax.identify.dynamic import wheel_speed_signal
+
+    twist = wheel_speed_signal(log.joints) @ np.linalg.pinv(jacobian).T
     return float(np.percentile(np.abs(twist[:, 2]), 95)), float(np.percentile(np.hypot(twist[:, 0], twist[:, 1]), 95))
 
 
@@ -131,13 +155,10 @@ def assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_star
 def free_run_request(prepared: Prepared, outputs: dict, log, spec) -> tuple | None:
     """The arguments of ``freerun.free_run`` for this fit (the fitted robot and clock offset, the
     measured streams, the pose noise estimates), or None where the spec or the log has no free run."""
-    from omnijax.identify.parameters import robot_of
-
     if not spec.method.free_run or log.pose is None:
         return None
     config = prepared.problem.config
-    robot, extras = robot_of(prepared.problem.robot, config.layout, np.asarray(outputs["x"], float))
-    robot = _as_numpy(robot)
+    robot, extras, _, _ = fitted_point(prepared.problem, outputs["x"])
     noise = {channel.name: float(numbers["sigma"]) for name in config.streams
              for channel, numbers in zip(channels_of(REGISTRY[name], config), outputs["statistics"][name]["channels"])}
     return _free_run_args(spec, robot, extras, series_inputs(log, spec, robot.n_wheels, extras), noise)
@@ -155,7 +176,6 @@ def _free_run_args(spec, robot, extras: dict, measured: tuple, noise: dict) -> t
 
 def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_start: float | None,
               free_runs: list | None):
-    from omnijax.identify.parameters import robot_of
     from omnijax.identify.result import FitResult, Identifiability, ParameterEstimate, StreamResidual
 
     problem = prepared.problem
@@ -164,14 +184,11 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     names, owners = layout.scalar_names(), layout.owners()
     kinds = layout.transforms()
     x = np.asarray(outputs["x"], float)
-    # the same transform as the robot's (robot_of): a report value and the exported robot agree to the bit
-    physical = np.asarray(layout.to_physical(x), float)
+    robot, extras, physical, jacobian = fitted_point(problem, x)
     initial = np.asarray(prepared.initial, float)
     free = np.asarray(problem.free, bool)
     joint_free = np.asarray(outputs["joint_free"], bool)
-    robot, extras = robot_of(problem.robot, layout, x)
-    robot = _as_numpy(robot)
-    yaw_rate, _ = _excitation(log, robot)
+    yaw_rate, _ = _excitation(log, jacobian)
 
     # --- identifiability: unexcited directions, and the scale without an absolute reference
     warnings: list[str] = []
@@ -460,9 +477,3 @@ def series_inputs(log, spec, n_wheels: int, extras: dict | None = None) -> tuple
     pose = None if log.pose is None else {"time": log.pose.time, "pose": log.pose.pose}
     return ({"time": joints.time, "speed": wheel_speed_signal(joints),
              "torque": wheel_torque_signal(spec, joints, n_wheels, extras)}, pose)
-
-
-def _as_numpy(robot):
-    import jax
-
-    return jax.tree.map(lambda a: np.asarray(a), robot)
