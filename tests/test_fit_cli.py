@@ -229,6 +229,16 @@ def test_plots_written_and_not_empty(short_fit):
         assert np.unique(image.reshape(-1, image.shape[-1])[::7], axis=0).shape[0] > 20, name
 
 
+def test_plot_warm_up_writes_nothing_and_selects_no_pyplot_backend(tmp_path):
+    # omnijax fit runs it in a thread beside the fit: it must leave no file and no global backend
+    # (a fresh interpreter: other modules of this test process may have imported pyplot)
+    code = ("import sys; from omnijax.identify.plots import warm_up; warm_up(); "
+            "assert 'matplotlib.pyplot' not in sys.modules, 'pyplot imported'")
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
 @needs_sample
 def test_table_lists_every_parameter(short_fit):
     _, stdout, _, out = short_fit

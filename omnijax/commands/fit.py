@@ -608,14 +608,16 @@ def _check_wheel_count(log, spec, log_path: Path, spec_path: Path) -> None:
 
 
 def _preload_matplotlib():
-    """Import matplotlib's Agg canvas in a thread while the fit runs (it costs ~0.6 s, the fit's
-    compilation and linear algebra release the GIL); a failure here is left to the real import."""
+    """Import matplotlib's Agg canvas and draw one tiny figure (``plots.warm_up``) in a thread while
+    the fit runs (together ~1 s of a first plot on 2 cores; the fit's compilation and compiled
+    stages release the GIL); a failure here is left to the real plots."""
     import threading
 
     def load():
         try:
-            import matplotlib.backends.backend_agg  # noqa: F401
-            import matplotlib.figure  # noqa: F401
+            from omnijax.identify.plots import warm_up
+
+            warm_up()
         except Exception:  # pragma: no cover - write_plots imports again and reports it
             pass
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MAX_POINTS", "write_plots", "plot_series", "plot_residuals", "plot_validation", "plot_correlation"]
+__all__ = ["MAX_POINTS", "write_plots", "plot_series", "plot_residuals", "plot_validation", "plot_correlation",
+           "warm_up"]
 
 MAX_POINTS = 2500  # per whole-log curve: its panel is ~900 px wide, so ~3 samples per pixel
 DPI = 110
@@ -36,6 +37,28 @@ def _figure(width: float, height: float, *, top: float = 0.55, bottom: float = 0
     fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height,
                         top=1 - top / height, hspace=hspace, wspace=wspace)
     return fig
+
+
+def warm_up() -> None:
+    """Draw and encode one tiny figure with the plots' fonts, so that the first real plot starts warm.
+
+    A process's first drawing loads the font list and the font, fills the glyph caches and imports
+    the PNG writer: 0.3–0.4 s on an idle 2-core machine (~1 s under load), paid by the first plot
+    of every process. ``omnijax fit`` calls this in a thread while the fit runs (its compiled stages
+    release the GIL), and the forked plotting child inherits the warm state.
+    """
+    import io
+
+    fig = _figure(2.0, 1.6, left=0.4, bottom=0.4, top=0.3)
+    ax = fig.subplots()
+    ax.plot([0.0, 1.0], [0.0, 1.0], lw=0.5, label="model")
+    ax.stairs([1.0], [0.0, 1.0], fill=True)
+    ax.text(0.5, 0.5, "0.00", fontsize=6)
+    ax.set_title("warm-up: rms 0.1 rad/s", fontsize=9, loc="left")
+    ax.set_xlabel("time [s]")
+    ax.legend(fontsize=7)
+    fig.suptitle("warm-up", fontsize=11)
+    fig.savefig(io.BytesIO(), format="png")
 
 
 def _stride(n: int) -> int:
