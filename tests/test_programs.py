@@ -18,9 +18,15 @@ def _impl(data, x):
     return {"cost": 0.5 * residual @ residual, "gradient": data["a"].T @ residual}
 
 
+def _fresh_process(monkeypatch):
+    """Forget what this process traced and compiled, as a new process would have."""
+    for name in ("_MEMORY", "_EXECUTABLES", "_AHEAD"):
+        monkeypatch.setattr(programs, name, {})
+
+
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    monkeypatch.setattr(programs, "_MEMORY", {})
+    _fresh_process(monkeypatch)
     programs.enable(tmp_path / "programs")
     yield tmp_path / "programs"
     programs.disable()
@@ -41,10 +47,11 @@ def test_off_by_default_and_equal_to_jit_when_on(cache, monkeypatch):
     programs.enable(cache)
     first = call(data, x)
     written = sorted(p.suffix for p in cache.iterdir())
-    assert written == [".jaxexport", ".tree"]
-    # a fresh process: nothing in memory, and tracing forbidden, so the entry must be read back
-    monkeypatch.setattr(programs, "_MEMORY", {})
+    assert written == [".jaxexport", ".tree", ".xla"]
+    # a fresh process: nothing in memory, tracing and compiling forbidden, so both entries must be read back
+    _fresh_process(monkeypatch)
     monkeypatch.setattr(programs, "_export", lambda *args: pytest.fail("traced again despite the cache"))
+    monkeypatch.setattr(jax.stages.Lowered, "compile", lambda self: pytest.fail("compiled again despite the cache"))
     again = call(data, x)
     for out in (first, again):
         assert out.keys() == plain.keys()
@@ -74,6 +81,44 @@ def test_a_damaged_entry_is_traced_again(cache, monkeypatch):
     assert entry.stat().st_size > 40  # rewritten whole
 
 
+def test_an_executable_is_this_machines_only_and_a_damaged_one_is_compiled_again(cache, monkeypatch):
+    call = programs.cached("test_program", _impl)
+    data, x = _inputs()
+    want = call(data, x)
+    (mine,) = cache.glob("*.xla")
+    assert programs.machine_digest() in mine.name
+    # another CPU (or jaxlib) finds no executable of its own: it compiles and stores one beside
+    _fresh_process(monkeypatch)
+    monkeypatch.setattr(programs, "machine_digest", lambda: "another-machine")
+    np.testing.assert_array_equal(np.asarray(call(data, x)["cost"]), np.asarray(want["cost"]))
+    assert len(list(cache.glob("*.xla"))) == 2
+    monkeypatch.undo()
+    programs.enable(cache)
+    # truncated, as by a full disk: a miss, compiled again and rewritten whole
+    mine.write_bytes(mine.read_bytes()[:100])
+    _fresh_process(monkeypatch)
+    got = call(data, x)
+    np.testing.assert_array_equal(np.asarray(got["gradient"]), np.asarray(want["gradient"]))
+    _fresh_process(monkeypatch)
+    monkeypatch.setattr(jax.stages.Lowered, "compile", lambda self: pytest.fail("the rewritten entry was not read"))
+    np.testing.assert_array_equal(np.asarray(call(data, x)["gradient"]), np.asarray(want["gradient"]))
+
+
+def test_ahead_of_a_stored_executable_knows_its_shapes_without_lowering(cache, monkeypatch):
+    call = programs.cached("test_program", _impl)
+    data, x = _inputs(rows=6, seed=2)
+    want = call(data, x)
+    _fresh_process(monkeypatch)
+    monkeypatch.setattr(jax.stages.Traced, "lower", lambda *a, **k: pytest.fail("lowered despite the cache"))
+    monkeypatch.setattr(jax.stages.Lowered, "compile", lambda self: pytest.fail("compiled despite the cache"))
+    shapes, load_it = call.ahead(data, jax.ShapeDtypeStruct(x.shape, x.dtype))
+    assert shapes["gradient"].shape == (3,) and shapes["cost"].shape == ()
+    programs.in_background(load_it).result()
+    got = call(data, x)
+    for key in want:
+        np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(want[key]))
+
+
 def test_the_cached_program_differentiates_and_jits_like_the_impl(cache):
     call = programs.cached("test_program", _impl)
     data, x = _inputs()
@@ -85,8 +130,7 @@ def test_the_cached_program_differentiates_and_jits_like_the_impl(cache):
 
 @pytest.mark.parametrize("disk", [False, True], ids=["memory", "disk"])
 def test_compiled_ahead_in_another_thread_is_the_program_the_call_runs(tmp_path, monkeypatch, disk):
-    monkeypatch.setattr(programs, "_MEMORY", {})
-    monkeypatch.setattr(programs, "_AHEAD", {})
+    _fresh_process(monkeypatch)
     if disk:
         programs.enable(tmp_path / "programs")
     try:

@@ -23,15 +23,18 @@ import functools
 import hashlib
 import os
 import pickle
+import platform
 from pathlib import Path
 
 import jax
+import numpy as np
 
-__all__ = ["enable", "disable", "enabled", "cached", "source_digest", "in_background"]
+__all__ = ["enable", "disable", "enabled", "cached", "source_digest", "machine_digest", "in_background"]
 
 _STATE = {"directory": None}
 _MEMORY: dict = {}
 _AHEAD: dict = {}  # key -> Future of a program compiled ahead of its call (see ``ahead``)
+_EXECUTABLES: dict = {}  # key -> the compiled executable a call runs (loaded from disk or compiled here)
 
 
 def enable(directory) -> Path:
@@ -61,6 +64,29 @@ def source_digest() -> str:
         digest.update(str(file.relative_to(root)).encode())
         digest.update(file.read_bytes())
     return digest.hexdigest()[:24]
+
+
+@functools.lru_cache(maxsize=1)
+def machine_digest() -> str:
+    """A digest of what compiled code depends on beyond the program: jaxlib's version, the
+    architecture and (Linux) the CPU's model and every instruction-set flag the kernel lists."""
+    parts = [platform.machine(), platform.system()]
+    try:
+        import jaxlib
+
+        parts.append(getattr(jaxlib, "__version__", "") or getattr(getattr(jaxlib, "version", None), "__version__", ""))
+    except ImportError:  # pragma: no cover - jax always comes with jaxlib
+        pass
+    try:
+        seen = set()
+        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+            field = line.split(":", 1)[0].strip()
+            if field in ("model name", "flags", "Features", "CPU implementer", "CPU part") and field not in seen:
+                seen.add(field)
+                parts.append(line)
+    except OSError:  # not Linux: the processor's name is what the platform says
+        parts.append(platform.processor())
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:24]
 
 
 @functools.lru_cache(maxsize=256)
@@ -129,7 +155,18 @@ def cached(name: str, impl, compiler_options=None):
         if program is None:
             return jitted(*args)
         function, out_tree = program
-        return jax.tree.unflatten(out_tree, function(*leaves))
+        executable = _EXECUTABLES.get(key)
+        if executable is None:
+            stored = _read_executable(key)
+            executable = _load_executable(stored[0]) if stored is not None else None
+            if executable is None:
+                executable = function.lower(*leaves).compile()
+                _write_executable(key, executable)
+            _EXECUTABLES[key] = executable
+        try:
+            return jax.tree.unflatten(out_tree, executable(*leaves))
+        except (TypeError, ValueError):  # an input the stored executable was not made for
+            return jax.tree.unflatten(out_tree, function(*leaves))
 
     def ahead(*args):
         """Trace and lower now for inputs like ``args`` (arrays or ``jax.ShapeDtypeStruct``s).
@@ -143,15 +180,21 @@ def cached(name: str, impl, compiler_options=None):
         if resolved is None:
             return None
         key, leaves, program = resolved
+        stored = None
         if program is None:
             lowered = jitted.lower(*args)
             out_shapes = lowered.out_info
             run = lambda args, leaves, compiled=None: compiled(*args)  # noqa: E731
         else:
             function, out_tree = program
-            lowered = function.lower(*leaves)
-            out_shapes = jax.tree.unflatten(out_tree, jax.tree.leaves(lowered.out_info))
             run = lambda args, leaves, compiled=None: jax.tree.unflatten(out_tree, compiled(*leaves))  # noqa: E731
+            stored = _read_executable(key) if key not in _AHEAD else None
+            if stored is not None:  # compiled by an earlier process: its output shapes are stored with it
+                lowered = None
+                out_shapes = jax.tree.unflatten(out_tree, stored[1])
+            else:
+                lowered = function.lower(*leaves)
+                out_shapes = jax.tree.unflatten(out_tree, jax.tree.leaves(lowered.out_info))
         if key in _AHEAD:  # compiled (or being compiled) already
             return out_shapes, lambda: None
         future = concurrent.futures.Future()
@@ -159,7 +202,15 @@ def cached(name: str, impl, compiler_options=None):
 
         def compile_it() -> None:
             try:
-                executable = lowered.compile()
+                if stored is not None:
+                    executable = _load_executable(stored[0])
+                    if executable is None:  # unreadable: lowered and compiled as without it
+                        executable = function.lower(*leaves).compile()
+                        _write_executable(key, executable)
+                else:
+                    executable = lowered.compile()
+                    if program is not None:
+                        _write_executable(key, executable)
             except Exception:  # noqa: BLE001 — the call then compiles as it would have
                 future.set_result(None)
                 return
@@ -183,6 +234,55 @@ def cached(name: str, impl, compiler_options=None):
 def _paths(key: str) -> tuple[Path, Path]:
     directory = _STATE["directory"]
     return directory / f"{key}.jaxexport", directory / f"{key}.tree"
+
+
+def _executable_path(key: str) -> Path:
+    return _STATE["directory"] / f"{key}-{machine_digest()}.xla"
+
+
+def _read_executable(key: str):
+    """(the stored entry, its outputs' ``ShapeDtypeStruct``s) of the executable for ``key`` on this
+    machine, or None (none stored, or unreadable)."""
+    try:
+        entry = pickle.loads(_executable_path(key).read_bytes())
+        shapes = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in entry["out_info"]]
+    except Exception:  # noqa: BLE001 — a damaged or foreign entry is a miss
+        return None
+    return entry, shapes
+
+
+def _load_executable(entry):
+    """The ``jax.stages.Compiled`` of a stored entry on this process's first device, or None."""
+    from jax.experimental.serialize_executable import deserialize_and_load
+
+    try:
+        return deserialize_and_load(entry["payload"], entry["in_tree"], entry["out_tree"],
+                                    execution_devices=[jax.devices()[0]])
+    except Exception:  # noqa: BLE001 — an executable this jaxlib cannot load is compiled again
+        return None
+
+
+def _write_executable(key: str, compiled) -> None:
+    """Store ``compiled`` for a later process (nothing where it cannot be serialised or written)."""
+    try:
+        from jax.experimental.serialize_executable import serialize
+
+        payload, in_tree, out_tree = serialize(compiled)
+        out_info = [(tuple(leaf.shape), str(leaf.dtype)) for leaf in jax.tree.leaves(compiled.out_info)]
+        data = pickle.dumps({"payload": payload, "in_tree": in_tree, "out_tree": out_tree, "out_info": out_info})
+    except Exception:  # noqa: BLE001 — e.g. a program with closed-over constants: not stored
+        return
+    _write_atomic(_executable_path(key), data)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write under a temporary name and rename: a reader never sees half an entry."""
+    try:
+        temporary = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
+        temporary.write_bytes(data)
+        os.replace(temporary, path)
+    except OSError:
+        pass
 
 
 def _load(key: str, compiler_options):
@@ -211,14 +311,8 @@ def _export(key: str, impl, leaves, tree, compiler_options):
     except ImportError:  # no flatbuffers: trace as usual
         return None
     program_path, tree_path = _paths(key)
-    try:
-        # Written under temporary names and renamed: a reader never sees half an entry.
-        for path, data in ((program_path, bytes(blob)), (tree_path, pickle.dumps(out_tree))):
-            temporary = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
-            temporary.write_bytes(data)
-            os.replace(temporary, path)
-    except OSError:
-        pass
+    for path, data in ((program_path, bytes(blob)), (tree_path, pickle.dumps(out_tree))):
+        _write_atomic(path, data)
     return jax.jit(exported.call, compiler_options=compiler_options), out_tree
 
 
