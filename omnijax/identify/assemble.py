@@ -39,7 +39,7 @@ BOUND_TOLERANCE = 1e-9  # of an entry's scale: an estimate this close to a bound
 
 
 @functools.partial(jax.jit, static_argnums=1)
-def _fitted_point(base, layout, x):
+def _fitted_point_program(base, layout, x):
     """The fitted robot, its extras, θ's physical values and the robot's wheel Jacobian, as one program.
 
     Run eagerly these are ~20 small device operations, each its own lowering and compilation-cache
@@ -53,11 +53,11 @@ def _fitted_point(base, layout, x):
     return robot, extras, layout.to_physical(x), wheel_jacobian(robot)
 
 
-def fitted_point(problem, x) -> tuple:
+def _fitted_point(problem, x) -> tuple:
     """(robot, extras, physical (P,), wheel Jacobian (N, 3)) on the host at internal θ ``x`` (P,)."""
     with jax.enable_x64(True):
         robot, extras, physical, jacobian = jax.device_get(
-            _fitted_point(problem.robot, problem.config.layout, np.asarray(x, np.float64)))
+            _fitted_point_program(problem.robot, problem.config.layout, np.asarray(x, np.float64)))
     return robot, extras, np.asarray(physical, float), np.asarray(jacobian, float)
 
 
@@ -158,7 +158,7 @@ def free_run_request(prepared: Prepared, outputs: dict, log, spec) -> tuple | No
     if not spec.method.free_run or log.pose is None:
         return None
     config = prepared.problem.config
-    robot, extras, _, _ = fitted_point(prepared.problem, outputs["x"])
+    robot, extras, _, _ = _fitted_point(prepared.problem, outputs["x"])
     noise = {channel.name: float(numbers["sigma"]) for name in config.streams
              for channel, numbers in zip(channels_of(REGISTRY[name], config), outputs["statistics"][name]["channels"])}
     return _free_run_args(spec, robot, extras, series_inputs(log, spec, robot.n_wheels, extras), noise)
@@ -184,7 +184,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
     names, owners = layout.scalar_names(), layout.owners()
     kinds = layout.transforms()
     x = np.asarray(outputs["x"], float)
-    robot, extras, physical, jacobian = fitted_point(problem, x)
+    robot, extras, physical, jacobian = _fitted_point(problem, x)
     initial = np.asarray(prepared.initial, float)
     free = np.asarray(problem.free, bool)
     joint_free = np.asarray(outputs["joint_free"], bool)
