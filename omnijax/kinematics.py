@@ -31,6 +31,7 @@ __all__ = [
     "odometry_increments",
     "odometry",
     "integrate_twist",
+    "second_order_increments",
     "prefix_sum",
     "inverse_3x3",
 ]
@@ -144,6 +145,39 @@ def integrate_twist(pose0, increments, headings=None) -> jax.Array:
         [jnp.zeros_like(step_world[..., :1, :2]), prefix_sum(step_world[..., :2], axis=-2)], axis=-2
     )
     return jnp.concatenate([position, heading[..., None]], axis=-1)
+
+
+def second_order_increments(increments, interior=None) -> jax.Array:
+    """Body-frame increments (..., T, 3) corrected for a twist that changes along each step.
+
+    ``integrate_twist`` takes each increment Δ_k as a constant twist over its step; a robot that
+    turns while its speed changes leaves an error of order h² in the path's translation (on
+    100 Hz logs a bias of ~1e-5 of the travelled distance: a common scale of the wheel radii and
+    the layout's lengths when both are fitted). With the twist linear over a step, the step's
+    motion is exp(Δ_k + C_k) with the second Magnus term
+
+        C_k = (1/24) [Δ_k, Δ_{k+1} − Δ_{k−1}],   [a, b] = (a_φ J b_v − b_φ J a_v, 0),  J (x, y) = (−y, x),
+
+    the twist's rate taken from the neighbouring increments (uniform steps); the heading is
+    unchanged. Steps without both neighbours (the ends, and where ``interior`` is 0) keep Δ_k.
+
+    Arguments:
+        increments: (..., T, 3) body-frame increments (Δx_b, Δy_b, Δφ) of consecutive steps.
+        interior: optional (..., T) 1 where step k has neighbours k − 1 and k + 1 on the same
+            stretch of data, 0 where not (default: every step but the first and last).
+    """
+    increments = jnp.asarray(increments)
+    before = jnp.concatenate([increments[..., :1, :], increments[..., :-1, :]], axis=-2)
+    after = jnp.concatenate([increments[..., 1:, :], increments[..., -1:, :]], axis=-2)
+    rate = after - before
+    # [Δ, rate]: only the translation moves; J v = (−v_y, v_x)
+    cx = -(increments[..., 2] * rate[..., 1]) + rate[..., 2] * increments[..., 1]
+    cy = increments[..., 2] * rate[..., 0] - rate[..., 2] * increments[..., 0]
+    if interior is None:
+        steps = increments.shape[-2]
+        interior = jnp.zeros(steps).at[1:-1].set(1.0) if steps > 2 else jnp.zeros(steps)
+    scale = jnp.asarray(interior, increments.dtype) / 24.0
+    return increments + jnp.stack([scale * cx, scale * cy, jnp.zeros_like(cx)], axis=-1)
 
 
 def odometry_increments(robot: Robot, wheel_angles) -> jax.Array:

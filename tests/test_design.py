@@ -34,10 +34,11 @@ REFERENCE_RTOL = 1e-6
 # design integrates twists by the trapezoid rule on its own grid: the two paths' sensitivities
 # differ at O(Δt²) of the motion's curvature, 1.1 % at most on this 100 Hz case (measured).
 FIT_RTOL = 0.02
-# The fit's odometry error against the design's, as a fraction of its largest value: the fit's
-# cubic interpolation of the 100 Hz wheel angles onto the pose clock adds (h³/48) ω̈ per sample
-# (measured: 8e-8 m rms against an error of 2e-5 m rms on this trajectory).
-ODOMETRY_ATOL = 0.02
+# The fit's odometry error at the truth, and the design's model of it, as fractions of the pose
+# noise: with second-order steps what is left is the fit's cubic interpolation of the 100 Hz
+# wheel angles onto the pose clock, (h³/48) ω̈ per sample (measured: 8e-8 m, 8e-5 of the
+# noise; the design's integration error 5e-9 m).
+ODOMETRY_FLOOR = 1e-3
 # The closed loop (computed torque, kp 25, kd 10) holds each torque over a simulation step h
 # while the body turns and speeds up under it, so it tracks the reference to O(h): measured
 # 1.42e-3 (rad, the heading) at h = 1 ms and 3.55e-4 at 0.25 ms on this trajectory, 4.0× less
@@ -247,15 +248,17 @@ def test_kinematic_information_matches_the_fits_odometry_stream(spec, trajectory
     design_block = h_design[np.ix_(idx, idx)]
     scale = np.sqrt(np.outer(np.diag(fit_block), np.diag(fit_block)))
     np.testing.assert_allclose(design_block / scale, fit_block / scale, rtol=0, atol=FIT_RTOL)
-    # what the fit's odometry leaves at the truth on this noise-free log is the design's odometry
-    # error: both are the arc-of-constant-twist integration's, each window's start pose removed
-    # (over the rows the fit keeps: it drops the first and last 20 ms, which shifts its means)
+    # what the fit's odometry leaves at the truth on this noise-free log, and the design's model of
+    # it, are both negligible against the pose noise: the second-order steps of both
+    # (kinematics.second_order_increments) leave the integration's error at (pose interval)³
+    # (constant-twist steps left 3 % of the noise here, which the design reproduced within 2 %)
     kept = np.asarray(built.streams["kinematic"]["valid"])[:len(grid)] > 0
     raw = np.asarray(terms["kinematic"]["raw"])[:len(grid)][kept]
     ours = inf.odometry_error(problem, trajectory)[kept] * np.array([problem.noise.pose_position] * 2
                                                                   + [problem.noise.pose_heading])
     raw, ours = raw - raw.mean(axis=0), ours - ours.mean(axis=0)
-    np.testing.assert_allclose(raw[:, :2], ours[:, :2], rtol=0, atol=ODOMETRY_ATOL * np.abs(ours[:, :2]).max())
+    assert np.abs(raw[:, :2]).max() < ODOMETRY_FLOOR * problem.noise.pose_position
+    assert np.abs(ours[:, :2]).max() < ODOMETRY_FLOOR * problem.noise.pose_position
 
 
 def test_the_optimiser_raises_log_det_within_the_limits(spec, design):

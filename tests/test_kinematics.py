@@ -155,3 +155,53 @@ def test_integrate_twist_with_given_headings_equals_the_summed_ones():
     # a straight step of length 1 at heading φ moves (cos φ, sin φ)
     one = oj.kinematics.integrate_twist(np.array([0.0, 0.0, 0.7]), np.array([[1.0, 0.0, 0.0]]))
     np.testing.assert_allclose(one[-1], [np.cos(0.7), np.sin(0.7), 0.7], atol=EXACT)
+
+
+def _varying_twist_path(step, duration=4.0):
+    """(reference end pose, constant-twist path end, second-order path end) of a twist that turns
+    while its speed changes, sampled in steps of ``step`` s; the reference is a numpy RK4 of the
+    pose ODE at 1/50 of the step."""
+    def twist(t):
+        return np.stack([0.8 + 0.5 * np.sin(1.3 * t), 0.3 * np.cos(0.7 * t), 2.0 * np.sin(0.9 * t) + 0.5], -1)
+
+    def integral(t0, t1):  # ∫ twist dt, exactly
+        return np.stack([0.8 * (t1 - t0) - 0.5 / 1.3 * (np.cos(1.3 * t1) - np.cos(1.3 * t0)),
+                         0.3 / 0.7 * (np.sin(0.7 * t1) - np.sin(0.7 * t0)),
+                         -2.0 / 0.9 * (np.cos(0.9 * t1) - np.cos(0.9 * t0)) + 0.5 * (t1 - t0)], -1)
+
+    def rate(t, pose):
+        v = twist(t)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+    pose, h = np.zeros(3), step / 50
+    for t in np.arange(int(round(duration / h))) * h:
+        k1 = rate(t, pose)
+        k2 = rate(t + h / 2, pose + h / 2 * k1)
+        k3 = rate(t + h / 2, pose + h / 2 * k2)
+        k4 = rate(t + h, pose + h * k3)
+        pose = pose + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    edges = np.arange(int(round(duration / step)) + 1) * step
+    increments = jnp.asarray(integral(edges[:-1], edges[1:]))
+    constant = oj.kinematics.integrate_twist(jnp.zeros(3), increments)[-1]
+    second = oj.kinematics.integrate_twist(jnp.zeros(3), oj.kinematics.second_order_increments(increments))[-1]
+    return pose, np.asarray(constant), np.asarray(second)
+
+
+def test_second_order_increments_follow_a_changing_twist_to_third_order():
+    errors = {}
+    for step in (0.02, 0.01):
+        reference_pose, constant, second = _varying_twist_path(step)
+        np.testing.assert_allclose(constant[2], reference_pose[2], atol=1e-9)  # the heading is exact either way
+        np.testing.assert_allclose(second[2], constant[2], atol=EXACT)
+        errors[step] = (np.hypot(*(constant - reference_pose)[:2]), np.hypot(*(second - reference_pose)[:2]))
+    (c2, s2), (c1, s1) = errors[0.02], errors[0.01]
+    assert 3.5 < c2 / c1 < 4.5  # constant twists: second order in the step
+    assert s2 / s1 > 6.5  # the Magnus term: third order (8 when halved)
+    assert s1 < 0.02 * c1
+    # a constant twist needs no correction, and a step without both neighbours keeps its increment
+    steady = jnp.tile(jnp.array([0.01, 0.002, 0.03]), (5, 1))
+    np.testing.assert_allclose(oj.kinematics.second_order_increments(steady), steady, atol=EXACT)
+    ramp = jnp.asarray(np.random.default_rng(3).normal(0, 0.05, (6, 3)))
+    kept = oj.kinematics.second_order_increments(ramp, interior=jnp.zeros(6))
+    np.testing.assert_array_equal(np.asarray(kept), np.asarray(ramp))

@@ -22,9 +22,10 @@ match the Cramér–Rao bound of these two noise models within a few percent
 it is small next to the pose and torque noise.
 
 *What the fit's odometry adds* (:func:`fit_prediction`). The fit integrates each pose interval
-as an arc of constant body twist, exact only when the twist is constant: on a noise-free log
-it leaves residuals r₀ of order (pose interval)² of the motion's turn and acceleration
-(:func:`odometry_error`). They shift the estimate by b = −H⁻¹ Jᵀ r₀ (one Gauss–Newton step: the
+as an arc of a body twist corrected to second order for its change along the interval
+(``kinematics.second_order_increments``), exact only for a twist that changes linearly: on a
+noise-free log it leaves residuals r₀ of order (pose interval)³ of the motion's turn and its
+changes (:func:`odometry_error`). They shift the estimate by b = −H⁻¹ Jᵀ r₀ (one Gauss–Newton step: the
 predicted bias), and the fit's sandwich covariance, which takes what is left, r₀ + J b, summed
 over its covariance chunks, for noise, reports H⁻¹ (H + Σ_k m_k m_kᵀ) H⁻¹ with m_k the chunk's
 score of it. That is the standard error the fit will print; √(H⁻¹)ᵢᵢ is the noise's alone.
@@ -46,7 +47,7 @@ import numpy as np
 from omnijax.dynamics import coriolis, mass_matrix, torque_wrench, wheel_friction, wheel_torques_body
 from omnijax.frames import rotate_components, world_to_body
 from omnijax.identify.parameters import LOG, TABLE, Layout, robot_of
-from omnijax.kinematics import integrate_twist, twist_estimator, wheel_jacobian
+from omnijax.kinematics import integrate_twist, second_order_increments, twist_estimator, wheel_jacobian
 from omnijax.robot import effective_geometry, wrench_matrix
 from omnijax.design.trajectory import Trajectory, states
 
@@ -284,8 +285,9 @@ SUBSTEPS = 16
 def odometry_error(problem: Problem, trajectory: Trajectory) -> np.ndarray:
     """The whitened residuals (T, 3) [x, y, φ] the fit's odometry leaves on the noise-free log along
     ``trajectory`` at the pose rate: each pose interval's exact body-frame increment ∫ν dt (what
-    the wheel angles give) integrated as an arc of constant twist (``kinematics.integrate_twist``,
-    as the fit does), against the exact poses, each window's start pose eliminated (host)."""
+    the wheel angles give), corrected as the fit does (``kinematics.second_order_increments``
+    within each window) and integrated along arcs (``kinematics.integrate_twist``), against the
+    exact poses, each window's start pose eliminated (host)."""
     t = time_grid(trajectory.basis.duration, problem.rates.pose_hz)
     h = 1.0 / problem.rates.pose_hz
     offsets = np.arange(SUBSTEPS + 1) / SUBSTEPS * h
@@ -296,9 +298,14 @@ def odometry_error(problem: Problem, trajectory: Trajectory) -> np.ndarray:
         fine = jnp.asarray((t[:-1, None] + offsets[None, :]).reshape(-1))
         pose, rate, _ = states(trajectory, fine)
         twist = np.asarray(world_to_body(pose, rate)).reshape(len(t) - 1, SUBSTEPS + 1, 3)
-        path = np.asarray(integrate_twist(jnp.zeros(3), jnp.asarray(np.einsum("s,tsk->tk", weights, twist))))
+        segment, count = _segments(problem, t)
+        interior = np.zeros(len(t) - 1)
+        if len(t) > 3:
+            step = np.arange(1, len(t) - 2)  # as the fit: both neighbours of step k in its window
+            interior[step] = segment[step - 1] == segment[step + 2]
+        increments = second_order_increments(jnp.asarray(np.einsum("s,tsk->tk", weights, twist)), interior)
+        path = np.asarray(integrate_twist(jnp.zeros(3), increments))
         exact = np.asarray(states(trajectory, jnp.asarray(t))[0])
-    segment, count = _segments(problem, t)
     mean = lambda v: (np.bincount(segment, v) / count)[segment]  # noqa: E731
     phi0 = mean(exact[:, 2] - path[:, 2])
     px = np.cos(phi0) * path[:, 0] - np.sin(phi0) * path[:, 1]

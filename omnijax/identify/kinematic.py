@@ -6,8 +6,12 @@ cut into ``kinematic_window`` seconds (default "auto": 60 on logs up to 10 minut
 longer ones, 20 from 30 minutes on — see :func:`kinematic_window`; 0: no cut). The wheel angles are resampled onto the
 pose clock with the clock offset δ (joint clock minus pose clock, as ``omnijax.signals.resample``
 defines it; cubic, differentiable in δ), their increments mapped to body-frame increments by
-the least-squares twist estimator K⁺(r) (``omnijax.kinematics.twist_estimator``) and
-integrated along exact arcs (``omnijax.kinematics.integrate_twist``) into a path P_j.
+the least-squares twist estimator K⁺(r) (``omnijax.kinematics.twist_estimator``), corrected
+for the twist's change along each step (the second Magnus term,
+``omnijax.kinematics.second_order_increments``: with constant-twist steps a 100 Hz log's path
+came out ~1e-5 short in translation, which a fit with the radii and the layout's length both
+free took up as a common scale of them, 1 standard error on 10-minute logs) and integrated along
+exact arcs (``omnijax.kinematics.integrate_twist``) into a path P_j.
 
 Each segment's start pose is a nuisance, eliminated in closed form (variable projection):
 its heading φ₀ is the mean of φ_j − P_φ,j over the segment, its position the mean of
@@ -35,7 +39,7 @@ import numpy as np
 from omnijax.frames import rotate_components
 from omnijax.identify.parameters import GEOMETRY
 from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pad_rows, register, segment_mean
-from omnijax.kinematics import integrate_twist, twist_estimator
+from omnijax.kinematics import integrate_twist, second_order_increments, twist_estimator
 from omnijax.signals import interval_lookup, resample
 
 __all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_angles_at", "wheel_gaps", "stream_gaps", "kinematic_window", "log_span"]
@@ -176,6 +180,13 @@ def _prepare(context: PrepareContext):
 
     k = bucket(len(pose_time))
     t = bucket(len(wheel_time))
+    # Steps whose neighbours lie on the same stretch of valid samples: there the path's steps
+    # take the twist's change along them into account (kinematics.second_order_increments).
+    interior = np.zeros(max(len(pose_time) - 1, 0))
+    if len(pose_time) > 3:
+        step = np.arange(1, len(pose_time) - 2)  # step k joins samples k and k + 1
+        interior[step] = (valid[step - 1] & valid[step] & valid[step + 1] & valid[step + 2]
+                          & (segment[step - 1] == segment[step + 2]))
     valid = valid.astype(float)
     data = {
         "time": pad_rows(pose_time, k, "linear"),
@@ -187,6 +198,7 @@ def _prepare(context: PrepareContext):
         "chunk": pad_rows(chunk, k),
         "chunks": np.zeros(bucket(n_chunks)),
         "cluster": pad_rows(cluster, bucket(n_chunks)),  # padded chunks hold no rows: any cluster
+        "interior": pad_rows(interior, k - 1, "zeros"),
         "wheel_time": pad_rows(wheel_time, t, "linear"),
         "wheel_angle": pad_rows(angle, t, "linear"),
     }
@@ -220,7 +232,7 @@ def _residuals(data, point):
     estimator = twist_estimator(point.robot)  # (3, N)
     # A dot here (not linalg.rows_times): under the Jacobian's batch of tangents it is the faster
     # form, measured 71 against 84 ms on the 10-minute log.
-    increments = jnp.diff(angles, axis=0) @ estimator.T
+    increments = second_order_increments(jnp.diff(angles, axis=0) @ estimator.T, data["interior"])
     # The yaw increments telescope: the heading needs no running sum.
     headings = (angles - angles[0]) @ estimator[2]
     path = integrate_twist(jnp.zeros(3, angles.dtype), increments, headings=headings)  # (K, 3)
