@@ -24,6 +24,7 @@ import hashlib
 import os
 import pickle
 import platform
+import threading
 from pathlib import Path
 
 import jax
@@ -278,7 +279,8 @@ def _write_executable(key: str, compiled) -> None:
 def _write_atomic(path: Path, data: bytes) -> None:
     """Write under a temporary name and rename: a reader never sees half an entry."""
     try:
-        temporary = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
+        # the process and thread in the name: two writers of one entry never share a temporary
+        temporary = path.with_suffix(path.suffix + f".{os.getpid()}.{threading.get_ident()}.tmp")
         temporary.write_bytes(data)
         os.replace(temporary, path)
     except OSError:
@@ -322,8 +324,6 @@ def in_background(work) -> concurrent.futures.Future:
     JAX's ``enable_x64`` is thread-local: a thread started inside ``jax.enable_x64(True)`` would
     trace in 32 bits, so the mode is carried over.
     """
-    import threading
-
     future: concurrent.futures.Future = concurrent.futures.Future()
     x64 = bool(jax.config.jax_enable_x64)
 
