@@ -158,12 +158,7 @@ def cached(name: str, impl, compiler_options=None):
         function, out_tree = program
         executable = _EXECUTABLES.get(key)
         if executable is None:
-            stored = _read_executable(key)
-            executable = _load_executable(stored[0]) if stored is not None else None
-            if executable is None:
-                executable = function.lower(*leaves).compile()
-                _write_executable(key, executable)
-            _EXECUTABLES[key] = executable
+            executable = _EXECUTABLES[key] = _stored_or_compiled(key, function, leaves, _read_executable(key))
         try:
             return jax.tree.unflatten(out_tree, executable(*leaves))
         except (TypeError, ValueError):  # an input the stored executable was not made for
@@ -204,10 +199,7 @@ def cached(name: str, impl, compiler_options=None):
         def compile_it() -> None:
             try:
                 if stored is not None:
-                    executable = _load_executable(stored[0])
-                    if executable is None:  # unreadable: lowered and compiled as without it
-                        executable = function.lower(*leaves).compile()
-                        _write_executable(key, executable)
+                    executable = _stored_or_compiled(key, function, leaves, stored)
                 else:
                     executable = lowered.compile()
                     if program is not None:
@@ -261,6 +253,16 @@ def _load_executable(entry):
                                     execution_devices=[jax.devices()[0]])
     except Exception:  # noqa: BLE001 — an executable this jaxlib cannot load is compiled again
         return None
+
+
+def _stored_or_compiled(key: str, function, leaves, stored):
+    """The executable of ``stored`` (:func:`_read_executable`'s entry, or None), else ``function``
+    lowered for ``leaves`` and compiled, and stored for the next process."""
+    executable = _load_executable(stored[0]) if stored is not None else None
+    if executable is None:
+        executable = function.lower(*leaves).compile()
+        _write_executable(key, executable)
+    return executable
 
 
 def _write_executable(key: str, compiled) -> None:
