@@ -205,3 +205,15 @@ def test_second_order_increments_follow_a_changing_twist_to_third_order():
     ramp = jnp.asarray(np.random.default_rng(3).normal(0, 0.05, (6, 3)))
     kept = oj.kinematics.second_order_increments(ramp, interior=jnp.zeros(6))
     np.testing.assert_array_equal(np.asarray(kept), np.asarray(ramp))
+
+
+def test_interior_steps_need_both_neighbours_on_the_same_valid_stretch():
+    from omnijax.identify.kinematic import interior_steps
+
+    segment = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1])
+    # steps 1 and 2 (of 0..4 in segment 0), step 6 (of 5..8 in segment 1); ends and the cut keep Δ_k
+    np.testing.assert_array_equal(interior_steps(segment), [0, 1, 1, 0, 0, 0, 1, 0])
+    valid = np.ones(9, bool)
+    valid[2] = False  # an invalid sample ends the steps that reach it as a neighbour
+    np.testing.assert_array_equal(interior_steps(segment, valid), [0, 0, 0, 0, 0, 0, 1, 0])
+    assert interior_steps(np.array([0, 0, 0])).tolist() == [0, 0]

@@ -46,6 +46,7 @@ import numpy as np
 
 from omnijax.dynamics import coriolis, mass_matrix, torque_wrench, wheel_friction, wheel_torques_body
 from omnijax.frames import rotate_components, world_to_body
+from omnijax.identify.kinematic import interior_steps
 from omnijax.identify.parameters import LOG, TABLE, Layout, robot_of
 from omnijax.kinematics import integrate_twist, second_order_increments, twist_estimator, wheel_jacobian
 from omnijax.robot import effective_geometry, wrench_matrix
@@ -299,11 +300,8 @@ def odometry_error(problem: Problem, trajectory: Trajectory) -> np.ndarray:
         pose, rate, _ = states(trajectory, fine)
         twist = np.asarray(world_to_body(pose, rate)).reshape(len(t) - 1, SUBSTEPS + 1, 3)
         segment, count = _segments(problem, t)
-        interior = np.zeros(len(t) - 1)
-        if len(t) > 3:
-            step = np.arange(1, len(t) - 2)  # as the fit: both neighbours of step k in its window
-            interior[step] = segment[step - 1] == segment[step + 2]
-        increments = second_order_increments(jnp.asarray(np.einsum("s,tsk->tk", weights, twist)), interior)
+        increments = second_order_increments(jnp.asarray(np.einsum("s,tsk->tk", weights, twist)),
+                                             interior_steps(segment))  # as the fit: within each window
         path = np.asarray(integrate_twist(jnp.zeros(3), increments))
         exact = np.asarray(states(trajectory, jnp.asarray(t))[0])
     mean = lambda v: (np.bincount(segment, v) / count)[segment]  # noqa: E731

@@ -42,7 +42,8 @@ from omnijax.identify.streams import Channel, PrepareContext, Stream, bucket, pa
 from omnijax.kinematics import integrate_twist, second_order_increments, twist_estimator
 from omnijax.signals import interval_lookup, resample
 
-__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_angles_at", "wheel_gaps", "stream_gaps", "kinematic_window", "log_span"]
+__all__ = ["KINEMATIC", "wheel_angle_signal", "wheel_angles_at", "wheel_gaps", "stream_gaps", "kinematic_window", "log_span",
+           "interior_steps"]
 
 COVERAGE_MARGIN_S = 0.02  # s kept clear of the wheel stream's ends and gaps: room for the offset to move
 MIN_SEGMENT_SAMPLES = 3  # a segment with fewer valid samples carries no information beyond its start pose
@@ -137,6 +138,23 @@ def _segments(pose_time, wheel_time, offset_guess, window, pose_gaps):
     return valid, key
 
 
+def interior_steps(segment: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(K − 1,) 1.0 where step k (samples k to k + 1) has both neighbouring steps on its own stretch:
+    samples k − 1 … k + 2 in one segment (``segment`` (K,) non-decreasing ids) and, where ``valid``
+    (K,) bool is given, all valid; 0.0 elsewhere. Where the odometry's steps take the twist's
+    change along them into account (``kinematics.second_order_increments``)."""
+    segment = np.asarray(segment)
+    interior = np.zeros(max(len(segment) - 1, 0))
+    if len(segment) > 3:
+        step = np.arange(1, len(segment) - 2)
+        inside = segment[step - 1] == segment[step + 2]
+        if valid is not None:
+            valid = np.asarray(valid, bool)
+            inside &= valid[step - 1] & valid[step] & valid[step + 1] & valid[step + 2]
+        interior[step] = inside
+    return interior
+
+
 def _consecutive_ids(key: np.ndarray) -> np.ndarray:
     """Keys that are non-decreasing in time mapped to 0, 1, 2, ... in order."""
     return np.concatenate([[0], np.cumsum(np.diff(key) != 0)]).astype(np.int32) if len(key) else key.astype(np.int32)
@@ -180,13 +198,7 @@ def _prepare(context: PrepareContext):
 
     k = bucket(len(pose_time))
     t = bucket(len(wheel_time))
-    # Steps whose neighbours lie on the same stretch of valid samples: there the path's steps
-    # take the twist's change along them into account (kinematics.second_order_increments).
-    interior = np.zeros(max(len(pose_time) - 1, 0))
-    if len(pose_time) > 3:
-        step = np.arange(1, len(pose_time) - 2)  # step k joins samples k and k + 1
-        interior[step] = (valid[step - 1] & valid[step] & valid[step + 1] & valid[step + 2]
-                          & (segment[step - 1] == segment[step + 2]))
+    interior = interior_steps(segment, valid)
     valid = valid.astype(float)
     data = {
         "time": pad_rows(pose_time, k, "linear"),
