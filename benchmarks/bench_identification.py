@@ -338,9 +338,18 @@ def main(argv=None) -> int:
                         help="the first set's first log seed (each later set starts 1000 further on)")
     parser.add_argument("--kinematic-window", type=float, default=None,
                         help="s, the fit spec's [method] kinematic_window (default: the spec's; long logs)")
+    parser.add_argument("--method", action="append", default=[], metavar="KEY=VALUE",
+                        help="a [method] setting of every set's fit spec, e.g. dynamic_window=0.6 (repeatable; "
+                             "the value read as TOML)")
     parser.add_argument("--out", default=None, help="the JSON to write (default results/bench_identification.json, "
                         "--quick: results/bench_identification_quick.json)")
     args = parser.parse_args(argv)
+    method_overrides = {}
+    for item in args.method:
+        key, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--method: expected KEY=VALUE, got {item!r}")
+        method_overrides[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
     args.out = args.out or str(ROOT / "benchmarks" / "results" / f"bench_identification{'_quick' if args.quick else ''}.json")
     n_logs = args.logs or (8 if args.quick else 100)
     duration = args.duration or (10.0 if args.quick else 30.0)
@@ -356,7 +365,7 @@ def main(argv=None) -> int:
                     "load_average_1min": os.getloadavg()[0], "cpu_detected": cpu_info().as_dict()},
         "settings": {"logs_per_set": n_logs, "duration_s": duration, "cramer_rao_logs": crb_logs,
                      "first_seed": args.first_seed,
-                     "kinematic_window": args.kinematic_window,
+                     "kinematic_window": args.kinematic_window, "method": method_overrides,
                      "targets": {"coverage_95": TARGET_COVERAGE, "bias_over_se_below": TARGET_BIAS,
                                  "se_over_crb_at_most": TARGET_EFFICIENCY,
                                  "worst_relative_error_at_most": TARGET_WORST_ERROR}},
@@ -371,6 +380,7 @@ def main(argv=None) -> int:
             merged = copy.deepcopy(overrides)
             if args.kinematic_window is not None:
                 merged.setdefault("method", {})["kinematic_window"] = args.kinematic_window
+            merged.setdefault("method", {}).update(method_overrides)
             for table, values in extra.items():
                 merged.setdefault(table, {}).update(values)
             spec = fit_spec(spec_name, merged)

@@ -52,6 +52,41 @@ def test_a_weighed_robot_gives_the_torque_constant(voltage_log):
     assert abs(inertia.value - truth["robot"]["inertia"]) < Z_LIMIT * inertia.standard_error
 
 
+# Wheel-torque noise (N·m, before the motor's inverse) for the errors-in-variables test: with the
+# balance's noise held in N·s, this much noise on a 60 s log attenuated the free k_t by 18–24 %
+# (measured on three seeds, 2.1–2.5 of its standard errors); in effort units it is unbiased.
+NOISY_EFFORT_NM = 0.3
+KT_NOISY_RTOL = 0.12  # the fix's k_t error on this log: ~1 standard error (≈ 7 %) at most
+
+
+@pytest.fixture(scope="module")
+def noisy_current_log():
+    spec = {"duration_s": 60.0, "robot": ROBOT, "noise": {"effort_nm": NOISY_EFFORT_NM},
+            "effort": {"source": "current", **{k: MOTOR[k] for k in ("torque_constant", "gear_ratio", "efficiency")}}}
+    return synthetic.make_log(spec, 12)
+
+
+def _current_spec(guess):
+    motor = {"torque_constant": guess, "gear_ratio": MOTOR["gear_ratio"], "efficiency": MOTOR["efficiency"]}
+    return load_spec({"robot": ROBOT, "torque": {"source": "current", **motor},
+                      "parameters": {"torque_constant": {"free": True}, "mass": {"free": False}}})
+
+
+def test_a_free_torque_constant_is_not_attenuated_by_the_effort_noise(noisy_current_log):
+    log, _ = noisy_current_log
+    low, high = fit(log, _current_spec(GUESS_KT)), fit(log, _current_spec(0.035))
+    p = low.parameter("torque_constant")
+    assert abs(p.value - MOTOR["torque_constant"]) < Z_LIMIT * p.standard_error
+    assert abs(p.value / MOTOR["torque_constant"] - 1.0) < KT_NOISY_RTOL
+    # The estimate does not depend on where the gain started, and the balance's noise is
+    # reported in N·s at the fitted gain: the same from either start.
+    q = high.parameter("torque_constant")
+    np.testing.assert_allclose(q.value, p.value, rtol=1e-6)
+    noise = {s.name: s.noise_estimate for s in low.residuals}
+    for s in high.residuals:
+        np.testing.assert_allclose(s.noise_estimate, noise[s.name], rtol=1e-5, err_msg=s.name)
+
+
 def test_without_a_scale_the_gains_are_reported_and_the_scaled_values_are_not(voltage_log):
     log, truth = voltage_log
     result = fit(log, _spec())

@@ -35,6 +35,16 @@ both). The second moment ∫ψ ωωᵀ keeps the measured speeds: their noise ad
 which enters the Coriolis terms only through the yaw row's overlap with the translation rows of
 K⁺ (zero for a symmetric layout).
 
+**A free motor constant.** Where the torque is formed from the effort through a free gain g
+(a torque constant, a resistance: ∂τ/∂u, ``actuators.wheel_torque``), the effort's noise enters
+the balance multiplied by g. Held in N·s, it would be noise in a regressor of the free g,
+errors in variables that attenuate it: with the mass weighed and k_t free, k_t came out
+1.5 standard errors low (coverage 70 %) on 300 s logs, and J_w and J with it. So the noise
+model holds the balance's noise fixed in effort units: it scales with g(θ)/g(θ̂), θ̂ where it
+was estimated, which makes the fit a regression of the effort on the motion (the minimiser of
+Σ |L⁻¹ r(θ) / g(θ)|²). The residuals keep their N·s; a fourth column carries g(θ) relative to
+the spec's starting gain for the whitening, and is no channel.
+
 Noise: a full 3×3 covariance of the window residuals (force x, force y, moment), estimated
 from the residuals; windows overlap, so the sandwich covariance counts the correlation of
 neighbouring windows in full, both from the windows' scores and from the residuals' pooled
@@ -275,6 +285,7 @@ def _prepare(context: PrepareContext):
     valid = valid.astype(float)
     if motor_free:
         data["actuator"] = spec.torque.actuator(n)  # its held constants; the free ones come from θ
+        data["gain_reference"] = np.asarray(effort_gain(jax.tree.map(np.asarray, data["actuator"])), float)
     data.update(
         time=pad_rows(window_time, size, "linear"),
         valid=pad_rows(valid, size, "zeros"),
@@ -301,6 +312,13 @@ def _torque_moment(data, extras):
     return wheel_torque(dataclasses.replace(actuator, offset=jnp.zeros_like(actuator.offset)), shifted, data["speed"])
 
 
+def effort_gain(actuator):
+    """The torque per unit effort ∂τ/∂u (N·m per A, V or duty), its mean magnitude over the wheels ()."""
+    unit = dataclasses.replace(actuator, offset=jnp.zeros_like(actuator.offset))
+    ones = jnp.ones_like(actuator.offset)
+    return jnp.mean(jnp.abs(wheel_torque(unit, ones, jnp.zeros_like(ones))))
+
+
 def _residuals(data, point):
     robot = point.robot
     if "friction_samples" in data:  # the friction width is free: recompute the smooth sign's moment
@@ -318,16 +336,27 @@ def _residuals(data, point):
     second = jnp.zeros(data["second"].shape[:-2] + (3, 3), yaw_row.dtype).at[..., 2, :].set(
         linalg.rows_times(yaw_row, estimator))
     inertial = (twist_rate + coriolis_of_second_moment(second)) * jnp.diagonal(mass_matrix(robot))
-    return wrench - inertial
+    residual = wrench - inertial
+    if "effort" not in data:
+        return residual
+    gain = effort_gain(fitted_actuator(data["actuator"], point.extras)) / data["gain_reference"]
+    return jnp.concatenate([residual, jnp.broadcast_to(gain, residual.shape[:-1] + (1,))], axis=-1)
 
 
 def _whiten(raw, noise, data=None):
-    return linalg.triangular_solve(linalg.cholesky(noise["covariance"]), raw)
+    white = linalg.triangular_solve(linalg.cholesky(noise["covariance"]), raw[..., :3])
+    if raw.shape[-1] > 3:  # a free gain: the noise is fixed in effort units (module docstring)
+        white = white * (noise["gain"] / raw[..., 3:])
+    return white
 
 
 def _estimate_noise(raw, data, noise):
     weight = data["weight"]
     count = jnp.maximum(jnp.sum(weight), 1.0)
+    if raw.shape[-1] > 3:
+        gain = jnp.sum(raw[:, 3] * weight) / count
+        noise = dict(noise, gain=jnp.where(noise["estimate"], gain, noise["gain"]))
+        raw = raw[:, :3]
     covariance = (raw * weight[:, None]).T @ raw / count
     covariance = 0.5 * (covariance + covariance.T)
     scale = jnp.maximum(jnp.diag(covariance), 1e-300)
@@ -338,13 +367,15 @@ def _estimate_noise(raw, data, noise):
 
 def _initial_noise(context, data) -> dict:
     sigma = context.spec.noise.torque
+    # "gain": where a motor constant is free, the gain g(θ)/g(start) at which the covariance holds
+    # (a stated noise: at the spec's starting constants).
     if sigma is None:
-        return {"covariance": np.eye(3), "estimate": np.array(True)}
+        return {"covariance": np.eye(3), "estimate": np.array(True), "gain": np.array(1.0)}
     # White torque noise σ per wheel sample through the window's integral and the wrench map.
     a, rho = geometry_numpy(context.robot)
     valid = data["valid"] > 0
     psi2 = float(np.mean(data["psi2"][valid]))
-    return {"covariance": psi2 * (a / rho**2) @ a.T * sigma**2, "estimate": np.array(False)}
+    return {"covariance": psi2 * (a / rho**2) @ a.T * sigma**2, "estimate": np.array(False), "gain": np.array(1.0)}
 
 
 def _lags(config, data):
