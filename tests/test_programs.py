@@ -159,3 +159,52 @@ def test_a_failure_in_the_background_is_handed_to_whoever_waits():
 
     with pytest.raises(RuntimeError, match="no"):
         programs.in_background(broken).result()
+
+
+# A process with JAX's persistent compilation cache on (as `omnijax fit` has it) and the disk
+# cache of programs; prints the program's cost. Fusions with named functions (tanh, sin, a
+# division) are what a whole re-serialisation needs and a partial one loses.
+_PERSISTENT_SCRIPT = """
+import sys, jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", sys.argv[1] + "/jax")
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+import jax.numpy as jnp
+from omnijax.identify import programs
+programs.enable(sys.argv[1] + "/programs")
+def impl(data, x):
+    r = jnp.tanh(data["a"] @ x / (1.0 + data["b"] ** 2)) * jnp.sin(data["b"]) - data["b"] / (2.0 + jnp.cos(x[0]))
+    return {"cost": 0.5 * r @ r, "g": data["a"].T @ r}
+rng = np.random.default_rng(0)
+out = programs.cached("persistent_program", impl)({"a": rng.normal(size=(50, 3)), "b": rng.normal(size=50)},
+                                                 rng.normal(size=3))
+print(repr(float(out["cost"])))
+"""
+
+
+def test_an_executable_the_persistent_cache_served_is_not_stored(tmp_path):
+    # jaxlib cannot serialise a deserialised CPU executable whole: stored, it loaded in the next
+    # process and failed when run ("Function ..._fusion not found"). That happened to every
+    # program whose lowering was unchanged by an omnijax upgrade (a new source digest, so no
+    # executable stored, but a persistent-cache hit).
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(_PERSISTENT_SCRIPT)
+
+    def run():
+        done = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return done.stdout.strip()
+
+    want = run()  # compiled: the executable stored, and the persistent cache written
+    stored = list((tmp_path / "programs").glob("*.xla"))
+    assert len(stored) == 1
+    assert run() == want  # the stored executable, loaded
+    stored[0].unlink()
+    assert run() == want  # compiled by the persistent cache
+    assert run() == want  # what that run left runs
+    assert not list((tmp_path / "programs").glob("*.xla"))  # it stored no executable

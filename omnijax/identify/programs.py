@@ -201,8 +201,8 @@ def cached(name: str, impl, compiler_options=None):
                 if stored is not None:
                     executable = _stored_or_compiled(key, function, leaves, stored)
                 else:
-                    executable = lowered.compile()
-                    if program is not None:
+                    executable, from_cache = _compile(lowered)
+                    if program is not None and not from_cache:
                         _write_executable(key, executable)
             except Exception:  # noqa: BLE001 — the call then compiles as it would have
                 future.set_result(None)
@@ -260,9 +260,38 @@ def _stored_or_compiled(key: str, function, leaves, stored):
     lowered for ``leaves`` and compiled, and stored for the next process."""
     executable = _load_executable(stored[0]) if stored is not None else None
     if executable is None:
-        executable = function.lower(*leaves).compile()
-        _write_executable(key, executable)
+        executable, from_cache = _compile(function.lower(*leaves))
+        if not from_cache:
+            _write_executable(key, executable)
     return executable
+
+
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+_THREAD = threading.local()  # .hits: persistent-cache hits recorded in this thread
+_LISTENING = threading.Lock()
+_LISTENER: list = []
+
+
+def _count_cache_hit(event: str, **kwargs) -> None:
+    if event == _CACHE_HIT_EVENT:
+        _THREAD.hits = getattr(_THREAD, "hits", 0) + 1
+
+
+def _compile(lowered):
+    """(``lowered`` compiled, whether JAX's persistent compilation cache served it).
+
+    An executable the persistent cache deserialised cannot be serialised again whole (jaxlib
+    0.10.2 on CPU: the copy loads, then fails when run with "Function add_divide_fusion not
+    found"), so such an executable is never stored. JAX records a hit as a monitoring event in
+    the compiling thread, counted here per thread.
+    """
+    with _LISTENING:
+        if not _LISTENER:
+            jax.monitoring.register_event_listener(_count_cache_hit)
+            _LISTENER.append(_count_cache_hit)
+    before = getattr(_THREAD, "hits", 0)
+    executable = lowered.compile()
+    return executable, getattr(_THREAD, "hits", 0) != before
 
 
 def _write_executable(key: str, compiled) -> None:
