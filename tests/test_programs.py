@@ -172,6 +172,8 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 import jax.numpy as jnp
 from omnijax.identify import programs
+if len(sys.argv) > 2:  # another version of omnijax's source
+    programs.source_digest = lambda: sys.argv[2]
 programs.enable(sys.argv[1] + "/programs")
 def impl(data, x):
     r = jnp.tanh(data["a"] @ x / (1.0 + data["b"] ** 2)) * jnp.sin(data["b"]) - data["b"] / (2.0 + jnp.cos(x[0]))
@@ -194,9 +196,9 @@ def test_an_executable_the_persistent_cache_served_is_not_stored(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(_PERSISTENT_SCRIPT)
 
-    def run():
-        done = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True,
-                              timeout=300)
+    def run(*version):
+        done = subprocess.run([sys.executable, str(script), str(tmp_path), *version], capture_output=True,
+                              text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
         return done.stdout.strip()
 
@@ -208,3 +210,8 @@ def test_an_executable_the_persistent_cache_served_is_not_stored(tmp_path):
     assert run() == want  # compiled by the persistent cache
     assert run() == want  # what that run left runs
     assert not list((tmp_path / "programs").glob("*.xla"))  # it stored no executable
+    # Another version of the source with the same lowering: its programs carry their version in
+    # their name, so the persistent cache does not serve them; compiled afresh, they are stored.
+    assert run("another-version") == want
+    assert len(list((tmp_path / "programs").glob("*.xla"))) == 1
+    assert run("another-version") == want

@@ -325,7 +325,22 @@ def _load(key: str, compiler_options):
         out_tree = pickle.loads(tree_path.read_bytes())
     except Exception:  # noqa: BLE001 — a damaged entry (flatbuffers raises struct.error, IndexError, ...) is a miss
         return None
-    return jax.jit(exported.call, compiler_options=compiler_options), out_tree
+    return _runnable(exported, compiler_options), out_tree
+
+
+def _runnable(exported, compiler_options):
+    """``exported`` as a jitted function whose name carries omnijax's source digest.
+
+    The name is the lowered module's, which JAX's persistent compilation cache puts in its key:
+    this version's programs are then never served by that cache from an earlier version's
+    entries (same lowering, other source), whose executables could not be stored whole
+    (:func:`_compile`); compiled afresh, they are stored and later loaded without lowering.
+    """
+    def program(*leaves):
+        return exported.call(*leaves)
+
+    program.__name__ = program.__qualname__ = f"omnijax_{source_digest()[:16]}"
+    return jax.jit(program, compiler_options=compiler_options)
 
 
 def _export(key: str, impl, leaves, tree, compiler_options):
@@ -346,7 +361,7 @@ def _export(key: str, impl, leaves, tree, compiler_options):
     program_path, tree_path = _paths(key)
     for path, data in ((program_path, bytes(blob)), (tree_path, pickle.dumps(out_tree))):
         _write_atomic(path, data)
-    return jax.jit(exported.call, compiler_options=compiler_options), out_tree
+    return _runnable(exported, compiler_options), out_tree
 
 
 def in_background(work) -> concurrent.futures.Future:
