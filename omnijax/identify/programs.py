@@ -158,7 +158,8 @@ def cached(name: str, impl, compiler_options=None):
         function, out_tree = program
         executable = _EXECUTABLES.get(key)
         if executable is None:
-            executable = _EXECUTABLES[key] = _stored_or_compiled(key, function, leaves, _read_executable(key))
+            executable = _EXECUTABLES[key] = _stored_or_compiled(key, lambda: function.lower(*leaves),
+                                                                 _read_executable(key))
         try:
             return jax.tree.unflatten(out_tree, executable(*leaves))
         except (TypeError, ValueError):  # an input the stored executable was not made for
@@ -198,12 +199,14 @@ def cached(name: str, impl, compiler_options=None):
 
         def compile_it() -> None:
             try:
-                if stored is not None:
-                    executable = _stored_or_compiled(key, function, leaves, stored)
+                if program is not None:
+                    # lowered above unless an executable was stored (lowered then only if it fails to load)
+                    def lower():
+                        return lowered if lowered is not None else function.lower(*leaves)
+
+                    executable = _stored_or_compiled(key, lower, stored)
                 else:
-                    executable, from_cache = _compile(lowered)
-                    if program is not None and not from_cache:
-                        _write_executable(key, executable)
+                    executable, _ = _compile(lowered)
             except Exception:  # noqa: BLE001 — the call then compiles as it would have
                 future.set_result(None)
                 return
@@ -255,12 +258,13 @@ def _load_executable(entry):
         return None
 
 
-def _stored_or_compiled(key: str, function, leaves, stored):
-    """The executable of ``stored`` (:func:`_read_executable`'s entry, or None), else ``function``
-    lowered for ``leaves`` and compiled, and stored for the next process."""
+def _stored_or_compiled(key: str, lower, stored):
+    """The executable of ``stored`` (:func:`_read_executable`'s entry, or None), else ``lower()``
+    (the lowered program) compiled, and stored for the next process unless JAX's persistent
+    cache served it (:func:`_compile`)."""
     executable = _load_executable(stored[0]) if stored is not None else None
     if executable is None:
-        executable, from_cache = _compile(function.lower(*leaves))
+        executable, from_cache = _compile(lower())
         if not from_cache:
             _write_executable(key, executable)
     return executable
@@ -268,8 +272,7 @@ def _stored_or_compiled(key: str, function, leaves, stored):
 
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _THREAD = threading.local()  # .hits: persistent-cache hits recorded in this thread
-_LISTENING = threading.Lock()
-_LISTENER: list = []
+_LISTENING = threading.Lock()  # guards _STATE["listening"]
 
 
 def _count_cache_hit(event: str, **kwargs) -> None:
@@ -286,9 +289,9 @@ def _compile(lowered):
     the compiling thread, counted here per thread.
     """
     with _LISTENING:
-        if not _LISTENER:
+        if not _STATE.get("listening"):
             jax.monitoring.register_event_listener(_count_cache_hit)
-            _LISTENER.append(_count_cache_hit)
+            _STATE["listening"] = True
     before = getattr(_THREAD, "hits", 0)
     executable = lowered.compile()
     return executable, getattr(_THREAD, "hits", 0) != before
