@@ -138,3 +138,16 @@ def test_a_simulated_truth_names_the_motor_and_imu_constants_as_the_fit_does(vol
     assert flat["torque_constant"] == MOTOR["torque_constant"] and flat["back_emf"] == MOTOR["back_emf"]
     assert flat["resistance"] == MOTOR["resistance"]
     assert (flat["imu_lever_x"], flat["imu_lever_y"]) == (0.05, -0.03)
+
+
+def test_a_current_logged_in_milliamps_is_reported_as_implausible():
+    # the torque constant then fits 1000× small, a number as confident as the right one
+    log, _ = synthetic.make_log({"duration_s": 10.0, "robot": ROBOT, "effort": {
+        "source": "current", **{k: MOTOR[k] for k in ("torque_constant", "gear_ratio", "efficiency")}}}, 5)
+    milliamps = dataclasses.replace(log, joints=dataclasses.replace(log.joints, effort=np.asarray(log.joints.effort) * 1e3))
+    result = fit(milliamps, _current_spec(GUESS_KT))
+    assert result.parameter("torque_constant").value < 1e-3 * GUESS_KT * 1.5
+    warned = [w for w in result.identifiability.warnings if w.startswith("torque_constant")]
+    assert warned and "in A?" in warned[0] and "mA" in warned[0], result.identifiability.warnings
+    # the right unit: no such warning
+    assert not any(w.startswith("torque_constant =") for w in fit(log, _current_spec(GUESS_KT)).identifiability.warnings)

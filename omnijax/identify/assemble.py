@@ -17,7 +17,7 @@ import numpy as np
 
 from omnijax.identify import fitting
 from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, series_stage
-from omnijax.identify.parameters import LOG, TABLE
+from omnijax.identify.parameters import ACTUATOR, LOG, TABLE
 from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
 from omnijax.identify import adequacy
@@ -399,7 +399,6 @@ def _feedforward(prepared: Prepared, outputs: dict, spec, log, robot, extras, so
     """The SysId gains with their delta-method errors, where the effort is a voltage or a motor constant was fitted."""
     from omnijax.export.formats import feedforward_gains
     from omnijax.identify.dynamic import fitted_actuator
-    from omnijax.identify.parameters import ACTUATOR
 
     freed = [name for name in ACTUATOR if spec.parameters[name].free]
     if spec.torque.source not in ("voltage", "duty") and not freed:
@@ -446,26 +445,36 @@ def _pose_source(log, spec, offset: float, layout):
 # Before any fit a robot's mass is known to a factor 2 (anyone who lifted it), its yaw inertia
 # to a factor 4 (the default guess ½ M R² is rough): an estimate further off its guess says the
 # torques are in another unit than assumed (a current through a 19:1 gearbox read as N·m: 2.5×).
-PLAUSIBLE_FACTOR = {"mass": 2.0, "inertia": 4.0}
+# A freed motor constant starts from a datasheet, right to tens of percent; one fitted 3× or more
+# away says the effort's unit is another (a current in mA: 1000×, a duty in percent: 100×).
+PLAUSIBLE_FACTOR = {"mass": 2.0, "inertia": 4.0, "torque_constant": 3.0, "back_emf": 3.0, "resistance": 3.0}
 
 
 def _implausible_scale(params, spec) -> list[str]:
-    """Warnings for a mass or inertia estimate further than PLAUSIBLE_FACTOR from the spec's guess:
-    the usual cause is an effort in another unit (a motor current read as N·m: a forgotten [torque])."""
+    """Warnings for a mass, inertia or motor-constant estimate further than PLAUSIBLE_FACTOR from the
+    spec's guess: the usual cause is an effort in another unit (a motor current read as N·m: a
+    forgotten [torque]; a current logged in mA)."""
     out = []
     for p in params:
-        factor = PLAUSIBLE_FACTOR.get(p.name)
+        factor = PLAUSIBLE_FACTOR.get(p.name.split("[")[0])
         if factor is None or not p.free or not p.identifiable or not p.initial > 0:
             continue
         ratio = p.value / p.initial
         if 1.0 / factor <= ratio <= factor:
             continue
         source = spec.torque.source
+        if p.name.split("[")[0] in ACTUATOR:
+            why = f", in {_EFFORT_UNITS.get(source, 'its unit')}? A current in mA or a duty in percent scales it"
+        elif source == "effort":
+            why = ": a motor current or voltage read as N·m scales M and J by 1/(η G k_t)"
+        else:
+            why = ", and its motor constants"
         out.append(f"{p.name} = {p.value:.4g} {p.unit} is {ratio:.3g}× the spec's guess {p.initial:.4g}: check "
-                   f"what the effort is ([torque] source = {source!r}"
-                   + (": a motor current or voltage read as N·m scales M and J by 1/(η G k_t)" if source == "effort"
-                      else ", and its motor constants") + ") before using these numbers")
+                   f"what the effort is ([torque] source = {source!r}{why}) before using these numbers")
     return out
+
+
+_EFFORT_UNITS = {"current": "A", "voltage": "V", "duty": "duty (−1 to 1)"}
 
 
 def series_inputs(log, spec, n_wheels: int, extras: dict | None = None) -> tuple[dict, dict | None]:
