@@ -5,7 +5,12 @@ In one run, on the same K simulated logs and the same spec:
 1. **sequential**: ``omnijax.identify.fit(log, spec)`` on every log in turn, after one call that
    compiles (timed apart): the steady-state total is the sum of K warm calls.
 2. **fleet**: ``omnijax.identify.fit_many(logs, spec)`` — the fit's stages vmapped over the log
-   axis and shard_mapped over the devices — cold (its batched programs compile) and warm.
+   axis and shard_mapped over the devices, on a CPU in chunks that stay in cache — cold (its
+   batched programs compile) and warm.
+
+The warm passes of both alternate ``--repeats`` times, and the steady-state speedup is the best
+sequential pass over the best fleet pass: on a shared machine the load moves by more than the
+difference measured, and alternating exposes both to the same stretches of it.
 3. **agreement**: the largest difference of an estimate between the two, relative and in
    standard errors.
 4. **device parallelism**: one fixed kernel per device, on one device and on all at once: the
@@ -104,6 +109,8 @@ def main(argv=None) -> int:
     parser.add_argument("--drives", type=int, default=None, help="distinct trajectories (default: one per log, ≤ 25)")
     parser.add_argument("--cpu-devices", type=positive_int, default=None,
                         help="host devices the fleet shards its logs over (default: one per usable core)")
+    parser.add_argument("--repeats", type=positive_int, default=2,
+                        help="warm sequential and fleet passes, alternated (default 2)")
     parser.add_argument("--quick", action="store_true", help="16 logs of 10 s")
     parser.add_argument("--out", default=None,
                         help="where to write the JSON ('-': nowhere; default results/bench_fleet.json, "
@@ -134,23 +141,31 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     fit(logs[0], spec)
     first = time.perf_counter() - t0
-    times, singles = [], []
-    for log in logs:
+    cold_info = FleetInfo()
+    passes = {"sequential": [], "fleet": []}
+    per_fit = []
+    for repeat in range(args.repeats):
+        times, singles = [], []
+        for log in logs:
+            t0 = time.perf_counter()
+            singles.append(fit(log, spec))
+            times.append(time.perf_counter() - t0)
+        passes["sequential"].append(float(np.sum(times)))
+        per_fit.append(float(np.median(times)))
+        if repeat == 0:
+            first_times = times
+        print(f"sequential: {passes['sequential'][-1]:.1f} s ({per_fit[-1]:.3f} s per fit)", file=sys.stderr)
+        if repeat == 0:
+            t0 = time.perf_counter()
+            fit_many(logs, spec, info=cold_info)
+            cold = time.perf_counter() - t0
+        warm_info = FleetInfo()
         t0 = time.perf_counter()
-        singles.append(fit(log, spec))
-        times.append(time.perf_counter() - t0)
-    sequential = float(np.sum(times))
-    print(f"sequential: {sequential:.1f} s ({np.median(times):.3f} s per fit)", file=sys.stderr)
-
-    cold_info, warm_info = FleetInfo(), FleetInfo()
-    t0 = time.perf_counter()
-    fit_many(logs, spec, info=cold_info)
-    cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    many = fit_many(logs, spec, info=warm_info)
-    warm = time.perf_counter() - t0
-    print(f"fit_many: cold {cold:.1f} s, warm {warm:.1f} s on {warm_info.devices} device(s)", file=sys.stderr)
-
+        many = fit_many(logs, spec, info=warm_info)
+        passes["fleet"].append(time.perf_counter() - t0)
+        print(f"fit_many: {'cold %.1f s, ' % cold if repeat == 0 else ''}warm {passes['fleet'][-1]:.1f} s on "
+              f"{warm_info.devices} device(s), chunks of {warm_info.chunks} logs", file=sys.stderr)
+    sequential, warm = min(passes["sequential"]), min(passes["fleet"])
     worst, worst_se, worst_name = 0.0, 0.0, ""
     for a, b in zip(singles, many):
         for pa, pb in zip(a.parameters, b.parameters):
@@ -162,7 +177,7 @@ def main(argv=None) -> int:
     accelerator = jax.devices()[0].platform != "cpu"
     target = TARGET_ACCELERATOR if accelerator else TARGET_CPU
     steady = sequential / warm
-    end_to_end = (first + sequential - times[0]) / cold
+    end_to_end = (first + passes["sequential"][0] - first_times[0]) / cold
     out = {
         "benchmark": "bench_fleet",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
@@ -171,9 +186,11 @@ def main(argv=None) -> int:
                     "cpu_detected": cpu_info().as_dict()},
         "logs": {"count": len(logs), "seconds": seconds, "rate_hz": 100.0, "drives": drives,
                  "spec": "fitting/omni3_short.toml"},
-        "sequential": {"first_call_s": first, "total_s": sequential, "per_fit_median_s": float(np.median(times))},
+        "sequential": {"first_call_s": first, "total_s": sequential, "per_fit_median_s": min(per_fit),
+                       "passes_s": passes["sequential"]},
         "fleet": {"cold_s": cold, "warm_s": warm, "per_log_warm_s": warm / len(logs), "devices": warm_info.devices,
-                  "groups": len(warm_info.groups), "timings_warm": warm_info.timings},
+                  "groups": len(warm_info.groups), "chunk_logs": warm_info.chunks, "passes_s": passes["fleet"],
+                  "timings_warm": warm_info.timings},
         "device_parallelism": parallel,
         "speedup": {"steady_state": steady, "end_to_end": end_to_end, "target": target,
                     "measured_on": "accelerator" if accelerator else "CPU", "met": bool(steady >= target)},

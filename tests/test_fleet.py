@@ -166,7 +166,7 @@ def assert_same(batched, single):
 def test_fit_many_equals_the_single_fits(fleet, singles):
     results, info, calls = fleet
     assert len(results) == len(SEEDS)
-    assert info.groups == [[0, 1, 2]]  # one compiled batch
+    assert info.groups == [[0, 1, 2]] and info.chunks == [3]  # one compiled batch, one call
     for batched, single in zip(results, singles[0]):
         assert single.converged
         assert any(a["check"] == "free_run" for a in single.adequacy)  # compared by assert_same
@@ -200,6 +200,22 @@ def test_unequal_lengths_are_padded_not_refitted(logs, short_log, singles, spec)
         assert_same(batched, single)
     # the short log really is shorter (its statistics count fewer residuals than the others')
     assert results[1].residuals[0].count < results[0].residuals[0].count
+
+
+def test_a_large_group_is_fitted_in_chunks_of_one_compiled_size(logs, singles, spec, monkeypatch):
+    # On a CPU one call takes at most CPU_ROWS_PER_DEVICE stream rows a device: with room for
+    # three of these logs, five are two calls of three (the last filled with a copy of its last
+    # log), both the fixture's compiled batch.
+    from omnijax.identify import fleet
+    from omnijax.identify.problem import build_problem
+
+    rows = sum(len(data["valid"]) for data in build_problem(logs[0], spec).problem.streams.values())
+    monkeypatch.setattr(fleet, "CPU_ROWS_PER_DEVICE", 3 * rows + 1)
+    info = FleetInfo()
+    results = fit_many(logs + logs[:2], spec, info=info)
+    assert info.groups == [[0, 1, 2, 3, 4]] and info.chunks == [3]
+    for batched, single in zip(results, singles[0] + singles[0][:2], strict=True):
+        assert_same(batched, single)
 
 
 def test_huber_loss_priors_and_bounds_follow_the_single_fit(logs):

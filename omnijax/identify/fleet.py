@@ -11,7 +11,9 @@ fleet fit is the same stages with each one ``vmap``-ped over a *log axis*:
    problems are stacked;
 3. ``fit_core`` runs on the stack with batched stages: ``shard_map`` of ``vmap`` over a 1-D
    device mesh (``omnijax.sharding``), so each device fits its share of the logs, each log's
-   solver loop on the device that holds it;
+   solver loop on the device that holds it. On a CPU a large group is fitted in chunks of one
+   compiled size (:data:`CPU_ROWS_PER_DEVICE`): a batch runs fastest while each device's share
+   stays in its caches;
 4. each log's slice of the outputs becomes its :class:`FitResult` (``assemble``), as in ``fit``;
    the free-run rollouts of the report (``freerun``) are stacked too, one sharded call for all
    logs with the same horizons.
@@ -50,7 +52,15 @@ from omnijax.identify.assemble import assemble, free_run_request
 from omnijax.identify.problem import build_problem, pad_problem
 from omnijax.identify.spec import FitSpec
 
-__all__ = ["fit_many", "FleetInfo", "batched_stages"]
+__all__ = ["fit_many", "FleetInfo", "batched_stages", "CPU_ROWS_PER_DEVICE"]
+
+# On a CPU a group is fitted in chunks of at most this many rows a device (a log's rows: the sum
+# of its streams' padded rows), every chunk padded to one size (one compile). A batch's time per
+# log grows once a device's share outgrows the caches: measured on a 2-core EPYC (32 MB L3), 100 Hz
+# logs, chunk after chunk against one batch: 25 s logs (3328 rows) were fastest at 4-6 logs a
+# device (0.065-0.074 s a log; 0.10 s in one batch of 48 a device), 10 s logs (1216 rows) at 12-16
+# (0.038-0.043 s): both ~15-20 thousand rows. An accelerator takes the group whole.
+CPU_ROWS_PER_DEVICE = 16384
 
 
 @dataclasses.dataclass
@@ -59,11 +69,13 @@ class FleetInfo:
 
     Attributes:
         groups: the log indices of each batch (one compiled structure each), in order.
+        chunks: per group, the logs fitted in one call (its compiled batch size, padding included).
         devices: the number of devices the log axis was sharded over.
         timings: s per stage of the whole fleet fit (prepare, fit, assemble, total).
     """
 
     groups: list = dataclasses.field(default_factory=list)
+    chunks: list = dataclasses.field(default_factory=list)
     devices: int = 1
     timings: dict = dataclasses.field(default_factory=dict)
 
@@ -132,11 +144,20 @@ def _specs(spec_or_specs, n: int) -> list[FitSpec]:
     return specs
 
 
-def _stack(problems):
-    """The problems padded to their largest arrays and stacked along a new leading axis."""
-    target = jax.tree.map(lambda *leaves: max(np.shape(leaf)[0] if np.ndim(leaf) else 0 for leaf in leaves), *problems)
+def _stack(problems, target):
+    """The problems padded to ``target``'s row counts and stacked along a new leading axis."""
     padded = [pad_problem(problem, target) for problem in problems]
     return jax.tree.map(lambda *leaves: np.stack([np.asarray(leaf) for leaf in leaves]), *padded)
+
+
+def _chunk_size(target, count: int, devices: int, platform: str) -> int:
+    """How many logs one batched call fits: the group (rounded up to the devices), on a CPU at
+    most :data:`CPU_ROWS_PER_DEVICE` rows a device (at least one log a device)."""
+    per_device = -(-count // devices)
+    if platform == "cpu":
+        rows = sum(int(data["valid"]) for data in target.streams.values())
+        per_device = min(per_device, max(1, CPU_ROWS_PER_DEVICE // max(rows, 1)))
+    return per_device * devices
 
 
 def _row(tree, index: int):
@@ -191,26 +212,37 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
             groups.setdefault(key, []).append(i)
         stages = batched_stages(mesh)
         t0 = time.perf_counter()
+        platform = mesh.devices.flat[0].platform
         for members in groups.values():
             info.groups.append(list(members))
-            stacked = _stack([prepared[i].problem for i in members])
-            stacked, count = sharding.pad_to_multiple(stacked, info.devices)
-            run = dataclasses.replace(stages, host_free=np.asarray(stacked.free))
-            outputs = fitting.fit_core(sharding.shard_batch(stacked, mesh), progress, stages=run,
-                                       put=lambda a: sharding.shard_batch(a, mesh))
-            outputs = jax.tree.map(np.asarray, sharding.gather(outputs))
-            rows = {i: _row(outputs, row) for row, i in enumerate(members)}
-            requests = {i: free_run_request(prepared[i], rows[i], logs[i], specs[i]) for i in members}
-            runs = _free_runs({i: r for i, r in requests.items() if r is not None}, mesh)
-            for i in members:
-                t1 = time.perf_counter()
-                try:
-                    results[i] = assemble(prepared[i], rows[i], logs[i], specs[i],
-                                          {"prepare": 0.0, "batch": len(members)}, t1, runs.get(i))
-                except FitError as error:
-                    if errors == "raise":
-                        raise
-                    results[i] = error
+            target = jax.tree.map(lambda *leaves: max(np.shape(leaf)[0] if np.ndim(leaf) else 0 for leaf in leaves),
+                                  *[prepared[i].problem for i in members])  # the largest rows of each array
+            size = _chunk_size(target, len(members), info.devices, platform)
+            info.chunks.append(size)
+            for start in range(0, len(members), size):
+                _fit_chunk(members[start:start + size], size, target, prepared, logs, specs, stages, mesh,
+                           progress, results, errors)
         info.timings["fit"] = time.perf_counter() - t0
     info.timings["total"] = time.perf_counter() - t_start
     return results
+
+
+def _fit_chunk(members, size, target, prepared, logs, specs, stages, mesh, progress, results, errors) -> None:
+    """Fit the logs ``members`` in one batched call of ``size`` logs (the last repeated to fill
+    it) and put each one's :class:`FitResult` (or, with ``errors="return"``, its FitError) into ``results``."""
+    stacked, _ = sharding.pad_to_multiple(_stack([prepared[i].problem for i in members], target), size)
+    run = dataclasses.replace(stages, host_free=np.asarray(stacked.free))
+    outputs = fitting.fit_core(sharding.shard_batch(stacked, mesh), progress, stages=run,
+                               put=lambda a: sharding.shard_batch(a, mesh))
+    outputs = jax.tree.map(np.asarray, sharding.gather(outputs))
+    rows = {i: _row(outputs, row) for row, i in enumerate(members)}
+    requests = {i: free_run_request(prepared[i], rows[i], logs[i], specs[i]) for i in members}
+    runs = _free_runs({i: r for i, r in requests.items() if r is not None}, mesh)
+    for i in members:
+        try:
+            results[i] = assemble(prepared[i], rows[i], logs[i], specs[i],
+                                  {"prepare": 0.0, "batch": len(members)}, time.perf_counter(), runs.get(i))
+        except FitError as error:
+            if errors == "raise":
+                raise
+            results[i] = error
