@@ -673,10 +673,21 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
                     exports=exports)
     from omnijax.identify import fit
 
-    preload = _preload_matplotlib() if plots else None
+    # matplotlib's import and warm-up (Python: it holds the GIL) start with the fit's first stage
+    # report, once the log's preparation (Python too) is done: started before it, they slowed that
+    # preparation from 0.1-0.2 s to 0.4-0.6 s on the 10-minute log (2 cores), where beside the
+    # compiled stages they cost little (measured: 0.3 s off a warm run).
+    started = []
+
+    def report_progress(*args):
+        if plots and not started:
+            started.append(_preload_matplotlib())
+        progress(*args)
+
     t = time.perf_counter()
     progress.stage("preparing the data and compiling the model")
-    result = fit(job["log"], job["spec"], progress=progress)
+    result = fit(job["log"], job["spec"], progress=report_progress)
+    preload = started[0] if started else None
     job["timings"]["fit_total_s"] = time.perf_counter() - t
     return _write_job(progress, job, result, out_dir, as_json=as_json, plots=plots, preload=preload,
                       compile_cache=compile_cache, startup_s=startup_s, out_label=out_label, strict=strict,
