@@ -676,7 +676,7 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     # matplotlib's import and warm-up (Python: it holds the GIL) start with the fit's first stage
     # report, once the log's preparation (Python too) is done: started before it, they slowed that
     # preparation from 0.1-0.2 s to 0.4-0.6 s on the 10-minute log (2 cores), where beside the
-    # compiled stages they cost little (measured: 0.3 s off a warm run).
+    # compiled stages they cost little (measured: 4.51 -> 4.09 s, the mean of five warm runs).
     started = []
 
     def report_progress(*args):
