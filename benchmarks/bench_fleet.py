@@ -152,10 +152,9 @@ def main(argv=None) -> int:
             times.append(time.perf_counter() - t0)
         passes["sequential"].append(float(np.sum(times)))
         per_fit.append(float(np.median(times)))
-        if repeat == 0:
-            first_times = times
         print(f"sequential: {passes['sequential'][-1]:.1f} s ({per_fit[-1]:.3f} s per fit)", file=sys.stderr)
         if repeat == 0:
+            first_times = times
             t0 = time.perf_counter()
             fit_many(logs, spec, info=cold_info)
             cold = time.perf_counter() - t0

@@ -448,6 +448,7 @@ def _pose_source(log, spec, offset: float, layout):
 # A freed motor constant starts from a datasheet, right to tens of percent; one fitted 3× or more
 # away says the effort's unit is another (a current in mA: 1000×, a duty in percent: 100×).
 PLAUSIBLE_FACTOR = {"mass": 2.0, "inertia": 4.0, "torque_constant": 3.0, "back_emf": 3.0, "resistance": 3.0}
+_EFFORT_UNITS = {"current": "A", "voltage": "V", "duty": "duty (−1 to 1)"}
 
 
 def _implausible_scale(params, spec) -> list[str]:
@@ -456,14 +457,15 @@ def _implausible_scale(params, spec) -> list[str]:
     forgotten [torque]; a current logged in mA)."""
     out = []
     for p in params:
-        factor = PLAUSIBLE_FACTOR.get(p.name.split("[")[0])
+        base = p.name.split("[")[0]  # a per-wheel entry's parameter
+        factor = PLAUSIBLE_FACTOR.get(base)
         if factor is None or not p.free or not p.identifiable or not p.initial > 0:
             continue
         ratio = p.value / p.initial
         if 1.0 / factor <= ratio <= factor:
             continue
         source = spec.torque.source
-        if p.name.split("[")[0] in ACTUATOR:
+        if base in ACTUATOR:
             why = f", in {_EFFORT_UNITS.get(source, 'its unit')}? A current in mA or a duty in percent scales it"
         elif source == "effort":
             why = ": a motor current or voltage read as N·m scales M and J by 1/(η G k_t)"
@@ -472,9 +474,6 @@ def _implausible_scale(params, spec) -> list[str]:
         out.append(f"{p.name} = {p.value:.4g} {p.unit} is {ratio:.3g}× the spec's guess {p.initial:.4g}: check "
                    f"what the effort is ([torque] source = {source!r}{why}) before using these numbers")
     return out
-
-
-_EFFORT_UNITS = {"current": "A", "voltage": "V", "duty": "duty (−1 to 1)"}
 
 
 def series_inputs(log, spec, n_wheels: int, extras: dict | None = None) -> tuple[dict, dict | None]:
