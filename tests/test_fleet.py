@@ -211,9 +211,13 @@ def test_a_large_group_is_fitted_in_chunks_of_one_compiled_size(logs, singles, s
 
     rows = sum(len(data["valid"]) for data in build_problem(logs[0], spec).problem.streams.values())
     monkeypatch.setattr(fleet, "CPU_ROWS_PER_DEVICE", 3 * rows + 1)
-    info = FleetInfo()
-    results = fit_many(logs + logs[:2], spec, info=info)
+    info, told = FleetInfo(), []
+    results = fit_many(logs + logs[:2], spec, info=info, progress=lambda stage, *rest: told.append(stage))
     assert info.groups == [[0, 1, 2, 3, 4]] and info.chunks == [3]
+    # each call's stage reports name their call, in order
+    calls = [stage.rsplit(" (", 1)[1] for stage in told]
+    assert calls[0] == "batch 1/2, 3 logs)" and calls[-1] == "batch 2/2, 2 logs)", calls
+    assert calls == sorted(calls) and {stage.split(" (")[0] for stage in told} >= {"kinematic", "joint"}
     for batched, single in zip(results, singles[0] + singles[0][:2], strict=True):
         assert_same(batched, single)
 

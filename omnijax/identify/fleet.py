@@ -19,16 +19,16 @@ fleet fit is the same stages with each one ``vmap``-ped over a *log axis*:
    logs with the same horizons.
 
 So ``fit_many`` returns, for every log, what ``fit`` returns (the tests compare them field by
-field): the same arithmetic, batched. Logs of different lengths share a compiled batch (padded
-to the longest), logs of another structure (wheel count, per-wheel parameters, a missing
-stream) get a batch of their own.
+field): the same arithmetic, batched. Logs of different lengths share a compiled batch (padded to
+the longest), logs of another structure (wheel count, a missing stream) get a batch of their own.
 
 Bad input: by default the first log that cannot be fitted raises
 :class:`~omnijax.errors.InputError` naming its index and source, before any fitting (a fleet
 run that silently drops a robot is worse than one that stops), and a fit that fails
 numerically raises :class:`~omnijax.errors.FitError`. With ``errors="return"`` each log's
-failure is its own: its slot of the results holds the exception, the other logs are fitted.
-A fit that does not converge says so in its result.
+failure is its own: its slot of the results holds the exception, the others are fitted. A
+fit that does not converge says so in its result. Fitted in several calls, each call's stage
+reports to ``progress`` name it ("joint (batch 2/13, 8 logs)").
 
 >>> from omnijax.identify.fleet import fit_many              # doctest: +SKIP
 >>> results = fit_many([log_a, log_b], load_spec("fitting/omni3.toml"))   # doctest: +SKIP
@@ -160,8 +160,8 @@ def _chunk_size(target, count: int, devices: int, platform: str) -> int:
     return per_device * devices
 
 
-def _row(tree, index: int):
-    return jax.tree.map(lambda a: np.asarray(a)[index], tree)
+def _labelled(progress, label: str, stage: str, *rest) -> None:
+    progress(f"{stage} ({label})", *rest)
 
 
 def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info: FleetInfo | None = None,
@@ -207,21 +207,23 @@ def fit_many(logs: Sequence, spec_or_specs, *, devices=None, progress=None, info
                 results[i] = error
         info.timings["prepare"] = time.perf_counter() - t_start
         groups: dict = {}
-        for i, p in prepared.items():
-            key = (p.problem.config, jax.tree.structure(p.problem))
-            groups.setdefault(key, []).append(i)
-        stages = batched_stages(mesh)
+        for i, p in prepared.items():  # one group per static structure
+            groups.setdefault((p.problem.config, jax.tree.structure(p.problem)), []).append(i)
         t0 = time.perf_counter()
         platform = mesh.devices.flat[0].platform
+        plan = []  # (logs, batch size, row targets) of each batched call
         for members in groups.values():
             info.groups.append(list(members))
             target = jax.tree.map(lambda *leaves: max(np.shape(leaf)[0] if np.ndim(leaf) else 0 for leaf in leaves),
                                   *[prepared[i].problem for i in members])  # the largest rows of each array
-            size = _chunk_size(target, len(members), info.devices, platform)
-            info.chunks.append(size)
-            for start in range(0, len(members), size):
-                _fit_chunk(members[start:start + size], size, target, prepared, logs, specs, stages, mesh,
-                           progress, results, errors)
+            info.chunks.append(size := _chunk_size(target, len(members), info.devices, platform))
+            plan += [(members[start:start + size], size, target) for start in range(0, len(members), size)]
+        for k, (members, size, target) in enumerate(plan):
+            # Several calls: each one's stage reports say which call they belong to.
+            told = progress if progress is None or len(plan) == 1 else functools.partial(
+                _labelled, progress, f"batch {k + 1}/{len(plan)}, {len(members)} logs")
+            _fit_chunk(members, size, target, prepared, logs, specs, batched_stages(mesh), mesh, told, results,
+                       errors)
         info.timings["fit"] = time.perf_counter() - t0
     info.timings["total"] = time.perf_counter() - t_start
     return results
@@ -235,7 +237,7 @@ def _fit_chunk(members, size, target, prepared, logs, specs, stages, mesh, progr
     outputs = fitting.fit_core(sharding.shard_batch(stacked, mesh), progress, stages=run,
                                put=lambda a: sharding.shard_batch(a, mesh))
     outputs = jax.tree.map(np.asarray, sharding.gather(outputs))
-    rows = {i: _row(outputs, row) for row, i in enumerate(members)}
+    rows = {i: jax.tree.map(lambda a, row=row: np.asarray(a)[row], outputs) for row, i in enumerate(members)}
     requests = {i: free_run_request(prepared[i], rows[i], logs[i], specs[i]) for i in members}
     runs = _free_runs({i: r for i, r in requests.items() if r is not None}, mesh)
     for i in members:
