@@ -20,8 +20,9 @@ def _impl(data, x):
 
 def _fresh_process(monkeypatch):
     """Forget what this process traced and compiled, as a new process would have."""
-    for name in ("_MEMORY", "_EXECUTABLES", "_AHEAD"):
+    for name in ("_MEMORY", "_EXECUTABLES", "_AHEAD", "_PREFETCHED"):
         monkeypatch.setattr(programs, name, {})
+    monkeypatch.setattr(programs, "_USED", [])
 
 
 @pytest.fixture
@@ -47,7 +48,7 @@ def test_off_by_default_and_equal_to_jit_when_on(cache, monkeypatch):
     programs.enable(cache)
     first = call(data, x)
     written = sorted(p.suffix for p in cache.iterdir())
-    assert written == [".jaxexport", ".tree", ".xla"]
+    assert written == ["", ".jaxexport", ".tree", ".xla"]  # "": the recent list (prefetch)
     # a fresh process: nothing in memory, tracing and compiling forbidden, so both entries must be read back
     _fresh_process(monkeypatch)
     monkeypatch.setattr(programs, "_export", lambda *args: pytest.fail("traced again despite the cache"))
@@ -215,3 +216,44 @@ def test_an_executable_the_persistent_cache_served_is_not_stored(tmp_path):
     assert run("another-version") == want
     assert len(list((tmp_path / "programs").glob("*.xla"))) == 1
     assert run("another-version") == want
+
+
+def test_the_last_process_executables_are_prefetched_and_run(cache, monkeypatch):
+    call = programs.cached("test_program", _impl)
+    small, large = _inputs(rows=5), _inputs(rows=40, seed=1)
+    want = {rows: call(*inputs) for rows, inputs in ((5, small), (40, large))}
+    recent = (cache / programs.RECENT_NAME).read_text().split()
+    assert len(recent) == 2 and all(any(cache.glob(f"{key}-*.xla")) for key in recent)
+    # the next process loads both in a thread before any call, and its calls neither read nor compile
+    _fresh_process(monkeypatch)
+    loaded = []
+    real_load = programs._load_executable
+    monkeypatch.setattr(programs, "_load_executable", lambda entry: loaded.append(1) or real_load(entry))
+    programs.prefetch().join()
+    assert len(loaded) == 2 and set(programs._PREFETCHED) == set(recent)
+    monkeypatch.setattr(programs, "_read_stored", lambda key: pytest.fail("read again despite the prefetch"))
+    monkeypatch.setattr(jax.stages.Lowered, "compile", lambda self: pytest.fail("compiled despite the prefetch"))
+    for rows, inputs in ((5, small), (40, large)):
+        got = call(*inputs)
+        np.testing.assert_array_equal(np.asarray(got["gradient"]), np.asarray(want[rows]["gradient"]))
+    assert programs._PREFETCHED == {} and len(loaded) == 2
+    # this process ran both: its list names them again (in its own order)
+    assert sorted((cache / programs.RECENT_NAME).read_text().split()) == sorted(recent)
+
+
+def test_a_prefetch_of_missing_or_damaged_executables_is_a_miss(cache, monkeypatch):
+    call = programs.cached("test_program", _impl)
+    data, x = _inputs()
+    want = call(data, x)
+    assert programs.prefetch() is None  # this process holds them already: nothing to load
+    _fresh_process(monkeypatch)
+    (entry,) = cache.glob("*.xla")
+    entry.write_bytes(entry.read_bytes()[:100])  # truncated: its load fails in the thread
+    programs.prefetch().join()
+    got = call(data, x)  # compiled again, as without the prefetch
+    np.testing.assert_array_equal(np.asarray(got["cost"]), np.asarray(want["cost"]))
+    _fresh_process(monkeypatch)
+    (cache / programs.RECENT_NAME).write_text("no-such-key\n")
+    assert programs.prefetch() is None
+    programs.disable()
+    assert programs.prefetch() is None  # off: nothing at all

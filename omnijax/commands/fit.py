@@ -891,7 +891,14 @@ def run(args: argparse.Namespace) -> int:
 
     jax_import_s = time.perf_counter() - t
     cache = None if args.no_compile_cache else enable_compile_cache()
-    if several and not args.sequential:
+    batched = several and not args.sequential
+    if cache is not None and not batched:
+        from omnijax.identify import programs
+
+        # The last run's executables, loaded in a thread while the log is read (a batched fit
+        # runs programs of its own, which this cache does not hold).
+        programs.prefetch()
+    if batched:
         from omnijax import sharding
 
         # Before any JAX work: the logs are sharded over the host devices, and XLA:CPU runs

@@ -11,13 +11,17 @@ source. A later process deserialises it (milliseconds), and its compilation is t
 the persistent compilation cache.
 
 It is off unless :func:`enable` is called (``omnijax fit`` does, beside the compilation cache;
-nothing happens at import). Only unbatched programs on one device go through it; a fleet fit
+nothing happens at import). The keys whose executables a process ran are kept in the folder's
+``recent`` list, and :func:`prefetch` loads those executables in a thread at the next process's
+start, while the log is still being read: loading a 10-minute log's stage executable (2.7 MB)
+takes 0.3–0.5 s, which otherwise waited until the problem was built and its key known. Only unbatched programs on one device go through it; a fleet fit
 traces once for all its logs anyway. Any failure to read or write an entry falls back to
 tracing: the cache can make a fit faster, never different.
 """
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import functools
 import hashlib
@@ -30,12 +34,19 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["enable", "disable", "enabled", "cached", "source_digest", "machine_digest", "in_background"]
+__all__ = ["enable", "disable", "enabled", "cached", "source_digest", "machine_digest", "in_background", "prefetch",
+           "RECENT_NAME", "MAX_PREFETCH"]
 
 _STATE = {"directory": None}
 _MEMORY: dict = {}
 _AHEAD: dict = {}  # key -> Future of a program compiled ahead of its call (see ``ahead``)
 _EXECUTABLES: dict = {}  # key -> the compiled executable a call runs (loaded from disk or compiled here)
+_PREFETCHED: dict = {}  # key -> Future of (stored entry, output shapes, loaded executable) or None (``prefetch``)
+_USED: list = []  # the keys whose executables this process ran, in order (the folder's ``recent`` list)
+_USED_LOCK = threading.Lock()
+RECENT_NAME = "recent"  # the list of keys the last process ran, in the programs folder
+MAX_PREFETCH = 8  # executables ``prefetch`` loads at most (a fit runs six)
+EXIT_WAIT_S = 10.0  # s an ending process waits for the prefetch thread (its loads take ~1 s)
 
 
 def enable(directory) -> Path:
@@ -237,8 +248,15 @@ def _executable_path(key: str) -> Path:
 
 
 def _read_executable(key: str):
-    """(the stored entry, its outputs' ``ShapeDtypeStruct``s) of the executable for ``key`` on this
-    machine, or None (none stored, or unreadable)."""
+    """(the stored entry, its outputs' ``ShapeDtypeStruct``s[, the loaded executable where
+    :func:`prefetch` loaded it]) of the executable for ``key`` on this machine, or None (none
+    stored, or unreadable)."""
+    future = _PREFETCHED.pop(key, None)
+    prefetched = future.result() if future is not None else None  # waits for a load under way
+    return prefetched if prefetched is not None else _read_stored(key)
+
+
+def _read_stored(key: str):
     try:
         entry = pickle.loads(_executable_path(key).read_bytes())
         shapes = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in entry["out_info"]]
@@ -262,12 +280,69 @@ def _stored_or_compiled(key: str, lower, stored):
     """The executable of ``stored`` (:func:`_read_executable`'s entry, or None), else ``lower()``
     (the lowered program) compiled, and stored for the next process unless JAX's persistent
     cache served it (:func:`_compile`)."""
-    executable = _load_executable(stored[0]) if stored is not None else None
+    executable = None
+    if stored is not None:
+        executable = stored[2] if len(stored) > 2 else _load_executable(stored[0])
     if executable is None:
         executable, from_cache = _compile(lower())
         if not from_cache:
             _write_executable(key, executable)
+    _record_use(key)
     return executable
+
+
+def _record_use(key: str) -> None:
+    """Add ``key`` to this process's ``recent`` list (written at once: a process may end any time)."""
+    with _USED_LOCK:
+        if key in _USED or _STATE["directory"] is None:
+            return
+        _USED.append(key)
+        _write_atomic(_STATE["directory"] / RECENT_NAME, "\n".join(_USED).encode())
+
+
+def prefetch(limit: int = MAX_PREFETCH):
+    """Load the executables the last process ran (its ``recent`` list) in a background thread,
+    largest first; a later call or ``ahead`` with such a key takes it from there (waiting for a
+    load under way) instead of reading it. Returns the thread, or None (nothing to load).
+
+    A key names the program, its input shapes and omnijax's source, so an executable another
+    log's fit needs is never taken by mistake: it is merely not used (its load was wasted work
+    in a thread that ran while the main one read the log).
+    """
+    if not enabled():
+        return None
+    try:
+        keys = (_STATE["directory"] / RECENT_NAME).read_text().split()
+    except OSError:
+        return None
+    sizes = {}
+    for key in keys:
+        if key not in _PREFETCHED and key not in _EXECUTABLES:
+            try:
+                sizes[key] = _executable_path(key).stat().st_size
+            except OSError:
+                continue
+    chosen = sorted(sizes, key=lambda k: -sizes[k])[:limit]  # the stage program's, needed first, is the largest
+    if not chosen:
+        return None
+    futures = {key: concurrent.futures.Future() for key in chosen}
+    _PREFETCHED.update(futures)
+
+    def load_all() -> None:
+        for key, future in futures.items():
+            try:
+                stored = _read_stored(key)
+                executable = _load_executable(stored[0]) if stored is not None else None
+                future.set_result(None if executable is None else (*stored, executable))
+            except BaseException:  # noqa: BLE001 — a load that fails is a miss: the call reads or compiles
+                future.set_result(None)
+
+    thread = threading.Thread(target=load_all, daemon=True, name="omnijax-prefetch")
+    thread.start()
+    # A process that ends early (a bad log) waits for the loads: a daemon thread still inside
+    # XLA while the interpreter tears jaxlib down could crash the exit.
+    atexit.register(thread.join, EXIT_WAIT_S)
+    return thread
 
 
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
