@@ -5,8 +5,10 @@ Each *set* is many logs simulated by ``omnijax.synthetic.make_logs`` from one si
 noise and design together, as a user's logs are) and its own noise, fitted by
 ``omnijax.identify.fit`` with the matching spec of ``fitting/``. For every free parameter:
 
-- coverage: the fraction of logs whose 95 % interval (± 1.96 standard errors, cut at a bound
-  the estimate sits on) holds the truth (target 90–99 %);
+- coverage: the fraction of logs whose 95 % interval — the fit's ``interval_95``, ± t_0.975(ν)
+  standard errors with ν the standard error's own degrees of freedom, cut at a bound the
+  estimate sits on — holds the truth (target 90–99 %); ``coverage_95_normal`` is that of ± 1.96
+  standard errors, beside it, and ``median_dof`` the median ν;
 - bias: |mean error| / mean standard error (target < 1/3);
 - calibration: the standard deviation of the errors / their mean standard error (1 when the
   standard errors are true);
@@ -251,8 +253,10 @@ def cramer_rao(sim: dict, seed: int, spec) -> dict:
     return {names[i]: float(math.sqrt(max(cov[j, j], 0.0)) * derivative[j]) for j, i in enumerate(idx)}
 
 
-def _interval_holds(value, se, truth, bound) -> bool:
-    lo, hi = value - 1.96 * se, value + 1.96 * se
+def _interval_holds(value, se, truth, bound, interval=None) -> bool:
+    """Whether the 95 % interval holds the truth: the fit's own (Student's t with the standard
+    error's degrees of freedom) where given, else ±1.96 s.e.; one on a lower bound reaches down to it."""
+    lo, hi = interval if interval is not None else (value - 1.96 * se, value + 1.96 * se)
     if bound == "lower":
         lo = min(lo, value)
     return lo <= truth <= hi
@@ -273,7 +277,7 @@ def run_set(name: str, sim: dict, spec, n_logs: int, first_seed: int, crb_logs: 
         for p in result.parameters:
             if p.free:
                 rows.setdefault(p.name, []).append((p.value, p.standard_error, true_value(truth, p.name), p.bound,
-                                                    p.identifiable))
+                                                    p.identifiable, p.interval_95, p.degrees_of_freedom))
     t2 = time.perf_counter()
     # The bound models pose and wheel-torque noise; a set with other sensors (or no pose) gets none.
     plain = "imu" not in sim and sim.get("log", {}).get("write_pose", True) and "effort" not in sim
@@ -286,10 +290,14 @@ def run_set(name: str, sim: dict, spec, n_logs: int, first_seed: int, crb_logs: 
         truth = np.array([v[2] for v in values])
         ok = np.isfinite(se)
         err = value - truth
-        held = [_interval_holds(v, s, t, b) for v, s, t, b, _ in values if s is not None]
+        held = [_interval_holds(v, s, t, b, i) for v, s, t, b, _, i, _ in values if s is not None]
+        held_normal = [_interval_holds(v, s, t, b) for v, s, t, b, *_ in values if s is not None]
+        dofs = [nu for *_, nu in values if nu is not None]
         entry = {
             "logs": len(values), "identified": int(ok.sum()), "truth_mean": float(np.mean(truth)),
             "coverage_95": float(np.mean(held)) if held else None,
+            "coverage_95_normal": float(np.mean(held_normal)) if held_normal else None,
+            "median_dof": float(np.median(dofs)) if dofs else None,
             "mean_error": float(np.mean(err[ok])) if ok.any() else None,
             "bias_over_se": float(abs(np.mean(err[ok])) / np.mean(se[ok])) if ok.any() else None,
             "sd_over_se": float(np.std(err[ok], ddof=1) / np.mean(se[ok])) if ok.sum() > 1 else None,
@@ -391,8 +399,8 @@ def main(argv=None) -> int:
             results["sets"][key] = out
             print(f"{key}: {n_logs} logs in {time.perf_counter() - t0:.1f} s"
                   f"{'; not converged: ' + '; '.join(out['failures']) if out['failures'] else ''}", file=sys.stderr)
-            print(f"  {'parameter':18s} {'cover95':>7s} {'bias/SE':>7s} {'sd/SE':>6s} {'SE/CRB':>6s} {'bound':>5s} "
-                  f"{'worst %':>7s}",
+            print(f"  {'parameter':18s} {'cover95':>7s} {'±1.96':>6s} {'dof':>7s} {'bias/SE':>7s} {'sd/SE':>6s} "
+                  f"{'SE/CRB':>6s} {'bound':>5s} {'worst %':>7s}",
                   file=sys.stderr)
             for pname, e in out["parameters"].items():
                 bad = verdict(e, pname) if label == "default" else []
@@ -401,7 +409,8 @@ def main(argv=None) -> int:
 
                 def f(v):
                     return float("nan") if v is None else v
-                print(f"  {pname:18s} {f(e['coverage_95']):7.2f} {f(e['bias_over_se']):7.2f} {f(e['sd_over_se']):6.2f} "
+                print(f"  {pname:18s} {f(e['coverage_95']):7.2f} {f(e['coverage_95_normal']):6.2f} "
+                      f"{f(e['median_dof']):7.3g} {f(e['bias_over_se']):7.2f} {f(e['sd_over_se']):6.2f} "
                       f"{f(e.get('se_over_crb')):6.2f} {e['at_bound']:5d} {100 * f(e.get('max_relative_error')):7.2f}"
                       f"{'  <- ' + ', '.join(bad) if bad else ''}",
                       file=sys.stderr)

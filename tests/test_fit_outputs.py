@@ -214,7 +214,9 @@ def test_report_html_has_every_section_and_the_plots_embedded(first_fit):
     assert set(estimates) == {p["name"] for p in report["parameters"]}
     mass = next(p for p in report["parameters"] if p["name"] == "mass")
     assert float(estimates["mass"][1]) == pytest.approx(mass["value"], rel=1e-7)
-    assert float(estimates["mass"][4]) == mass["truth"]  # the truth column, as the sample has one
+    low, high = (float(v) for v in estimates["mass"][3].split(" … "))  # the 95 % interval
+    assert low == pytest.approx(mass["interval_95"][0], rel=1e-7) and high == pytest.approx(mass["interval_95"][1], rel=1e-7)
+    assert float(estimates["mass"][5]) == mass["truth"]  # the truth column, as the sample has one
     assert "standard errors from so few" not in report["message"]  # the 15 s sample is long enough
     checks = page.rows["adequacy"][1:]
     assert len(checks) == len(report["adequacy"]) and all(row[-1] == "pass" for row in checks)

@@ -115,9 +115,11 @@ def assert_same(batched, single):
         weak = SE_FRACTION * (s.standard_error or 0.0)
         assert b.value == pytest.approx(s.value, rel=value_rtol, abs=max(1e-15, weak)), b.name
         if s.standard_error is None:
-            assert b.standard_error is None, b.name
+            assert b.standard_error is None and b.interval_95 is None and b.degrees_of_freedom is None, b.name
         else:
             assert b.standard_error == pytest.approx(s.standard_error, rel=se_rtol), b.name
+            assert b.degrees_of_freedom == pytest.approx(s.degrees_of_freedom, rel=se_rtol), b.name
+            assert b.interval_95 == pytest.approx(s.interval_95, rel=value_rtol, abs=max(1e-15, 3 * weak)), b.name
     assert batched.free_names == single.free_names
     assert batched.covariance.shape == single.covariance.shape
     scale = np.max(np.abs(single.covariance), initial=0.0)

@@ -120,6 +120,31 @@ def test_covariance_sanity(short):
     assert result.identifiability.rank == len(free)
 
 
+def test_intervals_are_student_t_with_the_standard_errors_own_degrees_of_freedom(short):
+    from scipy import special
+
+    from omnijax.identify.report import format_summary
+
+    log, spec, _, result = short
+    body = json.loads(json.dumps(result.to_dict()))
+    for p, entry in zip(result.parameters, body["parameters"]):
+        if p.standard_error is None:
+            assert p.degrees_of_freedom is None and p.interval_95 is None, p
+            continue
+        assert p.degrees_of_freedom >= 1.0, p
+        t = special.stdtrit(p.degrees_of_freedom, 0.975) if p.degrees_of_freedom < 1e4 else special.ndtri(0.975)
+        np.testing.assert_allclose(p.interval_95, [p.value - t * p.standard_error, p.value + t * p.standard_error],
+                                   rtol=1e-9)
+        assert entry["interval_95"] == pytest.approx(list(p.interval_95), rel=1e-12)
+    # A short log's odometry is a few chunks of pose samples: the radii's errors rest on about that many
+    # units, the masses' on the many dynamic windows' pooled autocovariances.
+    chunks = int(np.sum(np.asarray(build_problem(log, spec).problem.streams["kinematic"]["chunks"]).size))
+    radius = result.parameter("wheel_radius[0]")
+    assert 2.0 <= radius.degrees_of_freedom <= chunks, (radius.degrees_of_freedom, chunks)
+    assert result.parameter("mass").degrees_of_freedom > 10 * radius.degrees_of_freedom
+    assert "95 % intervals: Student's t" in format_summary(result) and "wheel_radius[0] ν = " in format_summary(result)
+
+
 def test_frozen_parameters_stay_fixed_and_no_recompilation(short):
     log, spec, _, _ = short
     before = fitting.stage_program.cache_size()

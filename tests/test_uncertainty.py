@@ -48,7 +48,7 @@ def _reference(scores, blocks, cluster=None):
 def _covariance(problem, scores, blocks):
     terms = {"kinematic": {"scores": scores, "information": blocks}}
     # The problem's arrays ride in the closure, as constants: the branch-free selection must hold there too.
-    cov, _ = jax.jit(lambda t: uncertainty.covariance(problem, t, np.ones(P, bool)))(terms)
+    cov, _, _ = jax.jit(lambda t: uncertainty.covariance(problem, t, np.ones(P, bool)))(terms)
     return np.asarray(cov)
 
 
@@ -175,3 +175,42 @@ def test_the_wider_of_keeps_the_pooled_correlations_and_raises_short_variances()
     np.testing.assert_allclose(got / np.outer(d, d), pooled / np.outer(d_pooled, d_pooled), rtol=ALGEBRA_RTOL)
     assert np.linalg.eigvalsh(got).min() > 0
     np.testing.assert_allclose(np.asarray(uncertainty.wider_of(pooled, pooled)), pooled, rtol=ALGEBRA_RTOL)
+
+
+# scipy's stdtrit and the bisection on jax's betainc agree to ~1e-9 (64 halvings of x).
+QUANTILE_RTOL = 1e-7
+
+
+def test_the_t_quantile_matches_scipy_and_the_normal_beyond():
+    from scipy import special
+
+    dof = np.array([1.0, 2.0, 3.0, 9.0, 9.7, 30.0, 1000.0, 9000.0])
+    for p in (0.9, 0.975, 0.995):
+        got = np.asarray(uncertainty.t_quantile(p, dof))
+        np.testing.assert_allclose(got, special.stdtrit(dof, p), rtol=QUANTILE_RTOL)
+    beyond = np.asarray(uncertainty.t_quantile(0.975, np.array([2e4, np.inf])))
+    np.testing.assert_allclose(beyond, special.ndtri(0.975), rtol=1e-12)  # the normal quantile, 1.95996
+
+
+def _dof(problem, scores, blocks):
+    terms = {"kinematic": {"scores": scores, "information": blocks}}
+    return np.asarray(jax.jit(lambda t: uncertainty.covariance(problem, t, np.ones(P, bool))[2])(terms))
+
+
+def test_the_degrees_of_freedom_are_the_units_behind_the_variance():
+    scores, blocks = _terms(2)
+    # one stream, lag 0: its chunks less one; in clusters: the clusters less one
+    np.testing.assert_allclose(_dof(_problem(), scores, blocks), CHUNKS - 1.0, rtol=1e-12)
+    many = np.repeat(np.arange(uncertainty.MIN_CLUSTERS + 2), 2)
+    np.testing.assert_allclose(_dof(_problem(many), scores, blocks), uncertainty.MIN_CLUSTERS + 1.0, rtol=1e-12)
+    # Gauss–Newton: a model variance, no estimation noise
+    assert np.all(np.isinf(_dof(_problem(covariance="gauss_newton"), scores, blocks)))
+    # a sum of independent estimates: Satterthwaite's (ΣV)² / Σ V²/ν, between its parts' and their sum
+    v1, v2 = np.array([1.0, 3.0]), np.array([2.0, 1e-9])
+    got = np.asarray(uncertainty.satterthwaite([(v1, 9.0), (v2, 99.0)]))
+    np.testing.assert_allclose(got, (v1 + v2) ** 2 / (v1**2 / 9.0 + v2**2 / 99.0), rtol=1e-12)
+    assert 9.0 < got[0] < 108.0 and abs(got[1] - 9.0) < 1e-6
+    assert np.isinf(uncertainty.satterthwaite([(v1, np.inf)])).all()  # known: unlimited
+    # the Newey–West kernel's weights spread a variance over fewer effective units
+    flat, tapered = uncertainty.kernel_dof(101.0, 0, 0, 4), uncertainty.kernel_dof(101.0, 2, 1, 4)
+    np.testing.assert_allclose([flat, tapered], [100.0, 100.0 / (1 + 2 * (1 + 0.5**2))], rtol=1e-12)

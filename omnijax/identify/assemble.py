@@ -20,7 +20,7 @@ from omnijax.identify.fitting import SCALE_DIRECTION, channels_of, scale_mask, s
 from omnijax.identify.parameters import ACTUATOR, LOG, TABLE
 from omnijax.identify.problem import Prepared
 from omnijax.errors import FitError
-from omnijax.identify import adequacy
+from omnijax.identify import adequacy, uncertainty
 from omnijax.identify.derived import DERIVED_LIMIT, derived_warning, increment_agreement, is_derived
 from omnijax.identify.freerun import free_run
 from omnijax.identify.kinematic import kinematic_window, log_span, wheel_angle_signal
@@ -270,8 +270,16 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
                             f"that depend on it move with it ({top} per its uncertainty); their standard errors include it")
     cov = cov_internal * np.outer(derivative[idx], derivative[idx]) if len(idx) else np.zeros((0, 0))
     se_full = np.full(len(x), np.nan)
+    dof_full, quantile_full = np.full(len(x), np.inf), np.full(len(x), np.nan)
     if len(idx):
         se_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        # A fixed value's stated uncertainty is a known variance: it adds no estimation noise.
+        data_variance, total = se_before**2, np.diag(cov_internal)
+        dof = np.asarray(outputs["degrees_of_freedom"], float)[idx]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dof = np.where(total > data_variance, total**2 / (data_variance**2 / dof), dof)
+        dof_full[idx] = np.where(np.isnan(dof), np.inf, dof)
+        quantile_full[idx] = np.asarray(uncertainty.t_quantile(0.975, dof_full[idx]))
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
     corr = cov / np.outer(sd, sd) if len(idx) else cov
     condition = float(outputs["condition"]) if len(idx) else math.inf
@@ -292,10 +300,12 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
             warnings.append(f"{name} is at its {bounds[i]} bound ({bound_value:.4g} {TABLE[owner].unit}): the data "
                             f"put it there or beyond; its standard error is that of an estimate free to cross it")
         value = float(initial[i]) if (not free[i] or not joint_free[i]) else float(physical[i])
+        reach = float(quantile_full[i] * se_full[i]) if final[i] else None
         params.append(ParameterEstimate(
             name=name, value=value, standard_error=float(se_full[i]) if final[i] else None,
             initial=float(initial[i]), free=bool(free[i]), identifiable=bool(identifiable[i]),
-            unit=TABLE[owner].unit, bound=bounds[i]))
+            unit=TABLE[owner].unit, bound=bounds[i], degrees_of_freedom=float(dof_full[i]) if final[i] else None,
+            interval_95=(value - reach, value + reach) if final[i] else None))
     warnings.extend(_implausible_scale(params, spec))
     adequacy_records, adequacy_warnings = adequacy.checks(problem, outputs, names, kinds, owners, final, params, robot)
     warnings.extend(adequacy_warnings)

@@ -136,7 +136,7 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
     ident["unidentified"] = ident["unidentified"] | (free & scale_ambiguous)
     # The covariance of every free entry (marginal: each variance holds every direction's
     # uncertainty, the unexcited ones' too, so no estimate rests on a value the data leave open).
-    cov, _ = uncertainty.covariance(problem, terms, free)
+    cov, _, dof = uncertainty.covariance(problem, terms, free)
     # The eigen-test reads the Gauss–Newton information; the standard errors reported are the
     # sandwich's, larger where the residuals are correlated. An entry whose own standard error
     # (in its scale) exceeds the threshold is not reported either: its number would not hold.
@@ -159,7 +159,7 @@ def finish_program_impl(problem: FitProblem, x, free, scale_ambiguous, terms) ->
     # What the priors (streams whose meat is their information) contribute to each entry's information.
     prior_information = sum((jnp.diag(terms[name]["h"]) for name in problem.config.streams
                              if REGISTRY[name].meat == "information"), jnp.zeros_like(x))
-    return dict(covariance=cov, information=h, sensitivity=sensitivity, lags=lags, identified=identified,
+    return dict(covariance=cov, degrees_of_freedom=dof, information=h, sensitivity=sensitivity, lags=lags, identified=identified,
                 statistics=_statistics(problem, terms), fixed_pull=fixed_pull,
                 prior_information=prior_information, **ident)
 

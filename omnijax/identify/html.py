@@ -86,11 +86,14 @@ def render(report: Mapping, plots: Mapping[str, Path] | None = None) -> str:
         z = None
         if p.get("truth") is not None and p.get("value") is not None and p.get("standard_error"):
             z = (p["value"] - p["truth"]) / p["standard_error"]
-        rows.append([_e(p.get("name")), _num(p.get("value"), 8), _num(p.get("standard_error"), 3), _e(p.get("unit", "")),
-                     _num(p.get("truth"), 8), _num(error, 3), _num(z, 3), _e(note)])
+        interval = p.get("interval_95")
+        span = f"{_num(interval[0], 8)} … {_num(interval[1], 8)}" if interval else ""
+        rows.append([_e(p.get("name")), _num(p.get("value"), 8), _num(p.get("standard_error"), 3), span,
+                     _e(p.get("unit", "")), _num(p.get("truth"), 8), _num(error, 3), _num(z, 3), _e(note)])
     parts.append(_section("estimates", "Estimates", _table(
-        ["parameter", "estimate", "± s.e.", "unit", "truth", "error %", "error / s.e.", "note"], rows,
-        numeric={1, 2, 4, 5, 6}) + f"<p>standard errors: {_e(report.get('covariance_method', ''))}</p>"))
+        ["parameter", "estimate", "± s.e.", "95 % interval", "unit", "truth", "error %", "error / s.e.", "note"], rows,
+        numeric={1, 2, 3, 5, 6, 7}) + f"<p>standard errors: {_e(report.get('covariance_method', ''))}; "
+        "95 % intervals: ± Student's t at each standard error's degrees of freedom</p>"))
 
     checks = report.get("adequacy") or []
     rows = [[_e(a.get("check")), _e(a.get("subject")), _num(a.get("value"), 3),

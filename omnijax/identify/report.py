@@ -346,6 +346,23 @@ def format_feedforward(result) -> str:
     return f"feedforward gains ({gains['model'].split(':')[0]}; {units}; yaw in rad):\n" + _table(rows, {2, 3, 4})
 
 
+FEW_UNITS_DOF = 100  # below this, t_0.975 exceeds the normal quantile by over 1 %: the report says so
+
+
+def format_few_units(result) -> str:
+    """A line naming the standard errors estimated from few independent units, with their degrees
+    of freedom and the t factor of their 95 % interval ("" when there are none)."""
+    few = [p for p in result.parameters
+           if p.free and p.identifiable and p.standard_error and p.degrees_of_freedom is not None
+           and p.degrees_of_freedom < FEW_UNITS_DOF and p.interval_95 is not None]
+    if not few:
+        return ""
+    items = ", ".join(f"{p.name} ν = {p.degrees_of_freedom:.1f} (±{(p.interval_95[1] - p.value) / p.standard_error:.2f} s.e.)"
+                      for p in few)
+    return ("95 % intervals: Student's t where a standard error rests on few independent units (the odometry's "
+            f"windows, a short log's chunks): {items}")
+
+
 def format_summary(result, truth: Mapping[str, float] | None = None) -> str:
     """The full text report: convergence line, the estimates table, residuals, validation, free run."""
     ident = result.identifiability
@@ -358,6 +375,9 @@ def format_summary(result, truth: Mapping[str, float] | None = None) -> str:
         f"standard errors: {result.covariance_method}; information rank {ident.rank}/{ident.n_free}, "
         f"condition number {ident.condition_number:.3g}"
     )
+    few = format_few_units(result)
+    if few:
+        parts.append(few)
     feedforward = format_feedforward(result)
     if feedforward:
         parts += ["", feedforward]

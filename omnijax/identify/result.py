@@ -15,7 +15,8 @@ __all__ = ["ParameterEstimate", "StreamResidual", "Identifiability", "FitResult"
 
 @dataclasses.dataclass(frozen=True)
 class ParameterEstimate:
-    """One scalar parameter: its estimate, standard error (None where not identifiable), start value.
+    """One scalar parameter: its estimate, standard error (None where not identifiable), start value,
+    and its 95 % interval (Student's t with the standard error's degrees of freedom).
 
     ``name`` is e.g. "mass", "wheel_radius[0]", "rolling_friction" (shared) or
     "rolling_friction[2]" (per wheel), "time_offset"; ``unit`` its SI unit.
@@ -30,6 +31,11 @@ class ParameterEstimate:
     unit: str
     truth: float | None = None
     bound: str | None = None  # "lower" or "upper": the estimate sits on that bound of the spec or of its sign
+    # The standard error's own degrees of freedom (Satterthwaite, over the independent units its
+    # variance was estimated from; inf where it rests on the whole log's autocovariances or on a
+    # model; None without a standard error), and the 95 % interval value ± t_0.975(ν) s.e.
+    degrees_of_freedom: float | None = None
+    interval_95: tuple[float, float] | None = None
 
 
 @dataclasses.dataclass(frozen=True)

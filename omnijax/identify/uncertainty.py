@@ -24,6 +24,19 @@ the omni3 sample's trajectories, 40 draws each). It assumes the noise does not c
 motion, which a current-proportional torque noise breaks, so each entry's variance is the wider
 of the two (:func:`wider_of`), with the pooled correlations.
 
+**The standard errors' own uncertainty.** A sandwich estimates each variance from a finite
+number of independent units, so the standard error is itself uncertain, and an interval of
+±1.96 of it covers less than 95 %. With the odometry of a 10-minute log in ten windows (ten
+clusters) the radii's standard errors scattered by 33–43 % from one noise draw of a trajectory
+to the next while their mean was right (the estimates' spread over 40 draws 0.90–1.06 of it),
+and ±1.96 s.e. covered the truth in 86–95 % of 100 logs (three sets of them). Each entry gets the
+Satterthwaite degrees of freedom of its variance, ν = V² / Σ_s (V_s² / ν_s) over the streams'
+contributions V_s, with ν_s = units − 1 for a stream's clusters or chunks (divided by the
+Newey–West kernel's 1 + 2 Σ w_l² where it counts lags), unlimited for a prior's information and
+for the pooled meat (the whole log's autocovariances); the report's 95 % interval is ±t_ν s.e.
+(Student's t, as cluster-robust inference with few clusters is done). Over the same logs
+(ν 9.6–9.9 for the radii) ±t_ν s.e. covered 91–98 % (``benchmarks/bench_identification.py``).
+
 Everything works on the full θ (P entries) with a free mask: fixed entries get no covariance.
 """
 
@@ -36,7 +49,7 @@ from omnijax.identify import linalg
 from omnijax.identify.streams import REGISTRY
 
 __all__ = ["masked_inverse", "newey_west", "covariance", "pooled_meat", "wider_of", "cluster_scores", "identifiability",
-           "score_test"]
+           "score_test", "kernel_dof", "satterthwaite", "t_quantile", "NORMAL_BEYOND_DOF"]
 
 # Independent clusters needed before their spread replaces the chunks' (the cluster estimate's
 # variance is about 2/G for G clusters: 10 give ±45 % in the variance at 95 %, and its bias
@@ -70,6 +83,54 @@ def newey_west(scores, lag, flat: int, max_lag: int):
         weight = jnp.where(l <= flat, 1.0, jnp.where(l <= top, taper, 0.0))
         out = out + weight * (gamma + gamma.T)
     return _nearest_psd(out) if flat else out
+
+
+def kernel_dof(units, lag, flat: int, max_lag: int):
+    """Degrees of freedom of a Newey–West meat over ``units`` independent-at-lag-0 units: the
+    units less one, divided by the kernel's 1 + 2 Σ_l w_l² (its variance inflation; weights as in
+    :func:`newey_west`; ``lag`` may be traced)."""
+    top = jnp.maximum(lag, flat)
+    inflation = 1.0
+    for l in range(1, max(max_lag, flat) + 1):
+        taper = 1.0 - (l - flat) / (top - flat + 1.0)
+        weight = jnp.where(l <= flat, 1.0, jnp.where(l <= top, taper, 0.0))
+        inflation = inflation + 2.0 * weight**2
+    return jnp.maximum(units - 1.0, 1.0) / inflation
+
+
+def satterthwaite(parts):
+    """(P,) the degrees of freedom of a variance that is the sum of independent estimates: ``parts``
+    a list of (variance (P,), its degrees of freedom () or (P,), inf for a known one)."""
+    total = sum(v for v, _ in parts)
+    spread = sum(jnp.where(jnp.isfinite(nu), v**2 / jnp.maximum(nu, 1e-300), 0.0) for v, nu in parts)
+    return jnp.where(spread > 0, total**2 / jnp.maximum(spread, 1e-300), jnp.inf)
+
+
+NORMAL_BEYOND_DOF = 1e4  # degrees of freedom beyond which t is the normal quantile (t_0.975 within 1e-4)
+_BISECTIONS = 64  # halvings of x = ν/(ν + t²) in (0, 1): below float64's resolution
+
+
+@jax.jit
+def t_quantile(probability, dof):
+    """Student's t quantile t_p(ν) (any shape; p in (½, 1), ν > 0, inf or beyond
+    :data:`NORMAL_BEYOND_DOF`: the normal one), from P(|T| > t) = I_{ν/(ν+t²)}(ν/2, ½) with
+    ``jax.scipy.special.betainc`` by bisection in x = ν/(ν + t²) (the regularized beta increases
+    in x)."""
+    probability, dof = jnp.broadcast_arrays(jnp.asarray(probability, float), jnp.asarray(dof, float))
+    tail = 2.0 * (1.0 - probability)
+    t_like = jnp.isfinite(dof) & (dof <= NORMAL_BEYOND_DOF)
+    half = jnp.where(t_like, dof, 1.0) / 2.0
+
+    def halve(_, bracket):
+        lo, hi = bracket
+        mid = 0.5 * (lo + hi)
+        above = jax.scipy.special.betainc(half, 0.5, mid) > tail
+        return jnp.where(above, lo, mid), jnp.where(above, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, _BISECTIONS, halve, (jnp.zeros_like(tail), jnp.ones_like(tail)))
+    x = 0.5 * (lo + hi)
+    normal = jnp.sqrt(2.0) * jax.scipy.special.erfinv(2.0 * probability - 1.0)
+    return jnp.where(t_like, jnp.sqrt(2.0 * half * (1.0 - x) / x), normal)
 
 
 def _nearest_psd(a):
@@ -115,7 +176,9 @@ def _bootstrap(h_inverse, streams, samples: int, seed: int):
 
 
 def covariance(problem, terms, free):
-    """Covariance of θ (P, P) at the optimum on the free entries, and the information H (P, P).
+    """Covariance of θ (P, P) at the optimum on the free entries, the information H (P, P), and
+    each entry's degrees of freedom (P,) (module docstring; inf: its variance is known or rests on
+    the whole log's autocovariances).
 
     Computed in Jacobi-scaled coordinates (each free entry divided by √H_ii, so the information
     has a unit diagonal): entries whose information differs by tens of orders of magnitude — a
@@ -135,12 +198,18 @@ def covariance(problem, terms, free):
     d = jnp.where(free, 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(h), 1e-300)), 0.0)
     scaled_h = jnp.where(both, h * jnp.outer(d, d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
     inverse = jnp.where(both, linalg.pinv_hermitian(scaled_h, rtol=1e-13), 0.0)
+    unlimited = jnp.full(h.shape[0], jnp.inf, h.dtype)
     if config.covariance == "gauss_newton":
-        return inverse * jnp.outer(d, d), h
+        return inverse * jnp.outer(d, d), h, unlimited
     p = h.shape[0]
     meat = jnp.zeros((p, p), h.dtype)
     meat_pooled = jnp.zeros((p, p), h.dtype)
     boot = []
+    parts, parts_pooled = [], []  # (each entry's variance from one stream's meat, its dof)
+
+    def variance(m):
+        return jnp.diag(inverse @ m @ inverse)
+
     for name in streams:
         entry, data = REGISTRY[name], problem.streams[name]
         scores = terms[name]["scores"] * d
@@ -148,6 +217,8 @@ def covariance(problem, terms, free):
         if entry.meat == "information":
             meat = meat + blocks.sum(axis=0)
             meat_pooled = meat_pooled + blocks.sum(axis=0)
+            parts.append((variance(blocks.sum(axis=0)), jnp.inf))
+            parts_pooled.append(parts[-1])
             continue
         pooled_part = pooled_meat(terms[name]["lag_information"] * jnp.outer(d, d)) \
             if "lag_information" in terms[name] else None
@@ -162,16 +233,25 @@ def covariance(problem, terms, free):
             continue
         max_lag = config.hac_lag if config.hac_lag is not None else _static_lag_bound(data)
         hac = newey_west(adjusted, lag, flat, max_lag)
+        units = jnp.sum(jnp.trace(blocks, axis1=1, axis2=2) > 0)
+        nu = kernel_dof(units, lag, flat, max_lag)
         if flat and "cluster" in data:  # the flat part of the kernel would correlate clusters
             hac = jnp.where(clustered, adjusted.T @ adjusted, hac)
+            nu = jnp.where(clustered, jnp.maximum(units - 1.0, 1.0), nu)
         meat = meat + hac
         meat_pooled = meat_pooled + (hac if pooled_part is None else pooled_part)
+        parts.append((variance(hac), nu))
+        parts_pooled.append(parts[-1] if pooled_part is None else (variance(pooled_part), jnp.inf))
     if config.covariance == "bootstrap":
         cov = _bootstrap(inverse, boot, config.bootstrap_samples, config.seed) + inverse @ meat @ inverse
+        dof = unlimited
     else:
-        cov = wider_of(inverse @ meat_pooled @ inverse, inverse @ meat @ inverse)
+        pooled, by_scores = inverse @ meat_pooled @ inverse, inverse @ meat @ inverse
+        cov = wider_of(pooled, by_scores)
+        # each entry's variance is the pooled one or the scores' one, whichever is wider
+        dof = jnp.where(jnp.diag(by_scores) > jnp.diag(pooled), satterthwaite(parts), satterthwaite(parts_pooled))
     cov = 0.5 * (cov + cov.T)
-    return jnp.where(both, cov, 0.0) * jnp.outer(d, d), h
+    return jnp.where(both, cov, 0.0) * jnp.outer(d, d), h, jnp.where(free, dof, jnp.inf)
 
 
 def pooled_meat(lagged):
