@@ -132,7 +132,7 @@ def test_intervals_are_student_t_with_the_standard_errors_own_degrees_of_freedom
             assert p.degrees_of_freedom is None and p.interval_95 is None, p
             continue
         assert p.degrees_of_freedom >= 1.0, p
-        t = special.stdtrit(p.degrees_of_freedom, 0.975) if p.degrees_of_freedom < 1e4 else special.ndtri(0.975)
+        t = special.stdtrit(p.degrees_of_freedom, 0.975)  # the normal quantile at unlimited freedom
         np.testing.assert_allclose(p.interval_95, [p.value - t * p.standard_error, p.value + t * p.standard_error],
                                    rtol=1e-9)
         assert entry["interval_95"] == pytest.approx(list(p.interval_95), rel=1e-12)

@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import jax
 import numpy as np
+import pytest
 from omnijax.identify import uncertainty
 
 # Float64 linear algebra on a well-conditioned 4 × 4 information: agreement to rounding.
@@ -177,19 +178,13 @@ def test_the_wider_of_keeps_the_pooled_correlations_and_raises_short_variances()
     np.testing.assert_allclose(np.asarray(uncertainty.wider_of(pooled, pooled)), pooled, rtol=ALGEBRA_RTOL)
 
 
-# scipy's stdtrit and the bisection on jax's betainc agree to ~1e-9 (64 halvings of x).
-QUANTILE_RTOL = 1e-7
-
-
-def test_the_t_quantile_matches_scipy_and_the_normal_beyond():
-    from scipy import special
-
-    dof = np.array([1.0, 2.0, 3.0, 9.0, 9.7, 30.0, 1000.0, 9000.0])
-    for p in (0.9, 0.975, 0.995):
-        got = np.asarray(uncertainty.t_quantile(p, dof))
-        np.testing.assert_allclose(got, special.stdtrit(dof, p), rtol=QUANTILE_RTOL)
-    beyond = np.asarray(uncertainty.t_quantile(0.975, np.array([2e4, np.inf])))
-    np.testing.assert_allclose(beyond, special.ndtri(0.975), rtol=1e-12)  # the normal quantile, 1.95996
+def test_the_t_quantile_is_students_and_the_normal_at_unlimited_freedom():
+    # closed forms: ν = 1 is Cauchy's tan(π(p − ½)), ν = 2 is (2p − 1) √(2 / (4p(1 − p)))
+    p = 0.975
+    got = uncertainty.t_quantile(p, np.array([1.0, 2.0, np.inf]))
+    np.testing.assert_allclose(got, [np.tan(np.pi * (p - 0.5)), (2 * p - 1) * np.sqrt(2 / (4 * p * (1 - p))), 1.959963984540054],
+                               rtol=1e-10)
+    assert uncertainty.t_quantile(p, 9.0) == pytest.approx(2.2621571627, rel=1e-9)  # the tables' t_9
 
 
 def _dof(problem, scores, blocks):

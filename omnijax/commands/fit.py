@@ -615,6 +615,8 @@ def _preload_matplotlib():
 
     def load():
         try:
+            import scipy.special  # noqa: F401  (the intervals' t quantile, read in the fit's assembly)
+
             from omnijax.identify.plots import warm_up
 
             warm_up()
@@ -622,6 +624,22 @@ def _preload_matplotlib():
             pass
 
     thread = threading.Thread(target=load, name="omnijax-preload-matplotlib", daemon=True)
+    thread.start()
+    return thread
+
+
+def _preload_scipy():
+    """Import scipy.special (the intervals' t quantile, 0.2 s) in a thread beside the fit, for a
+    run without plots (with plots, :func:`_preload_matplotlib` does it first)."""
+    import threading
+
+    def load():
+        try:
+            import scipy.special  # noqa: F401
+        except Exception:  # pragma: no cover - the assembly imports it again and reports it
+            pass
+
+    thread = threading.Thread(target=load, name="omnijax-preload-scipy", daemon=True)
     thread.start()
     return thread
 
@@ -680,8 +698,8 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
     started = []
 
     def report_progress(*args):
-        if plots and not started:
-            started.append(_preload_matplotlib())
+        if not started:
+            started.append(_preload_matplotlib() if plots else _preload_scipy())
         progress(*args)
 
     t = time.perf_counter()

@@ -279,7 +279,7 @@ def _assemble(prepared: Prepared, outputs: dict, log, spec, timings: dict, t_sta
         with np.errstate(divide="ignore", invalid="ignore"):
             dof = np.where(total > data_variance, total**2 / (data_variance**2 / dof), dof)
         dof_full[idx] = np.where(np.isnan(dof), np.inf, dof)
-        quantile_full[idx] = np.asarray(uncertainty.t_quantile(0.975, dof_full[idx]))
+        quantile_full[idx] = uncertainty.t_quantile(0.975, dof_full[idx])
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300)) if len(idx) else np.zeros(0)
     corr = cov / np.outer(sd, sd) if len(idx) else cov
     condition = float(outputs["condition"]) if len(idx) else math.inf

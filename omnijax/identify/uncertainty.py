@@ -44,12 +44,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from omnijax.identify import linalg
 from omnijax.identify.streams import REGISTRY
 
 __all__ = ["masked_inverse", "newey_west", "covariance", "pooled_meat", "wider_of", "cluster_scores", "identifiability",
-           "score_test", "kernel_dof", "satterthwaite", "t_quantile", "NORMAL_BEYOND_DOF"]
+           "score_test", "kernel_dof", "satterthwaite", "t_quantile"]
 
 # Independent clusters needed before their spread replaces the chunks' (the cluster estimate's
 # variance is about 2/G for G clusters: 10 give ±45 % in the variance at 95 %, and its bias
@@ -106,31 +107,13 @@ def satterthwaite(parts):
     return jnp.where(spread > 0, total**2 / jnp.maximum(spread, 1e-300), jnp.inf)
 
 
-NORMAL_BEYOND_DOF = 1e4  # degrees of freedom beyond which t is the normal quantile (t_0.975 within 1e-4)
-_BISECTIONS = 64  # halvings of x = ν/(ν + t²) in (0, 1): below float64's resolution
+def t_quantile(probability, dof) -> np.ndarray:
+    """Student's t quantile t_p(ν) on the host (any shape; ν > 0, inf: the normal quantile), by
+    ``scipy.special.stdtrit`` (scipy comes with jax; imported here on first use, 0.2 s, which
+    ``omnijax fit`` spends in a thread beside the fit)."""
+    from scipy import special
 
-
-@jax.jit
-def t_quantile(probability, dof):
-    """Student's t quantile t_p(ν) (any shape; p in (½, 1), ν > 0, inf or beyond
-    :data:`NORMAL_BEYOND_DOF`: the normal one), from P(|T| > t) = I_{ν/(ν+t²)}(ν/2, ½) with
-    ``jax.scipy.special.betainc`` by bisection in x = ν/(ν + t²) (the regularized beta increases
-    in x)."""
-    probability, dof = jnp.broadcast_arrays(jnp.asarray(probability, float), jnp.asarray(dof, float))
-    tail = 2.0 * (1.0 - probability)
-    t_like = jnp.isfinite(dof) & (dof <= NORMAL_BEYOND_DOF)
-    half = jnp.where(t_like, dof, 1.0) / 2.0
-
-    def halve(_, bracket):
-        lo, hi = bracket
-        mid = 0.5 * (lo + hi)
-        above = jax.scipy.special.betainc(half, 0.5, mid) > tail
-        return jnp.where(above, lo, mid), jnp.where(above, mid, hi)
-
-    lo, hi = jax.lax.fori_loop(0, _BISECTIONS, halve, (jnp.zeros_like(tail), jnp.ones_like(tail)))
-    x = 0.5 * (lo + hi)
-    normal = jnp.sqrt(2.0) * jax.scipy.special.erfinv(2.0 * probability - 1.0)
-    return jnp.where(t_like, jnp.sqrt(2.0 * half * (1.0 - x) / x), normal)
+    return np.asarray(special.stdtrit(np.asarray(dof, float), np.asarray(probability, float)))
 
 
 def _nearest_psd(a):
