@@ -607,39 +607,25 @@ def _check_wheel_count(log, spec, log_path: Path, spec_path: Path) -> None:
         )
 
 
-def _preload_matplotlib():
-    """Import matplotlib's Agg canvas and draw one tiny figure (``plots.warm_up``) in a thread while
-    the fit runs (together ~1 s of a first plot on 2 cores; the fit's compilation and compiled
-    stages release the GIL); a failure here is left to the real plots."""
-    import threading
-
-    def load():
-        try:
-            import scipy.special  # noqa: F401  (the intervals' t quantile, read in the fit's assembly)
-
-            from omnijax.identify.plots import warm_up
-
-            warm_up()
-        except Exception:  # pragma: no cover - write_plots imports again and reports it
-            pass
-
-    thread = threading.Thread(target=load, name="omnijax-preload-matplotlib", daemon=True)
-    thread.start()
-    return thread
-
-
-def _preload_scipy():
-    """Import scipy.special (the intervals' t quantile, 0.2 s) in a thread beside the fit, for a
-    run without plots (with plots, :func:`_preload_matplotlib` does it first)."""
+def _preload(plots: bool):
+    """Import scipy.special (the intervals' t quantile, read in the fit's assembly: 0.2 s) and,
+    with ``plots``, matplotlib's Agg canvas with one tiny figure drawn (``plots.warm_up``: ~1 s
+    of a first plot on 2 cores), in a thread while the fit runs (its compiled stages release the
+    GIL); a failure here is left to the assembly and the real plots."""
     import threading
 
     def load():
         try:
             import scipy.special  # noqa: F401
-        except Exception:  # pragma: no cover - the assembly imports it again and reports it
+
+            if plots:
+                from omnijax.identify.plots import warm_up
+
+                warm_up()
+        except Exception:  # pragma: no cover - the assembly and write_plots import again and report it
             pass
 
-    thread = threading.Thread(target=load, name="omnijax-preload-scipy", daemon=True)
+    thread = threading.Thread(target=load, name="omnijax-preload", daemon=True)
     thread.start()
     return thread
 
@@ -699,7 +685,7 @@ def _fit_one(progress: Progress, log_path: Path, spec_path: Path, out_dir: Path,
 
     def report_progress(*args):
         if not started:
-            started.append(_preload_matplotlib() if plots else _preload_scipy())
+            started.append(_preload(plots))
         progress(*args)
 
     t = time.perf_counter()

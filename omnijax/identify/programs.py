@@ -14,7 +14,8 @@ It is off unless :func:`enable` is called (``omnijax fit`` does, beside the comp
 nothing happens at import). The keys whose executables a process ran are kept in the folder's
 ``recent`` list, and :func:`prefetch` loads those executables in a thread at the next process's
 start, while the log is still being read: loading a 10-minute log's stage executable (2.7 MB)
-takes 0.3–0.5 s, which otherwise waited until the problem was built and its key known. Only unbatched programs on one device go through it; a fleet fit
+takes 0.3–0.5 s, which otherwise waited until the problem was built and its key known. Only
+unbatched programs on one device go through it; a fleet fit
 traces once for all its logs anyway. Any failure to read or write an entry falls back to
 tracing: the cache can make a fit faster, never different.
 """

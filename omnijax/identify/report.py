@@ -352,9 +352,8 @@ FEW_UNITS_DOF = 100  # below this, t_0.975 exceeds the normal quantile by over 1
 def format_few_units(result) -> str:
     """A line naming the standard errors estimated from few independent units, with their degrees
     of freedom and the t factor of their 95 % interval ("" when there are none)."""
-    few = [p for p in result.parameters
-           if p.free and p.identifiable and p.standard_error and p.degrees_of_freedom is not None
-           and p.degrees_of_freedom < FEW_UNITS_DOF and p.interval_95 is not None]
+    few = [p for p in result.parameters  # an interval: a reported estimate with a standard error
+           if p.interval_95 is not None and p.standard_error and p.degrees_of_freedom < FEW_UNITS_DOF]
     if not few:
         return ""
     items = ", ".join(f"{p.name} ν = {p.degrees_of_freedom:.1f} (±{(p.interval_95[1] - p.value) / p.standard_error:.2f} s.e.)"

@@ -77,25 +77,23 @@ def newey_west(scores, lag, flat: int, max_lag: int):
     part the result is projected onto the positive semi-definite matrices.
     """
     out = scores.T @ scores
-    top = jnp.maximum(lag, flat)
     for l in range(1, min(max(max_lag, flat), scores.shape[0] - 1) + 1):
         gamma = scores[l:].T @ scores[:-l]
-        taper = 1.0 - (l - flat) / (top - flat + 1.0)
-        weight = jnp.where(l <= flat, 1.0, jnp.where(l <= top, taper, 0.0))
-        out = out + weight * (gamma + gamma.T)
+        out = out + _kernel_weight(l, lag, flat) * (gamma + gamma.T)
     return _nearest_psd(out) if flat else out
+
+
+def _kernel_weight(l: int, lag, flat: int):
+    """:func:`newey_west`'s weight of lag l: 1 up to ``flat``, Bartlett's taper up to max(lag, flat), 0 beyond."""
+    top = jnp.maximum(lag, flat)
+    return jnp.where(l <= flat, 1.0, jnp.where(l <= top, 1.0 - (l - flat) / (top - flat + 1.0), 0.0))
 
 
 def kernel_dof(units, lag, flat: int, max_lag: int):
     """Degrees of freedom of a Newey–West meat over ``units`` independent-at-lag-0 units: the
     units less one, divided by the kernel's 1 + 2 Σ_l w_l² (its variance inflation; weights as in
     :func:`newey_west`; ``lag`` may be traced)."""
-    top = jnp.maximum(lag, flat)
-    inflation = 1.0
-    for l in range(1, max(max_lag, flat) + 1):
-        taper = 1.0 - (l - flat) / (top - flat + 1.0)
-        weight = jnp.where(l <= flat, 1.0, jnp.where(l <= top, taper, 0.0))
-        inflation = inflation + 2.0 * weight**2
+    inflation = 1.0 + sum(2.0 * _kernel_weight(l, lag, flat) ** 2 for l in range(1, max(max_lag, flat) + 1))
     return jnp.maximum(units - 1.0, 1.0) / inflation
 
 
